@@ -1,0 +1,1 @@
+"""evlcal.clients: the command line, the client SDK, replay and the simulator."""
