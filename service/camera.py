@@ -53,17 +53,29 @@ class CameraModel:
             raise CameraModelError(f"distortion model {self.distortion!r} is not supported "
                                    f"(use one of {', '.join(DISTORTION_MODELS)})")
         self.distortion = "plumb_bob" if model == "radtan" else model
-        self.width, self.height = int(self.width), int(self.height)
+        try:
+            w, h = float(self.width), float(self.height)
+        except (TypeError, ValueError):
+            raise CameraModelError(f"sensor size {self.width!r}x{self.height!r} is not a number") from None
+        if not (np.isfinite(w) and np.isfinite(h)) or w != int(w) or h != int(h):
+            raise CameraModelError(f"sensor size {self.width!r}x{self.height!r} is not whole pixels")
+        self.width, self.height = int(w), int(h)
         if self.width <= 0 or self.height <= 0 or self.width > 65535 or self.height > 65535:
             raise CameraModelError(f"sensor size {self.width}x{self.height} is not valid")
         for name in ("fx", "fy", "cx", "cy"):
-            v = float(getattr(self, name))
+            try:
+                v = float(getattr(self, name))
+            except (TypeError, ValueError):
+                raise CameraModelError(f"intrinsic {name} = {getattr(self, name)!r} is not a number") from None
             if not np.isfinite(v):
                 raise CameraModelError(f"intrinsic {name} = {v} is not finite")
             setattr(self, name, v)
         if self.fx <= 0 or self.fy <= 0:
             raise CameraModelError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
-        c = [float(v) for v in self.coeffs]
+        try:
+            c = [float(v) for v in self.coeffs]
+        except (TypeError, ValueError):
+            raise CameraModelError(f"distortion coefficients {self.coeffs!r} are not all numbers") from None
         if not all(np.isfinite(c)):
             raise CameraModelError(f"distortion coefficients {c} are not all finite")
         if self.distortion == "none":
