@@ -1,0 +1,125 @@
+"""Deskew + GICP localisation against a static map (service/registration.py).
+
+Ground truth here is geometric: a synthetic room whose walls are known, scans
+taken from known poses, and rotations computed independently with GTSAM.
+"""
+
+import gtsam
+import numpy as np
+import pytest
+
+from evlcal.service.recording import LidarPoints
+from evlcal.service.registration import (RegistrationConfig, StaticMap, deskew, register_scan, so3_exp)
+
+
+def _room(rng, n, sigma):
+    """Points on the six walls of an 8 x 6 x 3 m room plus the faces of a box (non-degenerate)."""
+    parts = []
+    for axis, val in [(0, 4.0), (0, -4.0), (1, 3.0), (1, -3.0), (2, 1.5), (2, -1.5)]:
+        p = rng.uniform([-4, -3, -1.5], [4, 3, 1.5], (n, 3))
+        p[:, axis] = val
+        parts.append(p)
+    for axis, val in [(0, 1.0), (1, -0.5), (1, 0.5)]:
+        p = rng.uniform([1.0, -0.5, -1.5], [2.0, 0.5, 0.0], (n // 4, 3))
+        p[:, axis] = val
+        parts.append(p)
+    P = np.concatenate(parts)
+    return P + rng.normal(0.0, sigma, P.shape)
+
+
+def _pose(rng, rot_sigma, trans_sigma):
+    T = np.eye(4)
+    T[:3, :3] = gtsam.Rot3.Expmap(rng.normal(0, rot_sigma, 3)).matrix()
+    T[:3, 3] = rng.normal(0, trans_sigma, 3)
+    return T
+
+
+def _error(T_est, T_true):
+    E = gtsam.Pose3(np.linalg.inv(T_true) @ T_est)
+    return np.degrees(np.linalg.norm(gtsam.Rot3.Logmap(E.rotation()))), np.linalg.norm(E.translation())
+
+
+@pytest.fixture(scope="module")
+def room_maps():
+    rng = np.random.default_rng(1)
+    M = _room(rng, 60_000, 0.005)
+    return {b: StaticMap(M, RegistrationConfig(backend=b)) for b in ("small_gicp", "open3d")}
+
+
+def test_so3_exp_matches_gtsam():
+    rng = np.random.default_rng(0)
+    w = rng.normal(0, 1.0, (50, 3))
+    w[0] = 0.0
+    w[1] = 1e-12
+    R = so3_exp(w)
+    for wi, Ri in zip(w, R):
+        np.testing.assert_allclose(Ri, gtsam.Rot3.Expmap(wi).matrix(), atol=1e-12)
+
+
+def test_deskew_undoes_rotation_about_the_camera_centre():
+    """Points measured while the camera rotates at omega about its own centre, with the
+    LiDAR offset by the extrinsic, come back to where they were at t_k."""
+    rng = np.random.default_rng(2)
+    X = _pose(rng, 0.5, 0.2)  # T_lidar_camera with a real lever arm
+    omega = np.array([0.8, -1.9, 1.2])  # rad/s, camera frame
+    t_k = 1_700_000_000_000_000_000
+    n = 2000
+    P_k = rng.uniform(-5, 5, (n, 3))  # static points in the LiDAR frame at t_k
+    dt_ns = rng.integers(-50_000_000, 50_000_000, n)
+    meas = np.empty_like(P_k)
+    for i in range(0, n, 97):  # independent construction with gtsam on a subsample
+        # camera at t_j relative to camera at t_k: X_c(t_k) = Exp(omega dt) X_c(t_j)
+        T_ck_cj = gtsam.Pose3(gtsam.Rot3.Expmap(omega * dt_ns[i] * 1e-9), np.zeros(3))
+        T_lk_lj = gtsam.Pose3(X) * T_ck_cj * gtsam.Pose3(X).inverse()
+        meas[i] = T_lk_lj.inverse().transformFrom(P_k[i])
+    sel = np.arange(0, n, 97)
+    pts = LidarPoints(meas[sel], np.zeros(sel.size), t_k + dt_ns[sel], 0)
+    out = deskew(pts, t_k, omega, X)
+    np.testing.assert_allclose(out, P_k[sel], atol=2e-5)  # float32 storage of xyz
+    # and without deskew the same points are visibly off (the test can fail)
+    assert np.max(np.linalg.norm(meas[sel] - P_k[sel], axis=1)) > 0.05
+
+
+@pytest.mark.parametrize("backend", ["small_gicp", "open3d"])
+def test_registration_recovers_known_pose(room_maps, backend):
+    rng = np.random.default_rng(3)
+    m = room_maps[backend]
+    rot_err, trans_err = [], []
+    for _ in range(5):
+        S = _room(rng, 3000, 0.005)
+        T = _pose(rng, 0.05, 0.05)  # T_lidar0_lidark
+        S_k = (S - T[:3, 3]) @ T[:3, :3]  # the scan in the LiDAR frame at t_k
+        init = T @ _pose(rng, 0.02, 0.05)
+        pose = register_scan(m, S_k, init)
+        assert pose.ok, pose.reason
+        r, t = _error(pose.T_lidar0_lidark, T)
+        rot_err.append(r)
+        trans_err.append(t)
+        assert pose.information.shape == (6, 6)
+        assert np.all(np.linalg.eigvalsh(pose.information) > 0)
+    assert np.median(rot_err) < 0.05 and np.median(trans_err) < 0.01, (rot_err, trans_err)
+
+
+def test_registration_flags_a_wrong_basin(room_maps):
+    """Started 1.5 m off in a room with symmetric walls, GICP falls into a wrong basin or
+    gives a poor fit: either way the result must not be passed on as ok AND wrong."""
+    rng = np.random.default_rng(4)
+    m = room_maps["small_gicp"]
+    S = _room(rng, 3000, 0.005)
+    init = np.eye(4)
+    init[:3, 3] = [1.5, 1.5, 0.0]
+    pose = register_scan(m, S, init)
+    r, t = _error(pose.T_lidar0_lidark, np.eye(4))
+    assert (not pose.ok) or (t < 0.02 and r < 0.1)
+
+
+def test_registration_flags_too_few_points_and_degenerate_geometry(room_maps):
+    rng = np.random.default_rng(5)
+    m = room_maps["small_gicp"]
+    few = register_scan(m, _room(rng, 3, 0.0)[:20], np.eye(4))
+    assert not few.ok and "points" in few.reason
+    # a scan of one flat wall constrains only 3 of 6 DoF
+    wall = rng.uniform([-4, -3, -1.5], [4, 3, 1.5], (5000, 3))
+    wall[:, 0] = 4.0
+    deg = register_scan(m, wall, np.eye(4))
+    assert not deg.ok and "degenerate" in deg.reason
