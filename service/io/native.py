@@ -24,6 +24,7 @@ FORMAT_NAME = "evlcal-native"
 FORMAT_VERSION = 1
 INDEX_STEP_NS = 1_000_000  # one index entry per millisecond
 _CHUNK = 1 << 18
+_INDEX_BUILD_EVENTS = 1 << 22  # events read at a time while building the ms index in close()
 
 _EVENT_COLUMNS = {"x": np.uint16, "y": np.uint16, "t": np.int64, "p": np.int8}
 _POINT_COLUMNS = {"reflectivity": np.float32, "t": np.int64, "scan": np.int32}
@@ -121,7 +122,7 @@ class NativeWriter:
             edges = t0 + INDEX_STEP_NS * np.arange((t_last - t0) // INDEX_STEP_NS + 2, dtype=np.int64)
             idx = np.empty(edges.shape[0], np.int64)
             # searchsorted chunk by chunk so the index is built without loading all times at once
-            step = 1 << 22
+            step = _INDEX_BUILD_EVENTS
             pos = 0
             for i0 in range(0, self._n_events, step):
                 tt = t[i0:i0 + step]
@@ -169,12 +170,26 @@ class NativeRecording(Recording):
             self._f = h5py.File(self.path, "r")
         except (OSError, ValueError) as exc:
             raise ReaderError(f"{self.path}: cannot open as HDF5 ({exc})") from None
+        try:
+            self._init_from_file(camera)
+        except BaseException:
+            self._f.close()
+            raise
+
+    def _init_from_file(self, camera: CameraModel | None) -> None:
         a = self._f.attrs
         if a.get("format") != FORMAT_NAME:
             raise ReaderError(f"{self.path}: not an evlcal native file (format attribute {a.get('format')!r})")
         if int(a.get("version", -1)) > FORMAT_VERSION:
             raise ReaderError(f"{self.path}: native format version {a.get('version')} is newer than this "
                               f"evlcal reads ({FORMAT_VERSION})")
+        required = ([f"events/{k}" for k in (*_EVENT_COLUMNS, "ms_to_idx")] + ["lidar/xyz"]
+                    + [f"lidar/{k}" for k in _POINT_COLUMNS] + [f"lidar/scans/{k}" for k in _SCAN_COLUMNS])
+        missing = [name for name in required if name not in self._f]
+        if missing:
+            raise ReaderError(f"{self.path}: native file lacks /{missing[0]}"
+                              f"{f' (and {len(missing) - 1} more)' if len(missing) > 1 else ''} "
+                              f"(truncated, or written by a writer that was not closed?)")
         try:
             self._ev = {k: self._f["events"][k] for k in _EVENT_COLUMNS}
             self._ms_to_idx = self._f["events"]["ms_to_idx"][:]
@@ -186,14 +201,21 @@ class NativeRecording(Recording):
             self.scan_table = ScanTable(*(sc[k][:].astype(np.int64) for k in _SCAN_COLUMNS))
         except KeyError as exc:
             raise ReaderError(f"{self.path}: native file lacks {exc.args[0]!r} (truncated or not closed?)") from None
-        cam = json.loads(a.get("camera_json", "null"))
+        cam = self._json_attr("camera_json", "null")
         self.camera = camera or (CameraModel.from_dict(cam) if cam else None)
-        self.lidar = LidarInfo.from_dict(json.loads(a.get("lidar_json", "{}")))
-        self.extra = json.loads(a.get("extra_json", "{}"))
+        self.lidar = LidarInfo.from_dict(self._json_attr("lidar_json", "{}"))
+        self.extra = self._json_attr("extra_json", "{}")
         self.source = f"{self.path} (native; {a.get('source', '')})"
         self.event_count = int(self._ev["t"].shape[0])
         self.report = RecordingReport(topics=[{"name": "/events", "type": "native", "count": self.event_count},
                                               {"name": "/lidar", "type": "native", "count": len(self.scan_table)}])
+
+    def _json_attr(self, name: str, default: str):
+        raw = self._f.attrs.get(name, default)
+        try:
+            return json.loads(raw)
+        except (TypeError, ValueError):
+            raise ReaderError(f"{self.path}: attribute {name!r} is not valid JSON: {str(raw)[:80]!r}") from None
 
     def close(self) -> None:
         self._f.close()
