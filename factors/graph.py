@@ -1,0 +1,641 @@
+"""The calibration factor graph: variables, keys, building, solving, marginals, observability.
+
+Variables and keys
+------------------
+* ``X_KEY = symbol('x', 0)``: ``X = T_lidar_camera`` (Pose3), camera points into the LiDAR frame.
+* ``lidar_key(k) = symbol('l', k)``: ``L_k = T_lidar0_lidark`` (Pose3), the LiDAR at window
+  time ``t_k`` in the frame of the static stage (``lidar0``).
+* ``rotation_key(k) = symbol('r', k)``: ``R_k = R_cam0_camk`` (Rot3), the camera at ``t_k``
+  relative to the camera during the static stage.
+
+Factors per window k (a :class:`Window`)
+----------------------------------------
+* one :class:`~evlcal.factors.point_to_edge.PointToEdgeFactor` on ``(X, L_k)`` holding all
+  the window's associations (robust per row);
+* ``PriorFactorPose3`` on ``L_k`` from GICP with its 6x6 information ([rot, trans], right
+  perturbation).  ``lidar_information=None`` holds ``L_k`` constant instead (no variable);
+* with an angular velocity: ``R_k``, a :class:`~evlcal.factors.rotation.HandEyeFactor` on
+  ``(X, L_k, R_k)``, and a ``BetweenFactorRot3`` to the previous window in time that also
+  has one, when the gap is at most ``max_between_dt_s``.
+
+Freezing (the basin-of-convergence advice: rotation first, then translation, then all):
+``freeze="translation"`` adds a stiff 3-row factor ``R_0^T (t - t_0) = 0`` (sigma
+``freeze_sigma`` m) holding the translation of X at its start value, ``freeze="rotation"``
+a stiff ``Log(R_0^T R) = 0``; the reported covariance is then conditional on the frozen half.
+:meth:`CalibrationGraph.solve_staged` runs rotation -> translation -> all.
+
+Observability
+-------------
+The information of X is the Schur complement, on X, of the dense Hessian of the graph
+linearised at the solution (robust weights included): ``I_X = inv(Cov_X)`` where the
+covariance exists.  It is expressed in the CAMERA frame: the right perturbation
+``X Exp([w, v])`` rotates about the camera axes and moves the camera centre along them.
+To compare rotations with translations it is scaled, ``S I_X S`` with
+``S = diag(1, 1, 1, l, l, l)`` and ``l`` the median camera depth of the edge points (a
+translation ``v`` shifts pixels by about ``f v / l``, a rotation ``w`` by ``f w``), so the
+eigenvalues are in pixel-equivalent rad^-2.  An eigen-direction is WEAK when its standard
+deviation ``1/sqrt(lambda)`` exceeds ``max_weak_std`` (default 0.0175: 1 deg, or 1.75 % of
+the depth) or ``lambda_max / lambda > max_condition`` (default 1e4: 100x weaker than the best
+direction); any weak direction makes the scene ``ill_conditioned``.  Weak directions are
+named in words ("translation along camera y", or a weighted mix).  When the information is
+singular GTSAM's Marginals fails; the covariance is then the inverse of the information
+with its eigenvalues floored at ``1e-12 * lambda_max`` (huge, honest variances).
+
+Weak prior on X: by default both modes add a prior at the start value of X with sigmas
+``x_prior_sigmas = (0.5 rad, 1.0 m)`` (information 4 rad^-2 and 1 m^-2, some 1e6 below what
+a window of edges gives, so it does not bias a constrained solution).  It keeps directions
+the scene does not constrain at their start value instead of letting Levenberg-Marquardt
+wander along them (measured: 400 m along camera y on the parallel-edge scene of the tests),
+keeps GTSAM's Marginals defined, and shows in the covariance as a std of about the prior
+sigma on the weak directions.
+
+Incremental mode: :class:`IncrementalCalibrationGraph` (gtsam.ISAM2) adds windows as they
+come (the same weak prior makes the first window alone solvable).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from ._checks import as_array, as_information, as_intrinsics, as_pose3, as_rot3, right_jacobian_inverse
+from .errors import FactorInputError
+from .point_to_edge import DEFAULT_MIN_DEPTH_M, PointToEdgeFactor, ReprojectionStats, reprojection_stats
+from .rotation import HandEyeFactor, omega_between_measurement, rotation_between_factor
+
+__all__ = [
+    "X_KEY",
+    "lidar_key",
+    "rotation_key",
+    "AXIS_NAMES",
+    "Window",
+    "GraphOptions",
+    "GraphSolution",
+    "ObservabilityReport",
+    "WeakDirection",
+    "CalibrationGraph",
+    "IncrementalCalibrationGraph",
+    "describe_direction",
+    "freeze_factor",
+    "observability_report",
+    "pose_prior_factor",
+    "x_information",
+]
+
+X_KEY = gtsam.symbol("x", 0)
+"""Key of ``X = T_lidar_camera``."""
+
+
+def lidar_key(k: int) -> int:
+    """Key of ``L_k = T_lidar0_lidark``: ``symbol('l', k)``."""
+    return gtsam.symbol("l", int(k))
+
+
+def rotation_key(k: int) -> int:
+    """Key of ``R_k = R_cam0_camk``: ``symbol('r', k)``."""
+    return gtsam.symbol("r", int(k))
+
+
+AXIS_NAMES = (
+    "rotation about camera x",
+    "rotation about camera y",
+    "rotation about camera z",
+    "translation along camera x",
+    "translation along camera y",
+    "translation along camera z",
+)
+
+
+@dataclass
+class Window:
+    """One event window's inputs to the graph.
+
+    index: k (>= 0), used in the keys.  t_ns: window time, int64 ns.
+    points (N,3) m in lidar0; centroids (N,2), normals (N,2) in undistorted pixels.
+    lidar_pose: 4x4 or Pose3 ``T_lidar0_lidark`` (GICP; also the initial value).
+    lidar_information: 6x6 [rot, trans] information of lidar_pose, or None = hold L_k fixed.
+    omega: (3,) rad/s camera body angular velocity, or None; omega_information: its 3x3.
+    camera_rotation: optional 3x3 initial ``R_cam0_camk`` (default ``R_X^T R_L R_X``).
+    """
+
+    index: int
+    t_ns: int
+    points: np.ndarray
+    centroids: np.ndarray
+    normals: np.ndarray
+    lidar_pose: object
+    lidar_information: np.ndarray | None = None
+    omega: np.ndarray | None = None
+    omega_information: np.ndarray | None = None
+    camera_rotation: np.ndarray | None = None
+
+    def __post_init__(self):
+        if int(self.index) < 0:
+            raise FactorInputError(f"Window.index: must be >= 0, got {self.index}")
+        self.index = int(self.index)
+        self.t_ns = int(self.t_ns)
+        self.points = as_array(f"window {self.index} points", self.points, (-1, 3))
+        n = self.points.shape[0]
+        self.centroids = as_array(f"window {self.index} centroids", self.centroids, (n, 2))
+        self.normals = as_array(f"window {self.index} normals", self.normals, (n, 2))
+        self.lidar_pose = as_pose3(f"window {self.index} lidar_pose", self.lidar_pose)
+        if self.lidar_information is not None:
+            self.lidar_information = as_information(f"window {self.index} lidar_information", self.lidar_information, 6)
+        if (self.omega is None) != (self.omega_information is None):
+            raise FactorInputError(f"window {self.index}: give both omega and omega_information, or neither")
+        if self.omega is not None:
+            self.omega = as_array(f"window {self.index} omega", self.omega, (3,))
+            self.omega_information = as_information(f"window {self.index} omega_information", self.omega_information, 3)
+        if self.camera_rotation is not None:
+            self.camera_rotation = as_rot3(f"window {self.index} camera_rotation", self.camera_rotation)
+
+
+@dataclass
+class GraphOptions:
+    """Noise, robust loss, solver and observability settings (units in the names)."""
+
+    sigma_px: float = 1.0
+    loss: str = "cauchy"
+    robust_k: float = 1.5
+    min_depth_m: float = DEFAULT_MIN_DEPTH_M
+    hand_eye_sigma_rad: float = 2e-3
+    max_between_dt_s: float = 0.5
+    freeze_sigma: float = 1e-6
+    max_iterations: int = 100
+    relative_error_tol: float = 1e-10
+    absolute_error_tol: float = 1e-12
+    max_condition: float = 1e4
+    max_weak_std: float = 0.0175
+    length_scale_m: float | None = None
+    x_prior_sigmas: tuple | None = (0.5, 1.0)
+
+
+@dataclass
+class WeakDirection:
+    """A poorly constrained direction of X: ``vector`` is unit in scaled coordinates
+    [rad, rad, rad, m/l, m/l, m/l] (camera frame), ``std`` its scaled standard deviation."""
+
+    name: str
+    eigenvalue: float
+    std: float
+    vector: np.ndarray
+
+
+@dataclass
+class ObservabilityReport:
+    """Eigen-analysis of the information of X (see the module docstring for the rule)."""
+
+    information: np.ndarray
+    length_scale_m: float
+    eigenvalues: np.ndarray
+    eigenvectors: np.ndarray
+    condition_number: float
+    weak_directions: list
+    ill_conditioned: bool
+    std_rotation_deg: np.ndarray
+    std_translation_m: np.ndarray
+    max_condition: float
+    max_weak_std: float
+
+    def summary(self) -> str:
+        """One line: status and the weak directions in words."""
+        if not self.ill_conditioned:
+            return f"well conditioned (condition {self.condition_number:.3g})"
+        names = "; ".join(f"{w.name} (std {w.std:.3g})" for w in self.weak_directions)
+        return f"ill_conditioned (condition {self.condition_number:.3g}): weak {names}"
+
+    def to_dict(self) -> dict:
+        """JSON-ready dictionary."""
+        return {
+            "ill_conditioned": bool(self.ill_conditioned),
+            "condition_number": float(self.condition_number) if np.isfinite(self.condition_number) else None,
+            "length_scale_m": float(self.length_scale_m),
+            "eigenvalues": [float(v) for v in self.eigenvalues],
+            "eigenvectors": self.eigenvectors.tolist(),
+            "weak_directions": [
+                {"name": w.name, "eigenvalue": float(w.eigenvalue), "std": float(w.std), "vector": w.vector.tolist()}
+                for w in self.weak_directions
+            ],
+            "std_rotation_deg": [float(v) for v in self.std_rotation_deg],
+            "std_translation_m": [float(v) for v in self.std_translation_m],
+            "max_condition": float(self.max_condition),
+            "max_weak_std": float(self.max_weak_std),
+        }
+
+
+@dataclass
+class GraphSolution:
+    """Result of a solve.  ``T_lidar_camera`` 4x4; ``covariance`` 6x6 of X in [rot (rad),
+    trans (m)], right perturbation (camera frame); ``lidar_poses`` {k: 4x4 T_lidar0_lidark};
+    ``camera_rotations`` {k: 3x3 R_cam0_camk}; ``residuals`` {k: (d px, valid)} at the
+    solution; ``behind_camera`` {k: rows behind the camera}."""
+
+    X: gtsam.Pose3
+    T_lidar_camera: np.ndarray
+    covariance: np.ndarray
+    covariance_from_marginals: bool
+    observability: ObservabilityReport
+    lidar_poses: dict
+    camera_rotations: dict
+    residuals: dict
+    behind_camera: dict
+    reprojection: ReprojectionStats
+    error_initial: float
+    error_final: float
+    iterations: int
+    freeze: str | None = None
+    stages: list = field(default_factory=list)
+
+
+def pose_prior_factor(key: int, pose, information) -> gtsam.PriorFactorPose3:
+    """``PriorFactorPose3`` with a Gaussian from a 6x6 [rot, trans] information matrix."""
+    noise = gtsam.noiseModel.Gaussian.Information(as_information("information", information, 6))
+    return gtsam.PriorFactorPose3(int(key), as_pose3("pose", pose), noise)
+
+
+def freeze_factor(key: int, pose, part: str, sigma: float = 1e-6) -> gtsam.CustomFactor:
+    """A stiff 3-row factor holding the ``part`` ("translation" or "rotation") of a Pose3 at
+    ``pose``: residual ``R_0^T (t - t_0)`` (m) or ``Log(R_0^T R)`` (rad), sigma ``sigma``."""
+    P0 = as_pose3("pose", pose)
+    R0, t0 = P0.rotation().matrix(), P0.translation()
+    key = int(key)
+    z = np.zeros((3, 3))
+    if part == "translation":
+        def f(this, values, H):
+            T = values.atPose3(key)
+            R = T.rotation().matrix()
+            if H is not None:
+                H[0] = np.hstack([z, R0.T @ R])
+            return R0.T @ (T.translation() - t0)
+    elif part == "rotation":
+        def f(this, values, H):
+            R = values.atPose3(key).rotation().matrix()
+            e = np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(R0.T @ R))).reshape(3)
+            if H is not None:
+                H[0] = np.hstack([right_jacobian_inverse(e), z])
+            return e
+    else:
+        raise FactorInputError(f"freeze: expected 'translation' or 'rotation', got {part!r}")
+    if not np.isfinite(sigma) or sigma <= 0:
+        raise FactorInputError(f"freeze_sigma: must be a positive number, got {sigma}")
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, float(sigma)), [key], f)
+
+
+def _weak_prior_information(sigmas) -> np.ndarray:
+    try:
+        sr, st = (float(s) for s in sigmas)
+    except (TypeError, ValueError):
+        raise FactorInputError(f"x_prior_sigmas: expected (rotation rad, translation m), got {sigmas!r}") from None
+    if not (np.isfinite(sr) and np.isfinite(st) and sr > 0 and st > 0):
+        raise FactorInputError(f"x_prior_sigmas: must be positive, got {sigmas!r}")
+    return np.diag([sr**-2] * 3 + [st**-2] * 3)
+
+
+def x_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> np.ndarray:
+    """6x6 information of X: Schur complement of the dense Hessian of ``graph`` at ``values``."""
+    keys = [k for k in values.keys() if k != X_KEY]
+    ordering = gtsam.Ordering()
+    ordering.push_back(X_KEY)
+    for k in keys:
+        ordering.push_back(k)
+    Hm, _ = graph.linearize(values).hessian(ordering)
+    Hm = 0.5 * (Hm + Hm.T)
+    hxx, hxo, hoo = Hm[:6, :6], Hm[:6, 6:], Hm[6:, 6:]
+    if hoo.size == 0:
+        return hxx
+    try:
+        sol = np.linalg.solve(hoo, hxo.T)
+    except np.linalg.LinAlgError:
+        sol = np.linalg.lstsq(hoo, hxo.T, rcond=None)[0]
+    info = hxx - hxo @ sol
+    return 0.5 * (info + info.T)
+
+
+def describe_direction(vector, min_share: float = 0.1) -> str:
+    """Name a 6-vector direction of X in words, e.g. ``"translation along camera y"`` or
+    ``"0.80 rotation about camera x - 0.60 translation along camera y"`` (components whose
+    squared share of the direction is at least ``min_share``, largest first)."""
+    v = np.asarray(vector, dtype=np.float64).reshape(6)
+    v = v / np.linalg.norm(v)
+    order = np.argsort(-np.abs(v))
+    if v[order[0]] < 0:
+        v = -v
+    parts = [j for j in order if v[j] ** 2 >= min_share]
+    if len(parts) == 1:
+        return AXIS_NAMES[parts[0]]
+    out = ""
+    for i, j in enumerate(parts):
+        sign = "-" if v[j] < 0 else "+"
+        lead = ("- " if sign == "-" else "") if i == 0 else f" {sign} "
+        out += f"{lead}{abs(v[j]):.2f} {AXIS_NAMES[j]}"
+    return out
+
+
+def observability_report(information, covariance, length_scale_m: float,
+                         max_condition: float = 1e4, max_weak_std: float = 0.0175) -> ObservabilityReport:
+    """Eigen-analysis of the 6x6 information of X (rule in the module docstring)."""
+    info = as_array("information", information, (6, 6))
+    cov = as_array("covariance", covariance, (6, 6))
+    ell = float(length_scale_m)
+    if not np.isfinite(ell) or ell <= 0:
+        raise FactorInputError(f"length_scale_m: must be a positive number, got {length_scale_m}")
+    S = np.diag([1.0, 1.0, 1.0, ell, ell, ell])
+    scaled = S @ info @ S
+    lam, vec = np.linalg.eigh(0.5 * (scaled + scaled.T))
+    lmax = float(lam[-1])
+    lmin = float(lam[0])
+    cond = lmax / lmin if lmin > 0 else float("inf")
+    weak = []
+    for j in range(6):
+        lj = float(lam[j])
+        std = 1.0 / np.sqrt(lj) if lj > 0 else float("inf")
+        if lj <= 0 or std > max_weak_std or lmax > max_condition * lj:
+            weak.append(WeakDirection(describe_direction(vec[:, j]), lj, float(std), vec[:, j].copy()))
+    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return ObservabilityReport(
+        information=info, length_scale_m=ell, eigenvalues=lam, eigenvectors=vec, condition_number=cond,
+        weak_directions=weak, ill_conditioned=bool(weak), std_rotation_deg=np.degrees(sd[:3]),
+        std_translation_m=sd[3:], max_condition=float(max_condition), max_weak_std=float(max_weak_std))
+
+
+def _floored_inverse(info: np.ndarray) -> np.ndarray:
+    lam, vec = np.linalg.eigh(info)
+    floor = 1e-12 * max(float(lam[-1]), 1e-300)
+    return (vec / np.maximum(lam, floor)) @ vec.T
+
+
+class _WindowBuilder:
+    """Turns windows into factors and initial values (shared by batch and incremental)."""
+
+    def __init__(self, intrinsics, options: GraphOptions | None):
+        self.intrinsics = as_intrinsics(intrinsics)
+        self.options = options or GraphOptions()
+
+    def edge_factor(self, w: Window) -> PointToEdgeFactor:
+        o = self.options
+        key_l = None if w.lidar_information is None else lidar_key(w.index)
+        return PointToEdgeFactor(X_KEY, key_l, w.points, w.centroids, w.normals, self.intrinsics,
+                                 sigma_px=o.sigma_px, loss=o.loss, robust_k=o.robust_k,
+                                 min_depth_m=o.min_depth_m, lidar_pose=w.lidar_pose)
+
+    def window_factors(self, w: Window, prev: Window | None, X0: gtsam.Pose3):
+        """(factor list, edge factor, {key: initial value}) for window ``w``."""
+        o = self.options
+        edge = self.edge_factor(w)
+        factors = [edge.factor]
+        init = {}
+        if w.lidar_information is not None:
+            factors.append(pose_prior_factor(lidar_key(w.index), w.lidar_pose, w.lidar_information))
+            init[lidar_key(w.index)] = w.lidar_pose
+        if w.omega is not None:
+            if w.camera_rotation is not None:
+                r0 = w.camera_rotation
+            else:
+                RX = X0.rotation()
+                r0 = RX.inverse().compose(w.lidar_pose.rotation()).compose(RX)
+            init[rotation_key(w.index)] = r0
+            key_l = None if w.lidar_information is None else lidar_key(w.index)
+            factors.append(HandEyeFactor(X_KEY, key_l, rotation_key(w.index), sigma_rad=o.hand_eye_sigma_rad,
+                                         lidar_pose=w.lidar_pose).factor)
+            if prev is not None and prev.omega is not None:
+                dt = (w.t_ns - prev.t_ns) * 1e-9
+                if 0 < dt <= o.max_between_dt_s:
+                    meas, info = omega_between_measurement(prev.omega, w.omega, dt,
+                                                           prev.omega_information, w.omega_information)
+                    factors.append(rotation_between_factor(rotation_key(prev.index), rotation_key(w.index),
+                                                           meas, info))
+        return factors, edge, init
+
+
+def _values_from(init: dict) -> gtsam.Values:
+    v = gtsam.Values()
+    for k, val in init.items():
+        v.insert(k, val)
+    return v
+
+
+class CalibrationGraph:
+    """Batch calibration graph: add windows, then :meth:`solve` (Levenberg-Marquardt).
+
+    ``intrinsics`` = (fx, fy, cx, cy) of the ideal (undistorted) image in pixels.
+    """
+
+    def __init__(self, intrinsics, options: GraphOptions | None = None):
+        self._builder = _WindowBuilder(intrinsics, options)
+        self.options = self._builder.options
+        self.intrinsics = self._builder.intrinsics
+        self.windows: dict[int, Window] = {}
+
+    def add_window(self, window: Window) -> None:
+        """Add (or replace, by index) one window."""
+        if not isinstance(window, Window):
+            raise FactorInputError(f"add_window: expected a Window, got {type(window).__name__}")
+        self.windows[window.index] = window
+
+    def _ordered(self) -> list:
+        return sorted(self.windows.values(), key=lambda w: (w.t_ns, w.index))
+
+    def build(self, initial_X, freeze: str | None = None, x_prior=None):
+        """``(graph, initial values, {k: PointToEdgeFactor})`` from X's start value.
+
+        ``freeze``: None, "translation" or "rotation" (stiff factor at ``initial_X``).
+        ``x_prior``: optional ``(pose, 6x6 information)`` prior on X; without it the weak
+        prior of ``options.x_prior_sigmas`` at ``initial_X`` is used (None = no prior).
+        """
+        if not self.windows:
+            raise FactorInputError("windows: the graph has no windows to solve")
+        X0 = as_pose3("initial_X", initial_X)
+        graph = gtsam.NonlinearFactorGraph()
+        init = {X_KEY: X0}
+        edges = {}
+        prev = None
+        for w in self._ordered():
+            factors, edge, wi = self._builder.window_factors(w, prev, X0)
+            for f in factors:
+                graph.add(f)
+            init.update(wi)
+            edges[w.index] = edge
+            if w.omega is not None:
+                prev = w
+        if freeze is not None:
+            graph.add(freeze_factor(X_KEY, X0, freeze, self.options.freeze_sigma))
+        if x_prior is not None:
+            graph.add(pose_prior_factor(X_KEY, x_prior[0], x_prior[1]))
+        elif self.options.x_prior_sigmas is not None:
+            graph.add(pose_prior_factor(X_KEY, X0, _weak_prior_information(self.options.x_prior_sigmas)))
+        return graph, _values_from(init), edges
+
+    def solve(self, initial_X, freeze: str | None = None, x_prior=None) -> GraphSolution:
+        """Build and solve with Levenberg-Marquardt from ``initial_X`` (Pose3 or 4x4)."""
+        graph, values, edges = self.build(initial_X, freeze, x_prior)
+        o = self.options
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(int(o.max_iterations))
+        params.setRelativeErrorTol(float(o.relative_error_tol))
+        params.setAbsoluteErrorTol(float(o.absolute_error_tol))
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        e0 = float(graph.error(values))
+        result = opt.optimize()
+        sol = _solution(graph, result, edges, self.windows, o, e0, int(opt.iterations()),
+                        lambda: gtsam.Marginals(graph, result).marginalCovariance(X_KEY))
+        sol.freeze = freeze
+        return sol
+
+    def solve_staged(self, initial_X, stages=("rotation", "translation", "all"), x_prior=None) -> GraphSolution:
+        """Solve in stages: "rotation" (translation frozen), "translation" (rotation frozen),
+        "all"; each starts from the previous X.  The last stage's solution is returned, with
+        ``stages`` listing (stage, T_lidar_camera, error_final) of every stage."""
+        X = as_pose3("initial_X", initial_X)
+        freeze_of = {"rotation": "translation", "translation": "rotation", "all": None}
+        history = []
+        sol = None
+        for s in stages:
+            if s not in freeze_of:
+                raise FactorInputError(f"stages: expected 'rotation', 'translation' or 'all', got {s!r}")
+            sol = self.solve(X, freeze=freeze_of[s], x_prior=x_prior)
+            X = sol.X
+            history.append((s, sol.T_lidar_camera.copy(), sol.error_final))
+        if sol is None:
+            raise FactorInputError("stages: empty")
+        sol.stages = history
+        return sol
+
+
+def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations, marginal_cov) -> GraphSolution:
+    X = result.atPose3(X_KEY)
+    residuals, behind, depths = {}, {}, []
+    for k, edge in edges.items():
+        L = result.atPose3(lidar_key(k)) if edge.key_l is not None else edge.lidar_pose
+        d, valid = edge.residuals(X, L)
+        residuals[k] = (d, valid)
+        behind[k] = int(valid.size - np.count_nonzero(valid))
+        T = L.compose(X).matrix()
+        z = ((edge.points - T[:3, 3]) @ T[:3, :3])[:, 2]
+        depths.append(z[valid])
+    info = x_information(graph, result)
+    try:
+        cov = np.asarray(marginal_cov())
+        from_marg = True
+    except RuntimeError:
+        cov = _floored_inverse(info)
+        from_marg = False
+    dz = np.concatenate(depths) if depths else np.zeros(0)
+    ell = o.length_scale_m if o.length_scale_m is not None else (float(np.median(dz)) if dz.size else 1.0)
+    obs = observability_report(info, cov, ell, o.max_condition, o.max_weak_std)
+    lidar_poses = {w.index: (result.atPose3(lidar_key(w.index)).matrix() if result.exists(lidar_key(w.index))
+                             else w.lidar_pose.matrix()) for w in windows.values()}
+    cam = {w.index: result.atRot3(rotation_key(w.index)).matrix()
+           for w in windows.values() if result.exists(rotation_key(w.index))}
+    return GraphSolution(
+        X=X, T_lidar_camera=X.matrix(), covariance=cov, covariance_from_marginals=from_marg, observability=obs,
+        lidar_poses=lidar_poses, camera_rotations=cam, residuals=residuals, behind_camera=behind,
+        reprojection=reprojection_stats(residuals.values()), error_initial=e0,
+        error_final=float(graph.error(result)), iterations=iterations)
+
+
+class IncrementalCalibrationGraph:
+    """Online refinement with gtsam.ISAM2: :meth:`add_window` as windows arrive,
+    :meth:`estimate` / :meth:`covariance` / :meth:`solution` at any time.
+
+    The weak prior on X at ``initial_X`` of ``options.x_prior_sigmas`` makes one window alone a
+    solvable system (set it to None only when every window constrains all of X).
+    ``relinearize_threshold`` is ISAM2's, ``extra_updates`` the number of additional
+    ``update()`` calls after each new window (relinearisation steps towards convergence).
+    """
+
+    def __init__(self, intrinsics, initial_X, options: GraphOptions | None = None, *,
+                 relinearize_threshold: float = 1e-5, extra_updates: int = 3):
+        self._builder = _WindowBuilder(intrinsics, options)
+        self.options = self._builder.options
+        self.X0 = as_pose3("initial_X", initial_X)
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(float(relinearize_threshold))
+        params.relinearizeSkip = 1
+        self.isam = gtsam.ISAM2(params)
+        self.extra_updates = int(extra_updates)
+        self.windows: dict[int, Window] = {}
+        self._edges: dict[int, PointToEdgeFactor] = {}
+        self._edge_index: dict[int, int] = {}
+        self._last_t: int | None = None
+        self._last_omega: Window | None = None
+        self._started = False
+        self.x_prior = None
+        if self.options.x_prior_sigmas is not None:
+            self.x_prior = (self.X0, _weak_prior_information(self.options.x_prior_sigmas))
+
+    def add_window(self, window: Window) -> None:
+        """Add one window (a new index, later in time than those already added) and update."""
+        if not isinstance(window, Window):
+            raise FactorInputError(f"add_window: expected a Window, got {type(window).__name__}")
+        if window.index in self.windows:
+            raise FactorInputError(f"window index {window.index}: already added; use replace_association")
+        if self._last_t is not None and window.t_ns < self._last_t:
+            raise FactorInputError(f"window {window.index}: t_ns {window.t_ns} is earlier than the last "
+                                   f"window's {self._last_t}")
+        graph = gtsam.NonlinearFactorGraph()
+        init = {}
+        Xcur = self.X0 if not self._started else self.isam.calculateEstimatePose3(X_KEY)
+        if not self._started:
+            init[X_KEY] = self.X0
+            if self.x_prior is not None:
+                graph.add(pose_prior_factor(X_KEY, *self.x_prior))
+        prev = self._last_omega
+        factors, edge, wi = self._builder.window_factors(window, prev, Xcur)
+        first_edge_pos = graph.size()
+        for f in factors:
+            graph.add(f)
+        init.update(wi)
+        res = self.isam.update(graph, _values_from(init))
+        self._started = True
+        self._edge_index[window.index] = int(res.getNewFactorsIndices()[first_edge_pos])
+        self._edges[window.index] = edge
+        self.windows[window.index] = window
+        self._last_t = window.t_ns
+        if window.omega is not None:
+            self._last_omega = window
+        self.update(self.extra_updates)
+
+    def replace_association(self, index: int, points, centroids, normals) -> None:
+        """Swap window ``index``'s point-to-edge rows for a new association (outer loop)."""
+        if index not in self.windows:
+            raise FactorInputError(f"replace_association: no window with index {index}")
+        w = self.windows[index]
+        nw = Window(w.index, w.t_ns, points, centroids, normals, w.lidar_pose, w.lidar_information,
+                    w.omega, w.omega_information, w.camera_rotation)
+        edge = self._builder.edge_factor(nw)
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(edge.factor)
+        res = self.isam.update(graph, gtsam.Values(), [self._edge_index[index]])
+        self._edge_index[index] = int(res.getNewFactorsIndices()[0])
+        self._edges[index] = edge
+        self.windows[index] = nw
+        self.update(self.extra_updates)
+
+    def update(self, n: int = 1) -> None:
+        """Run ``n`` more ISAM2 updates (relinearisation steps) without new data."""
+        for _ in range(int(n)):
+            self.isam.update()
+
+    def estimate(self) -> np.ndarray:
+        """Current ``T_lidar_camera`` (4x4)."""
+        self._need_data()
+        return self.isam.calculateEstimatePose3(X_KEY).matrix()
+
+    def covariance(self) -> np.ndarray:
+        """Current 6x6 marginal covariance of X ([rot, trans], right perturbation)."""
+        self._need_data()
+        return np.asarray(self.isam.marginalCovariance(X_KEY))
+
+    def solution(self) -> GraphSolution:
+        """Current estimate with covariance, observability and residuals (as the batch solve)."""
+        self._need_data()
+        graph = self.isam.getFactorsUnsafe()
+        result = self.isam.calculateEstimate()
+        return _solution(graph, result, self._edges, self.windows, self.options, float("nan"), 0,
+                         lambda: self.isam.marginalCovariance(X_KEY))
+
+    def _need_data(self):
+        if not self._started:
+            raise FactorInputError("incremental graph: no window added yet")

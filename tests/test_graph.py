@@ -1,0 +1,272 @@
+"""The calibration graph against a synthetic scene with known X, L_k and R_k.
+
+The scene: 3D line segments in the lidar0 frame in front of a camera that looks along
+LiDAR +x; ~10 windows with a known camera rotation trajectory (piecewise-constant angular
+velocity, so the omega between-measurements are exact before noise) and LiDAR poses
+``L_k = X C_k X^-1``.  Associations are exact (centroid on the true projected line, normal
+perpendicular to it), then Gaussian noise along the normal and a few gross outliers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+import pytest
+
+from evlcal.factors import (
+    X_KEY,
+    CalibrationGraph,
+    FactorInputError,
+    GraphOptions,
+    IncrementalCalibrationGraph,
+    Window,
+    describe_direction,
+    lidar_key,
+    rotation_key,
+)
+
+INTR = (500.0, 500.0, 320.0, 240.0)
+W_PX, H_PX = 640, 480
+R_NOMINAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # camera z = LiDAR x
+GICP_SIGMA = np.array([3e-4] * 3 + [2e-3] * 3)  # rad, m
+OMEGA_SIGMA = 0.02  # rad/s
+
+
+@dataclass
+class Scene:
+    X: gtsam.Pose3
+    L: list
+    R: list
+    windows: list
+
+
+def _perturb(X: gtsam.Pose3, rng, rot_deg: float, trans_m: float) -> gtsam.Pose3:
+    a = rng.normal(size=3)
+    b = rng.normal(size=3)
+    d = np.r_[np.radians(rot_deg) * a / np.linalg.norm(a), np.zeros(3)]
+    Xr = X.retract(d)
+    return gtsam.Pose3(Xr.rotation(), X.translation() + trans_m * b / np.linalg.norm(b))
+
+
+def make_scene(seed: int, n_windows: int = 10, n_lines: int = 30, pts_per_line: int = 12,
+               noise_px: float = 0.5, outlier_frac: float = 0.05, parallel: bool = False,
+               yaw_only: bool = False) -> Scene:
+    rng = np.random.default_rng(seed)
+    X = gtsam.Pose3(gtsam.Rot3(R_NOMINAL).compose(gtsam.Rot3.Expmap(np.radians(3.0) * rng.normal(size=3))),
+                    np.array([0.05, -0.10, 0.08]) + 0.03 * rng.normal(size=3))
+    RX = X.rotation().matrix()
+    # line segments in lidar0
+    centre = np.c_[rng.uniform(3, 8, n_lines), rng.uniform(-3.5, 3.5, n_lines), rng.uniform(-1.5, 1.5, n_lines)]
+    if parallel:
+        dirs = np.tile([0.0, 0.0, 1.0], (n_lines, 1))
+    else:
+        dirs = rng.normal(size=(n_lines, 3))
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    s = rng.uniform(-0.8, 0.8, (n_lines, pts_per_line))
+    P = (centre[:, None, :] + s[..., None] * dirs[:, None, :]).reshape(-1, 3)
+    D = np.repeat(dirs, pts_per_line, axis=0)
+    # camera rotation trajectory: R_{k+1} = R_k Exp((w_k + w_{k+1}) / 2 dt)
+    dt = 0.1
+    if yaw_only:
+        omegas = [RX.T @ np.array([0.0, 0.0, rng.uniform(-0.8, 0.8)]) for _ in range(n_windows)]
+    else:
+        omegas = [rng.normal(size=3) * 0.5 for _ in range(n_windows)]
+    R = [gtsam.Rot3.Expmap(0.1 * rng.normal(size=3)) if not yaw_only else gtsam.Rot3()]
+    for k in range(1, n_windows):
+        R.append(R[-1].compose(gtsam.Rot3.Expmap(0.5 * (omegas[k - 1] + omegas[k]) * dt)))
+    L = [gtsam.Pose3(gtsam.Rot3(RX @ r.matrix() @ RX.T), 0.15 * rng.normal(size=3)) for r in R]
+    lidar_info = np.diag(GICP_SIGMA**-2)
+    windows = []
+    for k in range(n_windows):
+        T = L[k].compose(X).matrix()
+        pc = (P - T[:3, 3]) @ T[:3, :3]
+        pc2 = (P + 0.05 * D - T[:3, 3]) @ T[:3, :3]
+        ok = (pc[:, 2] > 0.5) & (pc2[:, 2] > 0.5)
+        u = np.c_[INTR[0] * pc[:, 0] / pc[:, 2] + INTR[2], INTR[1] * pc[:, 1] / pc[:, 2] + INTR[3]]
+        u2 = np.c_[INTR[0] * pc2[:, 0] / pc2[:, 2] + INTR[2], INTR[1] * pc2[:, 1] / pc2[:, 2] + INTR[3]]
+        ok &= (u[:, 0] > 5) & (u[:, 0] < W_PX - 5) & (u[:, 1] > 5) & (u[:, 1] < H_PX - 5)
+        u, u2 = u[ok], u2[ok]
+        tau = u2 - u
+        tau /= np.linalg.norm(tau, axis=1, keepdims=True)
+        nrm = np.c_[-tau[:, 1], tau[:, 0]]
+        m = len(u)
+        eps = noise_px * rng.normal(size=m)
+        out = rng.random(m) < outlier_frac
+        eps[out] += rng.choice([-1.0, 1.0], out.sum()) * rng.uniform(10, 30, out.sum())
+        c = u + rng.uniform(-3, 3, m)[:, None] * tau - eps[:, None] * nrm
+        L_meas = L[k].retract(GICP_SIGMA * rng.normal(size=6))
+        w_meas = omegas[k] + OMEGA_SIGMA * rng.normal(size=3)
+        windows.append(Window(index=k, t_ns=int(1e9 + k * dt * 1e9), points=P[ok], centroids=c, normals=nrm,
+                              lidar_pose=L_meas.matrix(), lidar_information=lidar_info, omega=w_meas,
+                              omega_information=np.eye(3) * OMEGA_SIGMA**-2))
+    return Scene(X, L, R, windows)
+
+
+def pose_error(X_true: gtsam.Pose3, X_est) -> tuple[float, float, np.ndarray]:
+    """(rotation error deg, translation error m, tangent xi with X_est = X_true Exp(xi))."""
+    if not isinstance(X_est, gtsam.Pose3):
+        X_est = gtsam.Pose3(X_est)
+    xi = gtsam.Pose3.Logmap(X_true.inverse().compose(X_est))
+    return float(np.degrees(np.linalg.norm(xi[:3]))), float(np.linalg.norm(X_est.translation() - X_true.translation())), xi
+
+
+def _graph(scene: Scene, **opts) -> CalibrationGraph:
+    g = CalibrationGraph(INTR, GraphOptions(sigma_px=0.5, **opts))
+    for w in scene.windows:
+        g.add_window(w)
+    return g
+
+
+def test_batch_recovers_truth_from_2deg_5cm():
+    scene = make_scene(1)
+    X0 = _perturb(scene.X, np.random.default_rng(7), 2.0, 0.05)
+    e_rot0, e_tr0, _ = pose_error(scene.X, X0)
+    assert e_rot0 > 1.9 and e_tr0 > 0.049
+    sol = _graph(scene).solve(X0)
+    e_rot, e_tr, xi = pose_error(scene.X, sol.X)
+    assert e_rot < 0.05 and e_tr < 0.005, (e_rot, e_tr)
+    # within 5 sigma of the reported covariance per axis
+    sd = np.sqrt(np.diag(sol.covariance))
+    assert np.all(np.abs(xi) < 5 * sd), (xi, sd)
+    assert sol.covariance_from_marginals
+    assert not sol.observability.ill_conditioned, sol.observability.summary()
+    # the dense Schur-complement information is the inverse of GTSAM's marginal covariance
+    np.testing.assert_allclose(sol.observability.information @ sol.covariance, np.eye(6), atol=1e-6)
+    # LiDAR poses and camera rotations are refined towards the truth
+    for k in (0, 5, 9):
+        Lk = gtsam.Pose3(sol.lidar_poses[k])
+        assert np.degrees(np.linalg.norm(gtsam.Rot3.Logmap(scene.L[k].rotation().between(Lk.rotation())))) < 0.1
+        Rk = gtsam.Rot3(sol.camera_rotations[k])
+        assert np.degrees(np.linalg.norm(gtsam.Rot3.Logmap(scene.R[k].between(Rk)))) < 0.2
+    # the reprojection statistics see the injected noise (0.5 px, mean |N(0, 0.5)| = 0.4) plus outliers
+    assert sol.reprojection.n_points == sum(len(w.points) for w in scene.windows)
+    assert 0.3 < sol.reprojection.median_px < 0.45
+    assert sol.error_final < sol.error_initial
+    assert all(v == 0 for v in sol.behind_camera.values())
+
+
+def test_nees_over_seeds_is_consistent():
+    nees, rot_err = [], []
+    for seed in range(10, 18):
+        scene = make_scene(seed, n_windows=8, n_lines=25, pts_per_line=10)
+        X0 = _perturb(scene.X, np.random.default_rng(seed + 100), 2.0, 0.05)
+        sol = _graph(scene).solve(X0)
+        _, _, xi = pose_error(scene.X, sol.X)
+        nees.append(float(xi @ np.linalg.solve(sol.covariance, xi)))
+        rot_err.append(np.degrees(np.linalg.norm(xi[:3])))
+    # mean of chi2(6) over 8 draws: 6 +- 1.2 (1 sigma); the loose band allows the robust
+    # loss's conservative weights and a little bias
+    assert 2.0 < np.mean(nees) < 12.0, nees
+    assert max(rot_err) < 0.05, rot_err
+
+
+def test_outliers_matter_without_robust_loss():
+    scene = make_scene(3, outlier_frac=0.15)
+    X0 = _perturb(scene.X, np.random.default_rng(3), 2.0, 0.05)
+    robust = _graph(scene).solve(X0)
+    plain = _graph(scene, loss="none").solve(X0)
+    e_r, e_t, _ = pose_error(scene.X, robust.X)
+    p_r, p_t, _ = pose_error(scene.X, plain.X)
+    assert e_r < 0.05 and e_t < 0.005
+    assert p_r + 100 * p_t > 2 * (e_r + 100 * e_t), ((e_r, e_t), (p_r, p_t))
+
+
+def test_freeze_and_staged_solve():
+    scene = make_scene(4)
+    X0 = _perturb(scene.X, np.random.default_rng(4), 5.0, 0.2)
+    g = _graph(scene)
+    rot_only = g.solve(X0, freeze="translation")
+    np.testing.assert_allclose(rot_only.X.translation(), X0.translation(), atol=1e-5)
+    assert pose_error(scene.X, rot_only.X)[0] < pose_error(scene.X, X0)[0]
+    tr_only = g.solve(X0, freeze="rotation")
+    np.testing.assert_allclose(tr_only.X.rotation().matrix(), X0.rotation().matrix(), atol=1e-5)
+    staged = g.solve_staged(X0)
+    assert [s[0] for s in staged.stages] == ["rotation", "translation", "all"]
+    e_rot, e_tr, _ = pose_error(scene.X, staged.X)
+    assert e_rot < 0.05 and e_tr < 0.005, (e_rot, e_tr)
+
+
+def test_isam2_matches_batch():
+    scene = make_scene(5)
+    X0 = _perturb(scene.X, np.random.default_rng(5), 2.0, 0.05)
+    # both carry the same default weak prior on X at X0
+    inc = IncrementalCalibrationGraph(INTR, X0, GraphOptions(sigma_px=0.5))
+    for w in scene.windows:
+        inc.add_window(w)
+    inc.update(5)
+    batch = _graph(scene).solve(X0)
+    d_rot, d_tr, _ = pose_error(batch.X, inc.estimate())
+    assert d_rot < 1e-3 and d_tr < 1e-4, (d_rot, d_tr)
+    np.testing.assert_allclose(inc.covariance(), batch.covariance, rtol=0.02, atol=1e-12)
+    e_rot, e_tr, _ = pose_error(scene.X, inc.estimate())
+    assert e_rot < 0.05 and e_tr < 0.005
+    sol = inc.solution()
+    assert not sol.observability.ill_conditioned
+    # re-association: swapping a window's rows for the same rows leaves the answer in place
+    w = scene.windows[3]
+    inc.replace_association(3, w.points, w.centroids, w.normals)
+    d_rot, d_tr, _ = pose_error(batch.X, inc.estimate())
+    assert d_rot < 1e-3 and d_tr < 1e-4
+
+
+def test_degenerate_parallel_edges_flagged_and_named():
+    # all edges vertical in lidar0 and the rig only yaws about the vertical: sliding the
+    # camera along the vertical (camera y, since camera y = -LiDAR z) changes no residual
+    scene = make_scene(6, parallel=True, yaw_only=True)
+    X0 = _perturb(scene.X, np.random.default_rng(6), 1.0, 0.02)
+    sol = _graph(scene).solve(X0)
+    obs = sol.observability
+    assert obs.ill_conditioned, obs.summary()
+    weakest = obs.weak_directions[0]
+    v_true = scene.X.rotation().matrix().T @ np.array([0.0, 0.0, 1.0])  # LiDAR vertical in the camera frame
+    assert abs(weakest.vector[3:] @ v_true) > 0.95
+    assert "translation along camera y" in obs.summary()
+    assert [w.name for w in obs.weak_directions] == ["translation along camera y"]
+    # the weak prior keeps the unconstrained direction near its start (no wandering off)
+    assert pose_error(scene.X, sol.X)[1] < 0.03
+    assert obs.std_translation_m[1] > 0.5  # about the prior sigma (1 m), honestly huge
+    # the well-conditioned scene of the same size is not flagged
+    good = _graph(make_scene(6)).solve(X0)
+    assert not good.observability.ill_conditioned, good.observability.summary()
+
+
+def test_describe_direction_words():
+    assert describe_direction([0, 0, 0, 0, -1, 0]) == "translation along camera y"
+    assert describe_direction([0.8, 0, 0, 0, 0.6, 0]) == "0.80 rotation about camera x + 0.60 translation along camera y"
+    assert describe_direction([-0.8, 0, 0, 0, 0.6, 0]) == "0.80 rotation about camera x - 0.60 translation along camera y"
+
+
+def test_bad_window_inputs_are_named():
+    scene = make_scene(8, n_windows=2)
+    w = scene.windows[0]
+    with pytest.raises(FactorInputError, match="centroids"):
+        Window(0, 0, w.points, w.centroids[:-1], w.normals, w.lidar_pose)
+    with pytest.raises(FactorInputError, match="lidar_information.*positive definite"):
+        Window(0, 0, w.points, w.centroids, w.normals, w.lidar_pose, lidar_information=-np.eye(6))
+    with pytest.raises(FactorInputError, match="omega"):
+        Window(0, 0, w.points, w.centroids, w.normals, w.lidar_pose, omega=np.zeros(3))
+    bad = w.points.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(FactorInputError, match="points.*nan"):
+        Window(0, 0, bad, w.centroids, w.normals, w.lidar_pose)
+    with pytest.raises(FactorInputError, match="no windows"):
+        CalibrationGraph(INTR).solve(scene.X)
+    with pytest.raises(FactorInputError, match="freeze"):
+        _graph(scene).solve(scene.X, freeze="scale")
+
+
+def test_fixed_lidar_poses_without_information():
+    # lidar_information=None holds L_k constant (factor on X alone), here at the truth
+    scene = make_scene(9, n_windows=6)
+    g = CalibrationGraph(INTR, GraphOptions(sigma_px=0.5))
+    for w, L in zip(scene.windows, scene.L):
+        g.add_window(Window(w.index, w.t_ns, w.points, w.centroids, w.normals, L.matrix(), None,
+                            w.omega, w.omega_information))
+    X0 = _perturb(scene.X, np.random.default_rng(9), 2.0, 0.05)
+    sol = g.solve(X0)
+    graph, values, _ = g.build(X0)
+    assert not values.exists(lidar_key(0)) and values.exists(rotation_key(0)) and values.exists(X_KEY)
+    e_rot, e_tr, _ = pose_error(scene.X, sol.X)
+    assert e_rot < 0.05 and e_tr < 0.005, (e_rot, e_tr)
