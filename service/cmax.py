@@ -1,0 +1,708 @@
+"""Contrast maximisation: the camera's angular velocity and a sharp event image per window.
+
+Paper section III-C, Eqs. 1-4.  For the events of one window ``[t_k - dt/2, t_k + dt/2]``
+we find the angular velocity ``omega`` (rad/s, camera frame) that makes the image of
+warped events sharpest, measured by its variance.
+
+Sign convention (tested against a known rotation)
+-------------------------------------------------
+``omega`` is the angular velocity of the camera expressed in the camera (body) frame:
+``R_wc(t + dt) = R_wc(t) Exp(omega dt)``.  A static point's camera coordinates then obey
+``X_c(t_k) = Exp(omega (t_i - t_k)) X_c(t_i)``, so an event at time ``t_i`` with undistorted
+bearing ``b_i = [xn, yn, 1]`` is warped to ``t_k`` by ``b_i' = Exp(omega tau_i) b_i`` with
+``tau_i = t_i - t_k`` (seconds).  (The public implementation of this paper returns
+``-omega``; we do not.)
+
+Pipeline of one objective evaluation
+------------------------------------
+raw event pixels -> undistorted normalized coordinates (the camera's per-pixel lookup
+table) -> rotate the bearing exactly (Rodrigues, all events share the rotation axis, so the
+per-event cost is a few multiply-adds) -> reproject to *ideal pinhole* pixels with the same
+``K`` (:meth:`CameraModel.undistorted_pixels` coordinates) -> bilinear voting into a canvas
+(``np.bincount``) -> Gaussian smoothing (``sigma_px``, zero border) -> ``f = Var(I)``.
+
+The image counts events (every event votes 1); ``polarity=True`` in :class:`CmaxConfig`
+makes it Eq. 1's polarity-weighted sum instead.  Counting is the default: both polarities
+of an edge then reinforce each other, whereas the signed sum partly cancels where the two
+edges of a thin structure coincide.
+
+The canvas covers the undistorted image of the whole sensor plus a margin, in undistorted
+pixel coordinates with an integer origin (:class:`Canvas`): canvas column ``j`` is
+undistorted pixel ``u = u0 + j`` (pixel centres at integers), row ``i`` is ``v = v0 + i``.
+
+Gradient (exact for this warp)
+------------------------------
+With ``R = (I_s - mean) 2/P`` blurred again (the zero-padded Gaussian is self-adjoint),
+gathered through the four bilinear weights, we get ``df/du, df/dv`` per event; through the
+projection ``df/dX'``; and with the SO(3) left Jacobian,
+``d(Exp(tau w) b)/dw = -tau [X']x J_l(tau w)``, so
+``df/dw = sum_i tau_i J_l(tau_i w)^T (X'_i x df/dX'_i)``; because ``tau_i w`` has a common axis
+this is ``S0 - w x S1 + w x (w x S2)`` with three weighted sums over the events.  The
+tests check it against finite differences of the same objective.
+
+Optimisation
+------------
+Maximised with BFGS (own code, backtracking line search) in pixel-scaled units on a
+subsample of the window, warm-started from the previous window; for the first window and
+after a failure, a coarse grid on a downscaled canvas (pyramid levels ``coarse_scales``)
+and BFGS through the levels.  Then on all events: the curvature (Hessian of ``f`` by
+finite differences of the analytic gradient) and Newton steps with it.  The curvature at
+the optimum is returned as the measurement information (its scale is that of ``Var(I)``,
+not a calibrated inverse covariance).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .camera import CameraModel
+from .errors import MotionError
+from .recording import EventArray
+
+__all__ = [
+    "CmaxConfig",
+    "Canvas",
+    "WindowObjective",
+    "EdgePixels",
+    "WindowMotion",
+    "ContrastMaximizer",
+    "warp_normalized",
+    "rotation_coefficients",
+    "estimate_motion",
+]
+
+
+# ---------------------------------------------------------------------------------------
+# configuration and small value types
+# ---------------------------------------------------------------------------------------
+
+@dataclass
+class CmaxConfig:
+    """Parameters of contrast maximisation.
+
+    sigma_px          Gaussian smoothing of the event image (pixels of the level).
+    polarity          vote with the polarity (Eq. 1) instead of counting events.
+    margin_px         canvas margin around the undistorted sensor (pixels).
+    max_events        at most this many events per window are used (time-uniform stride).
+    coarse_events     size of the subsample on which BFGS runs before the full refinement.
+    coarse_scales     pyramid levels (canvas downscale factors) for (re-)initialisation.
+    omega_max         range of the initial grid search (rad/s) per axis.
+    max_iters         BFGS iterations per level.
+    xtol_px           convergence: step below this image displacement (pixels, at rms tau).
+    newton_steps      Newton steps on all events with the finite-difference Hessian.
+    hessian_step_px   finite-difference step for the curvature (pixels at rms tau).
+    edge_sigmas       edge pixels: smoothed sharp image above mean + this many std.
+    edge_min_neighbors  edge pixels: at least this many of the 8 neighbours are edges too.
+    """
+
+    sigma_px: float = 1.0
+    polarity: bool = False
+    margin_px: int = 8
+    max_events: int = 400_000
+    coarse_events: int = 12_000
+    coarse_scales: tuple[int, ...] = (4, 2)
+    omega_max: float = 6.0
+    max_iters: int = 40
+    xtol_px: float = 0.01
+    newton_steps: int = 2
+    hessian_step_px: float = 0.4
+    edge_sigmas: float = 2.0
+    edge_min_neighbors: int = 2
+
+    def __post_init__(self):
+        checks = {"sigma_px": self.sigma_px > 0, "margin_px": self.margin_px >= 0,
+                  "max_events": self.max_events >= 100, "coarse_events": self.coarse_events >= 100,
+                  "omega_max": self.omega_max > 0, "max_iters": self.max_iters >= 1,
+                  "xtol_px": self.xtol_px > 0, "newton_steps": self.newton_steps >= 0,
+                  "hessian_step_px": self.hessian_step_px > 0, "edge_sigmas": self.edge_sigmas >= 0,
+                  "edge_min_neighbors": 0 <= self.edge_min_neighbors <= 8}
+        for name, ok in checks.items():
+            if not ok:
+                raise MotionError(f"CmaxConfig.{name} = {getattr(self, name)!r} is out of range")
+        if not self.coarse_scales or any(int(s) < 1 for s in self.coarse_scales):
+            raise MotionError(f"CmaxConfig.coarse_scales = {self.coarse_scales!r} must be integers >= 1")
+
+
+@dataclass(frozen=True)
+class Canvas:
+    """The image grid of warped events, in undistorted pixel coordinates.
+
+    Column ``j`` of the full-resolution canvas is undistorted pixel ``u = u0 + j``, row ``i``
+    is ``v = v0 + i`` (pixel centres at integers); ``width x height`` pixels.
+    """
+
+    u0: int
+    v0: int
+    width: int
+    height: int
+
+    @classmethod
+    def for_camera(cls, camera: CameraModel, margin_px: int = 8) -> "Canvas":
+        """Bounding box of the undistorted sensor (clipped to twice the sensor) plus a margin."""
+        lut = camera.normalized_lut()
+        u = camera.fx * lut[:, 0] + camera.cx
+        v = camera.fy * lut[:, 1] + camera.cy
+        ok = np.isfinite(u) & np.isfinite(v)
+        if not ok.any():
+            raise MotionError("camera lookup table holds no finite undistorted pixel")
+        w, h = camera.width, camera.height
+        ulo = max(float(u[ok].min()), -0.5 * w)
+        uhi = min(float(u[ok].max()), 1.5 * w)
+        vlo = max(float(v[ok].min()), -0.5 * h)
+        vhi = min(float(v[ok].max()), 1.5 * h)
+        u0 = int(math.floor(ulo)) - margin_px
+        v0 = int(math.floor(vlo)) - margin_px
+        return cls(u0, v0, int(math.ceil(uhi)) + margin_px + 2 - u0, int(math.ceil(vhi)) + margin_px + 2 - v0)
+
+    def pixel_coordinates(self, rows: np.ndarray, cols: np.ndarray, scale: int = 1) -> np.ndarray:
+        """Undistorted pixel coordinates (N,2) [u, v] of canvas cells at a pyramid ``scale``."""
+        return np.stack([self.u0 + scale * np.asarray(cols, np.float64),
+                         self.v0 + scale * np.asarray(rows, np.float64)], axis=1)
+
+
+def rotation_coefficients(s: np.ndarray, xp_dtype=np.float32, s_max: float | None = None):
+    """``A = sin(t)/t``, ``B = (1-cos t)/t^2``, ``C = (t - sin t)/t^3`` of ``t = sqrt(s)``.
+
+    A Taylor series in ``s`` (truncated where the next term is below the dtype's precision)
+    for ``t <= 0.5``, the closed forms above that.  Returns three arrays like ``s``.
+    """
+    s = np.asarray(s)
+    smax = float(np.max(s, initial=0.0)) if s_max is None else float(s_max)
+    if smax > 0.25:
+        t = np.sqrt(s.astype(np.float64))
+        small = t < 1e-4
+        ts = np.where(small, 1.0, t)
+        a = np.where(small, 1.0 - s / 6.0, np.sin(ts) / ts)
+        b = np.where(small, 0.5 - s / 24.0, (1.0 - np.cos(ts)) / ts ** 2)
+        c = np.where(small, 1.0 / 6.0 - s / 120.0, (ts - np.sin(ts)) / ts ** 3)
+        return a.astype(s.dtype), b.astype(s.dtype), c.astype(s.dtype)
+    tol = 1e-9 if np.dtype(xp_dtype) == np.float32 else 1e-17
+    # number of series terms after the constant: stop when smax^k/(2k+1)! < tol
+    k, term = 0, 1.0
+    while k < 6:
+        k += 1
+        term *= smax / ((2 * k) * (2 * k + 1))
+        if term < tol:
+            break
+    a = _series(s, k, first=1.0, denom=lambda j: (2 * j) * (2 * j + 1))
+    b = _series(s, k, first=0.5, denom=lambda j: (2 * j + 1) * (2 * j + 2))
+    c = _series(s, k, first=1.0 / 6.0, denom=lambda j: (2 * j + 2) * (2 * j + 3))
+    return a, b, c
+
+
+def _series(s: np.ndarray, k: int, first: float, denom) -> np.ndarray:
+    """``first * (1 - s/d1 (1 - s/d2 (...)))`` with ``k`` nested terms (Horner)."""
+    out = np.full_like(s, 1.0)
+    for j in range(k, 0, -1):
+        out *= s
+        out *= -1.0 / denom(j)
+        out += 1.0
+    out *= first
+    return out
+
+
+def warp_normalized(xn: np.ndarray, tau: np.ndarray, omega) -> np.ndarray:
+    """Rotate undistorted normalized coordinates (N,2) by ``Exp(omega tau_i)`` and reproject.
+
+    ``tau`` (N,) seconds, ``omega`` (3,) rad/s; returns (N,2) normalized coordinates at ``t_k``.
+    Reference implementation (float64) of the warp the objective uses.
+    """
+    xn = np.asarray(xn, np.float64)
+    tau = np.asarray(tau, np.float64)
+    X, Y, Z = _rotate(xn[:, 0], xn[:, 1], tau, tau * tau, np.asarray(omega, np.float64))[:3]
+    return np.stack([X / Z, Y / Z], axis=1)
+
+
+def _rotate(x, y, tau, tau2, w):
+    """``Exp(w tau) [x, y, 1]`` for all events: returns X, Y, Z and the coefficient arrays."""
+    wx, wy, wz = (float(v) for v in w)
+    n2 = wx * wx + wy * wy + wz * wz
+    s = tau2 * n2
+    A, B, C = rotation_coefficients(s, x.dtype, s_max=float(tau2.max(initial=0.0)) * n2)
+    alpha = A * tau           # tau sin(t)/t
+    beta = B * tau2           # tau^2 (1-cos t)/t^2
+    d = x * wx
+    d += y * wy
+    d += wz                   # w . b
+    # X' = b + alpha (w x b) + beta (w (w.b) - |w|^2 b)
+    X = (wy - wz * y) * alpha
+    X += (wx * d - n2 * x) * beta
+    X += x
+    Y = (wz * x - wx) * alpha
+    Y += (wy * d - n2 * y) * beta
+    Y += y
+    Z = (wx * y - wy * x) * alpha
+    Z += (wz * d - n2) * beta
+    Z += 1.0
+    return X, Y, Z, B, C
+
+
+# ---------------------------------------------------------------------------------------
+# the objective of one window at one pyramid level
+# ---------------------------------------------------------------------------------------
+
+class WindowObjective:
+    """``f(omega) = Var(G_sigma * I(omega))`` for one set of events at one pyramid level.
+
+    ``xn, yn`` undistorted normalized coordinates, ``tau`` seconds relative to ``t_k``,
+    ``weight`` per-event vote (None = 1).  ``scale`` downsamples the canvas (level pixels
+    are ``scale`` undistorted pixels).  ``dtype`` float32 (fast) or float64 (checks).
+    """
+
+    def __init__(self, camera: CameraModel, canvas: Canvas, xn, yn, tau, weight=None, *,
+                 scale: int = 1, sigma_px: float = 1.0, dtype=np.float32):
+        self.dtype = np.dtype(dtype)
+        self.x = np.ascontiguousarray(xn, self.dtype)
+        self.y = np.ascontiguousarray(yn, self.dtype)
+        self.tau = np.ascontiguousarray(tau, self.dtype)
+        self.tau2 = self.tau * self.tau
+        self.weight = None if weight is None else np.ascontiguousarray(weight, self.dtype)
+        self.n = int(self.x.shape[0])
+        self.scale = int(scale)
+        self.canvas = canvas
+        self.sigma = float(sigma_px)
+        self.W = int(math.ceil(canvas.width / scale))
+        self.H = int(math.ceil(canvas.height / scale))
+        self.P = self.W * self.H
+        self.fx = camera.fx / scale
+        self.fy = camera.fy / scale
+        self.cx = (camera.cx - canvas.u0) / scale
+        self.cy = (camera.cy - canvas.v0) / scale
+        self.evaluations = 0
+        self._idx4 = np.empty((4, self.n), np.intp)
+        self._w4 = np.empty((4, self.n), np.float64)
+
+    # -- pieces --------------------------------------------------------------------------
+    def _warp(self, omega):
+        X, Y, Z, B, C = _rotate(self.x, self.y, self.tau, self.tau2, omega)
+        iz = np.reciprocal(Z)
+        uc = X * iz
+        uc *= self.fx
+        uc += self.cx
+        vc = Y * iz
+        vc *= self.fy
+        vc += self.cy
+        return X, Y, Z, iz, uc, vc, B, C
+
+    def _vote(self, uc, vc):
+        W, H = self.W, self.H
+        m = (uc >= 0) & (uc < W - 1) & (vc >= 0) & (vc < H - 1)
+        np.clip(uc, 0, W - 1.001, out=uc)
+        np.clip(vc, 0, H - 1.001, out=vc)
+        x0f = np.floor(uc)
+        y0f = np.floor(vc)
+        ax = uc - x0f
+        ay = vc - y0f
+        x0 = x0f.astype(np.intp)
+        y0 = y0f.astype(np.intp)
+        mw = m.astype(self.dtype)
+        if self.weight is not None:
+            mw *= self.weight
+        idx4, w4 = self._idx4, self._w4
+        np.multiply(y0, W, out=idx4[0])
+        idx4[0] += x0
+        np.add(idx4[0], 1, out=idx4[1])
+        np.add(idx4[0], W, out=idx4[2])
+        np.add(idx4[0], W + 1, out=idx4[3])
+        bx = ax * mw               # ax m
+        np.multiply(bx, ay, out=w4[3])                  # ax ay m
+        np.subtract(bx, w4[3], out=w4[1])               # ax (1-ay) m
+        np.multiply(ay, mw, out=w4[2])
+        w4[2] -= w4[3]                                   # (1-ax) ay m
+        np.subtract(mw, bx, out=w4[0])
+        w4[0] -= w4[2]                                   # (1-ax)(1-ay) m
+        img = np.bincount(idx4.ravel(), weights=w4.ravel(), minlength=self.P)
+        return img.astype(self.dtype).reshape(H, W), ax, ay, mw
+
+    def _blur(self, img):
+        return cv2.GaussianBlur(img, (0, 0), self.sigma, borderType=cv2.BORDER_CONSTANT)
+
+    # -- public --------------------------------------------------------------------------
+    def image(self, omega, smooth: bool = True) -> np.ndarray:
+        """The (smoothed) image of warped events, (H, W) of this level."""
+        img = self._vote(*self._warp(np.asarray(omega, np.float64))[4:6])[0]
+        return self._blur(img) if smooth else img
+
+    def warped_pixels(self, omega) -> np.ndarray:
+        """Warped event positions (N,2) in undistorted pixels (full resolution coordinates)."""
+        uc, vc = self._warp(np.asarray(omega, np.float64))[4:6]
+        return np.stack([self.canvas.u0 + self.scale * uc.astype(np.float64),
+                         self.canvas.v0 + self.scale * vc.astype(np.float64)], axis=1)
+
+    def value(self, omega) -> float:
+        self.evaluations += 1
+        Is = self.image(omega).ravel()
+        mu = float(Is.mean(dtype=np.float64))
+        return float(np.vdot(Is, Is)) / self.P - mu * mu
+
+    def value_and_grad(self, omega) -> tuple[float, np.ndarray]:
+        """``f`` and ``df/domega`` (3,) at ``omega`` (rad/s)."""
+        self.evaluations += 1
+        w = np.asarray(omega, np.float64)
+        X, Y, Z, iz, uc, vc, B, C = self._warp(w)
+        img, ax, ay, mw = self._vote(uc, vc)
+        Is = self._blur(img)
+        mu = float(Is.mean(dtype=np.float64))
+        Is -= mu
+        f = float(np.vdot(Is.ravel(), Is.ravel())) / self.P
+        Is *= 2.0 / self.P
+        g4 = self._blur(Is).ravel()[self._idx4]            # (4, N): g00, g10, g01, g11
+        d = g4[3] - g4[2]
+        d -= g4[1]
+        d += g4[0]
+        gu = g4[1] - g4[0]
+        gu += ay * d
+        gu *= mw
+        gv = g4[2] - g4[0]
+        gv += ax * d
+        gv *= mw
+        p = gu * iz
+        p *= self.fx                                       # df/dX'
+        q = gv * iz
+        q *= self.fy                                       # df/dY'
+        r = p * X
+        r += q * Y
+        r *= iz
+        np.negative(r, out=r)                              # df/dZ'
+        cr = np.empty((3, self.n), self.dtype)             # c = X' x df/dX'
+        np.multiply(Y, r, out=cr[0])
+        cr[0] -= Z * q
+        np.multiply(Z, p, out=cr[1])
+        cr[1] -= X * r
+        np.multiply(X, q, out=cr[2])
+        cr[2] -= Y * p
+        wt = np.empty((3, self.n), self.dtype)
+        wt[0] = self.tau
+        np.multiply(B, self.tau2, out=wt[1])
+        np.multiply(C, self.tau2, out=wt[2])
+        wt[2] *= self.tau
+        S = (wt @ cr.T).astype(np.float64)                 # rows S0, S1, S2
+        g = S[0] - np.cross(w, S[1]) + np.cross(w, np.cross(w, S[2]))
+        return f, g
+
+
+# ---------------------------------------------------------------------------------------
+# results
+# ---------------------------------------------------------------------------------------
+
+@dataclass
+class EdgePixels:
+    """Edge event pixels of a sharp image: ``uv`` (M,2) undistorted pixel coordinates
+    (float64, pixel centres) and ``strength`` (M,) smoothed image values there."""
+
+    uv: np.ndarray
+    strength: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.uv.shape[0])
+
+
+@dataclass
+class WindowMotion:
+    """Contrast maximisation result of one window.
+
+    ``t_k`` centre (ns); ``t0, t1`` the window ``[t0, t1)`` (ns); ``omega`` (3,) rad/s camera
+    frame (convention in the module doc); ``objective`` ``Var(I)`` at the optimum on all used
+    events; ``curvature`` (3,3) its Hessian w.r.t. omega ((rad/s)^-2 units of the objective);
+    ``n_events`` events used; ``converged`` honest flag; ``evaluations`` objective evaluations
+    (all levels); ``message`` what happened.  ``sharp_image`` (canvas-sized float32, smoothed)
+    and ``edges`` only when asked for; ``blurred_image`` the same at omega = 0.
+    """
+
+    t_k: int
+    t0: int
+    t1: int
+    omega: np.ndarray
+    objective: float
+    curvature: np.ndarray
+    n_events: int
+    converged: bool
+    evaluations: int = 0
+    message: str = ""
+    sharp_image: np.ndarray | None = field(default=None, repr=False)
+    blurred_image: np.ndarray | None = field(default=None, repr=False)
+    edges: EdgePixels | None = field(default=None, repr=False)
+
+    def to_dict(self) -> dict:
+        return {"t_k": int(self.t_k), "t0": int(self.t0), "t1": int(self.t1),
+                "omega": [float(v) for v in self.omega], "objective": float(self.objective),
+                "curvature": [[float(v) for v in row] for row in np.asarray(self.curvature)],
+                "n_events": int(self.n_events), "converged": bool(self.converged),
+                "evaluations": int(self.evaluations), "message": self.message}
+
+
+# ---------------------------------------------------------------------------------------
+# the solver
+# ---------------------------------------------------------------------------------------
+
+class ContrastMaximizer:
+    """Angular velocity per event window by contrast maximisation, for one camera.
+
+    ``solve(events, t_k, omega0=None)`` -> :class:`WindowMotion`.  ``omega0`` warm-starts
+    (the previous window's result); without it the coarse grid + pyramid runs.
+    """
+
+    def __init__(self, camera: CameraModel, config: CmaxConfig | None = None):
+        if camera is None:
+            raise MotionError("contrast maximisation needs a camera model (recording has none; pass --camera)")
+        self.camera = camera
+        self.config = config or CmaxConfig()
+        self.canvas = Canvas.for_camera(camera, self.config.margin_px)
+        lut = camera.normalized_lut()
+        self._lutx = np.ascontiguousarray(lut[:, 0], np.float32)
+        self._luty = np.ascontiguousarray(lut[:, 1], np.float32)
+        self._f = 0.5 * (camera.fx + camera.fy)
+
+    # -- preparing events -------------------------------------------------------------------
+    def prepare(self, events: EventArray, t_k: int, *, stride: int = 1, dtype=np.float32):
+        """Undistorted normalized coordinates, tau (s) and votes of the usable events."""
+        cam = self.camera
+        ok = events.in_sensor(cam.width, cam.height)
+        if not ok.all():
+            events = events[ok]
+        if stride > 1:
+            events = events[::stride]
+        idx = events.y.astype(np.intp) * cam.width + events.x
+        xn = self._lutx[idx]
+        yn = self._luty[idx]
+        tau = ((events.t - np.int64(t_k)).astype(np.float64) * 1e-9).astype(dtype)
+        weight = events.p.astype(dtype) if self.config.polarity else None
+        return xn, yn, tau, weight
+
+    def objective(self, events: EventArray, t_k: int, *, scale: int = 1, stride: int = 1,
+                  dtype=np.float32) -> WindowObjective:
+        """The :class:`WindowObjective` of these events (all usable ones, or every ``stride``-th)."""
+        xn, yn, tau, weight = self.prepare(events, t_k, stride=stride, dtype=dtype)
+        return WindowObjective(self.camera, self.canvas, xn, yn, tau, weight, scale=scale,
+                               sigma_px=self.config.sigma_px, dtype=dtype)
+
+    # -- helpers ------------------------------------------------------------------------
+    def _unit(self, obj: WindowObjective) -> float:
+        """rad/s that moves an event at rms tau by one pixel of the level."""
+        tau_rms = float(np.sqrt(np.mean(obj.tau2, dtype=np.float64))) if obj.n else 0.0
+        return obj.scale / (self._f * max(tau_rms, 1e-6))
+
+    def _bfgs(self, obj: WindowObjective, w0: np.ndarray, max_step_px: float = 3.0):
+        """Maximise ``obj`` from ``w0``; returns (omega, f, converged, grad)."""
+        cfg = self.config
+        unit = self._unit(obj)
+        z = np.asarray(w0, np.float64) / unit
+
+        def fg(zz):
+            f, g = obj.value_and_grad(zz * unit)
+            return -f, -g * unit
+
+        F, g = fg(z)
+        Hinv = None
+        converged = False
+        for _ in range(cfg.max_iters):
+            gn = float(np.linalg.norm(g))
+            if gn == 0.0:
+                converged = True
+                break
+            d = -(Hinv @ g) if Hinv is not None else -g / gn
+            if float(g @ d) >= 0:
+                Hinv, d = None, -g / gn
+            dn = float(np.linalg.norm(d))
+            if dn > max_step_px:
+                d *= max_step_px / dn
+            step, accepted = 1.0, False
+            while step > 1e-3:
+                zn = z + step * d
+                Fn, gn_vec = fg(zn)
+                if Fn <= F + 1e-4 * step * float(g @ d):
+                    accepted = True
+                    break
+                step *= 0.35
+            if not accepted:
+                converged = float(np.linalg.norm(step * d)) < 10 * cfg.xtol_px
+                break
+            s, y = zn - z, gn_vec - g
+            sy = float(s @ y)
+            if sy > 1e-12:
+                if Hinv is None:
+                    Hinv = np.eye(3) * (sy / float(y @ y))
+                rho = 1.0 / sy
+                V = np.eye(3) - rho * np.outer(s, y)
+                Hinv = V @ Hinv @ V.T + rho * np.outer(s, s)
+            z, F, g = zn, Fn, gn_vec
+            if float(np.linalg.norm(s)) < cfg.xtol_px:
+                converged = True
+                break
+        return z * unit, -F, converged, -g / unit
+
+    def _initial_guess(self, events: EventArray, t_k: int, stride: int) -> tuple[np.ndarray, int]:
+        """Coarse grid on the coarsest level, then BFGS down the pyramid (without level 1)."""
+        cfg = self.config
+        scales = sorted({int(s) for s in cfg.coarse_scales}, reverse=True)
+        evals = 0
+        obj = self.objective(events, t_k, scale=scales[0], stride=stride)
+        unit = self._unit(obj)
+        spacing = 1.5 * unit                      # 1.5 coarse pixels at rms tau
+        nxy = int(min(6, math.ceil(cfg.omega_max / spacing)))
+        nz = int(min(3, math.ceil(cfg.omega_max / (3 * spacing))))
+        axis_xy = np.arange(-nxy, nxy + 1) * spacing
+        axis_z = np.arange(-nz, nz + 1) * 2 * spacing
+        grid = np.stack(np.meshgrid(axis_xy, axis_xy, axis_z, indexing="ij"), -1).reshape(-1, 3)
+        vals = np.array([obj.value(w) for w in grid])
+        order = np.argsort(vals)[::-1][:3]
+        best, best_f = None, -np.inf
+        for w0 in grid[order]:
+            w, f, _, _ = self._bfgs(obj, w0)
+            if f > best_f:
+                best, best_f = w, f
+        evals += obj.evaluations
+        for s in scales[1:]:
+            o = self.objective(events, t_k, scale=s, stride=stride)
+            best = self._bfgs(o, best)[0]
+            evals += o.evaluations
+        return best, evals
+
+    def curvature(self, obj: WindowObjective, w: np.ndarray, g0: np.ndarray | None = None):
+        """Hessian (3,3) of ``obj`` at ``w`` by forward differences of the analytic gradient."""
+        h = self.config.hessian_step_px * self._unit(obj)
+        if g0 is None:
+            g0 = obj.value_and_grad(w)[1]
+        H = np.empty((3, 3))
+        for j in range(3):
+            e = np.zeros(3)
+            e[j] = h
+            H[:, j] = (obj.value_and_grad(w + e)[1] - g0) / h
+        return 0.5 * (H + H.T)
+
+    # -- one window ------------------------------------------------------------------------
+    def solve(self, events: EventArray, t_k: int, omega0=None, *, t0: int | None = None,
+              t1: int | None = None, with_images: bool = False, with_edges: bool = False) -> WindowMotion:
+        """Angular velocity of the window ``events`` (centre ``t_k`` ns).
+
+        ``omega0`` (3,) rad/s warm start, or None for the coarse initialisation.
+        """
+        cfg = self.config
+        t0 = int(events.t[0]) if t0 is None and len(events) else (int(t_k) if t0 is None else int(t0))
+        t1 = int(events.t[-1]) + 1 if t1 is None and len(events) else (int(t_k) if t1 is None else int(t1))
+        n_in = int(np.count_nonzero(events.in_sensor(self.camera.width, self.camera.height)))
+        if n_in < 200:
+            return WindowMotion(int(t_k), t0, t1, np.full(3, np.nan), float("nan"), np.full((3, 3), np.nan),
+                                n_in, False, 0, f"too few events ({n_in}) in the window")
+        full_stride = max(1, math.ceil(n_in / cfg.max_events))
+        sub_stride = max(full_stride, math.ceil(n_in / cfg.coarse_events))
+        evals = 0
+        message = []
+        if omega0 is None or not np.all(np.isfinite(omega0)):
+            w, e = self._initial_guess(events, t_k, sub_stride)
+            evals += e
+            message.append("initialised by coarse grid + pyramid")
+        else:
+            w = np.asarray(omega0, np.float64)
+            message.append("warm start")
+        sub = self.objective(events, t_k, stride=sub_stride)
+        w, _, conv_sub, _ = self._bfgs(sub, w)
+        evals += sub.evaluations
+        full = sub if sub_stride == full_stride else self.objective(events, t_k, stride=full_stride)
+        base_evals = full.evaluations if full is sub else 0
+        f, g = full.value_and_grad(w)
+        H = self.curvature(full, w, g)
+        unit = self._unit(full)
+        newton_ok = True
+        for _ in range(cfg.newton_steps):
+            if not np.all(np.linalg.eigvalsh(H) < 0):
+                newton_ok = False
+                break
+            step = -np.linalg.solve(H, g)
+            if np.linalg.norm(step) / unit < cfg.xtol_px:
+                break
+            if np.linalg.norm(step) / unit > 3.0:
+                step *= 3.0 * unit / np.linalg.norm(step)
+            fn, gn = full.value_and_grad(w + step)
+            if fn <= f:
+                break
+            w, f, g = w + step, fn, gn
+        evals += full.evaluations - base_evals
+        eig = np.linalg.eigvalsh(H)
+        neg_def = bool(np.all(eig < 0))
+        gnorm_px = float(np.linalg.norm(np.linalg.solve(H, g))) / unit if neg_def else np.inf
+        converged = bool(conv_sub and newton_ok and neg_def and gnorm_px < 0.25
+                         and np.all(np.isfinite(w)))
+        if not conv_sub:
+            message.append("BFGS on the subsample did not converge")
+        if not neg_def:
+            message.append(f"curvature not negative definite (eigenvalues {eig.tolist()})")
+        elif gnorm_px >= 0.25:
+            message.append(f"Newton step still {gnorm_px:.2f} px")
+        res = WindowMotion(int(t_k), t0, t1, w, f, H, full.n, converged, evals, "; ".join(message))
+        if with_images or with_edges:
+            sharp = full.image(w)
+            if with_images:
+                res.sharp_image = sharp
+                res.blurred_image = full.image(np.zeros(3))
+            if with_edges:
+                res.edges = self.edge_pixels(sharp)
+        return res
+
+    def images(self, events: EventArray, t_k: int, omega) -> tuple[np.ndarray, np.ndarray]:
+        """(blurred image at omega = 0, sharp image at ``omega``): smoothed, canvas-sized float32."""
+        n_in = int(np.count_nonzero(events.in_sensor(self.camera.width, self.camera.height)))
+        obj = self.objective(events, t_k, stride=max(1, math.ceil(n_in / self.config.max_events)))
+        return obj.image(np.zeros(3)), obj.image(np.asarray(omega, np.float64))
+
+    # -- edges -----------------------------------------------------------------------------
+    def edge_pixels(self, sharp: np.ndarray) -> EdgePixels:
+        """Edge event pixels of a smoothed sharp image (canvas-sized): cells above
+        ``mean + edge_sigmas * std`` of the non-empty cells, keeping only those with at least
+        ``edge_min_neighbors`` such neighbours (isolated noise removed)."""
+        cfg = self.config
+        img = np.asarray(sharp, np.float32)
+        nz = img[img > 1e-6]
+        if nz.size == 0:
+            return EdgePixels(np.empty((0, 2)), np.empty(0, np.float32))
+        thr = float(nz.mean() + cfg.edge_sigmas * nz.std())
+        mask = (img > thr).astype(np.uint8)
+        if cfg.edge_min_neighbors > 0:
+            k = np.ones((3, 3), np.float32)
+            k[1, 1] = 0
+            nb = cv2.filter2D(mask.astype(np.float32), -1, k, borderType=cv2.BORDER_CONSTANT)
+            mask &= (nb >= cfg.edge_min_neighbors - 0.5).astype(np.uint8)
+        rows, cols = np.nonzero(mask)
+        return EdgePixels(self.canvas.pixel_coordinates(rows, cols), img[rows, cols])
+
+
+# ---------------------------------------------------------------------------------------
+# all windows of a recording
+# ---------------------------------------------------------------------------------------
+
+def estimate_motion(recording, windows, config: CmaxConfig | None = None, *, with_images: bool = False,
+                    with_edges: bool = False, camera: CameraModel | None = None, progress=None) -> list[WindowMotion]:
+    """Contrast maximisation over ``windows`` (objects with ``t_k, t0, t1`` ns, e.g. from
+    :func:`evlcal.service.event_window.plan_windows`), in order.
+
+    Each window is warm-started from the last converged one; the first window, and any
+    window after a failure, starts from the coarse grid + pyramid.  A warm-started window
+    that fails is retried once from the coarse initialisation and the better result kept.
+    ``progress(i, n)`` is called after each window when given.
+    """
+    camera = camera or recording.camera
+    if camera is None:
+        raise MotionError(f"recording {getattr(recording, 'source', '?')!r} has no camera model (pass --camera)")
+    solver = ContrastMaximizer(camera, config)
+    out: list[WindowMotion] = []
+    prev = None
+    windows = list(windows)
+    for i, win in enumerate(windows):
+        ev = recording.events(win.t0, win.t1)
+        kw = dict(t0=win.t0, t1=win.t1, with_images=with_images, with_edges=with_edges)
+        res = solver.solve(ev, win.t_k, prev, **kw)
+        if not res.converged and prev is not None and res.n_events >= 200:
+            retry = solver.solve(ev, win.t_k, None, **kw)
+            retry.evaluations += res.evaluations
+            if retry.converged or not np.isfinite(res.objective) or retry.objective > res.objective:
+                retry.message = "warm start failed, re-initialised; " + retry.message
+                res = retry
+        out.append(res)
+        prev = res.omega if res.converged else None
+        if progress is not None:
+            progress(i + 1, len(windows))
+    return out
