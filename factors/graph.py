@@ -26,9 +26,10 @@ a stiff ``Log(R_0^T R) = 0``; the reported covariance is then conditional on the
 
 Observability
 -------------
-The information of X is the Schur complement, on X, of the dense Hessian of the graph
-linearised at the solution (robust weights included): ``I_X = inv(Cov_X)`` where the
-covariance exists.  It is expressed in the CAMERA frame: the right perturbation
+The information of X is GTSAM's marginal information at the solution (robust weights
+included), ``I_X = inv(Cov_X)``; when the system is singular (no prior on X and a direction
+the data does not see) it is the Schur complement on X of the dense Hessian
+(:func:`x_information`).  It is expressed in the CAMERA frame: the right perturbation
 ``X Exp([w, v])`` rotates about the camera axes and moves the camera centre along them.
 To compare rotations with translations it is scaled, ``S I_X S`` with
 ``S = diag(1, 1, 1, l, l, l)`` and ``l`` the median camera depth of the edge points (a
@@ -230,7 +231,7 @@ class GraphSolution:
     """Result of a solve.  ``T_lidar_camera`` 4x4; ``covariance`` 6x6 of X in [rot (rad),
     trans (m)], right perturbation (camera frame); ``lidar_poses`` {k: 4x4 T_lidar0_lidark};
     ``camera_rotations`` {k: 3x3 R_cam0_camk}; ``residuals`` {k: (d px, valid)} at the
-    solution; ``behind_camera`` {k: rows behind the camera}."""
+    solution; ``behind_camera`` {k: rows behind the camera}; ``values`` all variables."""
 
     X: gtsam.Pose3
     T_lidar_camera: np.ndarray
@@ -247,6 +248,7 @@ class GraphSolution:
     iterations: int
     freeze: str | None = None
     stages: list = field(default_factory=list)
+    values: gtsam.Values | None = None
 
 
 def pose_prior_factor(key: int, pose, information) -> gtsam.PriorFactorPose3:
@@ -478,8 +480,7 @@ class CalibrationGraph:
         opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
         e0 = float(graph.error(values))
         result = opt.optimize()
-        sol = _solution(graph, result, edges, self.windows, o, e0, int(opt.iterations()),
-                        lambda: gtsam.Marginals(graph, result).marginalCovariance(X_KEY))
+        sol = _solution(graph, result, edges, self.windows, o, e0, int(opt.iterations()))
         sol.freeze = freeze
         return sol
 
@@ -503,7 +504,20 @@ class CalibrationGraph:
         return sol
 
 
-def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations, marginal_cov) -> GraphSolution:
+def _x_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values):
+    """(covariance, information, from_marginals) of X: GTSAM's Marginals when the system is
+    positive definite, else the dense Schur complement and its eigen-floored inverse."""
+    try:
+        m = gtsam.Marginals(graph, values)
+        cov = np.asarray(m.marginalCovariance(X_KEY))
+        info = np.asarray(m.marginalInformation(X_KEY))
+        return 0.5 * (cov + cov.T), 0.5 * (info + info.T), True
+    except RuntimeError:
+        info = x_information(graph, values)
+        return _floored_inverse(info), info, False
+
+
+def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations) -> GraphSolution:
     X = result.atPose3(X_KEY)
     residuals, behind, depths = {}, {}, []
     for k, edge in edges.items():
@@ -514,13 +528,7 @@ def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations, ma
         T = L.compose(X).matrix()
         z = ((edge.points - T[:3, 3]) @ T[:3, :3])[:, 2]
         depths.append(z[valid])
-    info = x_information(graph, result)
-    try:
-        cov = np.asarray(marginal_cov())
-        from_marg = True
-    except RuntimeError:
-        cov = _floored_inverse(info)
-        from_marg = False
+    cov, info, from_marg = _x_marginals(graph, result)
     dz = np.concatenate(depths) if depths else np.zeros(0)
     ell = o.length_scale_m if o.length_scale_m is not None else (float(np.median(dz)) if dz.size else 1.0)
     obs = observability_report(info, cov, ell, o.max_condition, o.max_weak_std)
@@ -532,7 +540,7 @@ def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations, ma
         X=X, T_lidar_camera=X.matrix(), covariance=cov, covariance_from_marginals=from_marg, observability=obs,
         lidar_poses=lidar_poses, camera_rotations=cam, residuals=residuals, behind_camera=behind,
         reprojection=reprojection_stats(residuals.values()), error_initial=e0,
-        error_final=float(graph.error(result)), iterations=iterations)
+        error_final=float(graph.error(result)), iterations=iterations, values=result)
 
 
 class IncrementalCalibrationGraph:
@@ -633,8 +641,7 @@ class IncrementalCalibrationGraph:
         self._need_data()
         graph = self.isam.getFactorsUnsafe()
         result = self.isam.calculateEstimate()
-        return _solution(graph, result, self._edges, self.windows, self.options, float("nan"), 0,
-                         lambda: self.isam.marginalCovariance(X_KEY))
+        return _solution(graph, result, self._edges, self.windows, self.options, float("nan"), 0)
 
     def _need_data(self):
         if not self._started:

@@ -25,6 +25,7 @@ from evlcal.factors import (
     describe_direction,
     lidar_key,
     rotation_key,
+    x_information,
 )
 
 INTR = (500.0, 500.0, 320.0, 240.0)
@@ -132,8 +133,11 @@ def test_batch_recovers_truth_from_2deg_5cm():
     assert np.all(np.abs(xi) < 5 * sd), (xi, sd)
     assert sol.covariance_from_marginals
     assert not sol.observability.ill_conditioned, sol.observability.summary()
-    # the dense Schur-complement information is the inverse of GTSAM's marginal covariance
+    # the dense Schur complement of the whole Hessian is GTSAM's marginal information of X
     np.testing.assert_allclose(sol.observability.information @ sol.covariance, np.eye(6), atol=1e-6)
+    graph, _, _ = _graph(scene).build(X0)
+    dense = x_information(graph, sol.values)
+    np.testing.assert_allclose(dense, sol.observability.information, rtol=1e-6, atol=1e-6 * np.abs(dense).max())
     # LiDAR poses and camera rotations are refined towards the truth
     for k in (0, 5, 9):
         Lk = gtsam.Pose3(sol.lidar_poses[k])
@@ -230,6 +234,19 @@ def test_degenerate_parallel_edges_flagged_and_named():
     # the well-conditioned scene of the same size is not flagged
     good = _graph(make_scene(6)).solve(X0)
     assert not good.observability.ill_conditioned, good.observability.summary()
+
+
+def test_degenerate_without_prior_falls_back_to_dense_information():
+    scene = make_scene(6, parallel=True, yaw_only=True, n_windows=6)
+    X0 = _perturb(scene.X, np.random.default_rng(16), 1.0, 0.02)
+    sol = _graph(scene, x_prior_sigmas=None).solve(X0)
+    obs = sol.observability
+    assert obs.ill_conditioned
+    assert obs.weak_directions[0].name == "translation along camera y"
+    # whether or not GTSAM's Marginals could factor the (near-)singular system, the weak
+    # direction's variance is reported as enormous, never as a confident number
+    assert obs.std_translation_m[1] > 1.0
+    assert np.all(np.linalg.eigvalsh(sol.covariance) > 0)
 
 
 def test_describe_direction_words():
