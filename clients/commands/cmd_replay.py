@@ -1,0 +1,40 @@
+"""``evlcal replay RECORDING --rig ID``: stream a recording to the service over zenoh."""
+
+from __future__ import annotations
+
+import json
+
+from . import add_recording_args, open_from_args
+
+
+def run(args) -> int:
+    from evlcal.clients.replay import parse_rate, replay
+    from evlcal.clients.sdk import Rig
+    from evlcal.clients.zenoh_config import open_session
+
+    rate = parse_rate(args.rate)
+    rec = open_from_args(args)
+    session = open_session(args)
+    try:
+        rig = Rig(session, args.rig, namespace=args.namespace)
+        try:
+            stats = replay(rec, rig, rate=rate, window_ms=args.window_ms, progress=not args.quiet)
+        finally:
+            rig.close()
+    finally:
+        session.close()
+    print(json.dumps(stats))
+    return 0
+
+
+def register(sub) -> None:
+    from evlcal.clients.zenoh_config import add_zenoh_args
+
+    p = sub.add_parser("replay", help="stream a recording to the service over zenoh, in time order")
+    add_recording_args(p)
+    p.add_argument("--rig", required=True, help="rig id to stream as")
+    p.add_argument("--rate", default="1.0", help="speed relative to the data clock, or 'max' (default 1.0)")
+    p.add_argument("--window-ms", type=float, default=20.0, help="data time per event packet (ms)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_zenoh_args(p)
+    p.set_defaults(func=run)

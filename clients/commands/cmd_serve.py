@@ -1,0 +1,48 @@
+"""``evlcal serve``: run the calibration service on a zenoh network until interrupted."""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+
+
+def run(args) -> int:
+    from evlcal.clients.zenoh_config import config_from_args
+    from evlcal.service.buffers import BufferLimits
+    from evlcal.service.node import run_service
+
+    limits = BufferLimits(max_seconds=args.buffer_seconds, max_bytes=int(args.buffer_mb * 1024 ** 2))
+    cfg = config_from_args(args)
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    def ready(node) -> None:
+        print(f"evlcal serve: ready, instance {node.instance}, serving {node.namespace}/"
+              f"{{{','.join(node.rig_patterns)}}}, store {node.store.path}", file=sys.stderr, flush=True)
+
+    run_service(cfg, stop, ready=ready, namespace=args.namespace, rigs=args.rigs, store=args.store,
+                limits=limits, queue_bytes=int(args.queue_mb * 1024 ** 2),
+                max_payload=int(args.max_packet_mb * 1024 ** 2), job_workers=args.jobs)
+    print("evlcal serve: stopped", file=sys.stderr, flush=True)
+    return 0
+
+
+def register(sub) -> None:
+    from evlcal.clients.zenoh_config import add_zenoh_args
+
+    p = sub.add_parser("serve", help="run the calibration service over zenoh (docs/service.md)")
+    add_zenoh_args(p)
+    p.add_argument("--rigs", default="*", help="rig ids served: comma-separated globs (default: every rig)")
+    p.add_argument("--store", default="evlcal-service.sqlite", help="SQLite file of jobs and results")
+    p.add_argument("--buffer-seconds", type=float, default=120.0, help="per-rig buffer limit in data seconds")
+    p.add_argument("--buffer-mb", type=float, default=2048.0, help="per-rig buffer limit in MiB")
+    p.add_argument("--queue-mb", type=float, default=512.0, help="per-rig ingest queue limit in MiB")
+    p.add_argument("--max-packet-mb", type=float, default=64.0, help="largest accepted packet payload in MiB")
+    p.add_argument("--jobs", type=int, default=1, help="calibrations run at once")
+    p.set_defaults(func=run)
