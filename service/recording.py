@@ -45,9 +45,15 @@ def _as_column(name: str, values, dtype, length: int | None = None) -> np.ndarra
     if length is not None and arr.shape[0] != length:
         raise RecordingError(f"field {name!r} has {arr.shape[0]} values, expected {length}")
     if arr.dtype != dtype:
-        if np.issubdtype(dtype, np.integer) and arr.size and not np.issubdtype(arr.dtype, np.integer):
-            if not np.all(np.isfinite(arr)):
+        if np.issubdtype(dtype, np.integer) and arr.size:
+            if not np.issubdtype(arr.dtype, np.integer) and not np.all(np.isfinite(arr)):
                 raise RecordingError(f"field {name!r} holds non-finite values")
+            info = np.iinfo(dtype)
+            lo, hi = arr.min(), arr.max()
+            if lo < info.min or hi > info.max:
+                bad = lo if lo < info.min else hi
+                raise RecordingError(f"field {name!r} holds {bad}, outside the {np.dtype(dtype).name} range "
+                                     f"[{info.min}, {info.max}]")
         arr = arr.astype(dtype)
     return arr
 
@@ -67,9 +73,23 @@ class EventArray:
         self.y = _as_column("y", y, np.uint16, n)
         self.t = _as_column("t", t, np.int64, n)
         p = np.asarray(p)
-        if p.dtype == np.bool_ or (p.dtype != np.int8 and p.size and p.min() >= 0 and p.max() <= 1):
-            p = np.where(p.astype(bool), 1, -1).astype(np.int8)
+        if p.dtype == np.bool_:
+            p = np.where(p, 1, -1).astype(np.int8)
+        elif p.size:
+            lo, hi = p.min(), p.max()
+            if lo >= 0 and hi <= 1:  # 0/1 encoding (DSEC, Prophesee, dvs_msgs), whatever the dtype
+                p = np.where(p > 0, 1, -1).astype(np.int8)
+            elif lo < -1 or hi > 1 or np.any(p == 0):
+                bad = p[(p != 1) & (p != -1)][0]
+                raise RecordingError(f"field 'p' must hold -1/+1 (or 0/1), got {bad}")
         self.p = _as_column("p", p, np.int8, n)
+
+    @classmethod
+    def _trusted(cls, x: np.ndarray, y: np.ndarray, t: np.ndarray, p: np.ndarray) -> "EventArray":
+        """Wrap columns already of the right dtypes and values (slices of a valid array): no checks."""
+        ev = cls.__new__(cls)
+        ev.x, ev.y, ev.t, ev.p = x, y, t, p
+        return ev
 
     @classmethod
     def empty(cls) -> "EventArray":
@@ -82,7 +102,7 @@ class EventArray:
             return cls.empty()
         if len(parts) == 1:
             return parts[0]
-        return cls(
+        return cls._trusted(
             np.concatenate([q.x for q in parts]),
             np.concatenate([q.y for q in parts]),
             np.concatenate([q.t for q in parts]),
@@ -93,7 +113,9 @@ class EventArray:
         return int(self.t.shape[0])
 
     def __getitem__(self, idx) -> "EventArray":
-        return EventArray(self.x[idx], self.y[idx], self.t[idx], self.p[idx])
+        if isinstance(idx, (int, np.integer)):
+            idx = slice(idx, idx + 1 if idx != -1 else None)
+        return EventArray._trusted(self.x[idx], self.y[idx], self.t[idx], self.p[idx])
 
     def __repr__(self) -> str:
         if not len(self):
@@ -363,8 +385,11 @@ class Recording:
         lo, hi = self._event_time_bounds()
         start = lo if t0 is None else int(t0)
         stop = hi + 1 if t1 is None else int(t1)
+        if bin_ns <= 0:
+            raise RecordingError(f"bin_ns must be positive, got {bin_ns}")
         edges = np.arange(start, stop + bin_ns, bin_ns, dtype=np.int64)
-        idx = np.array([self._event_index(int(e)) for e in edges], np.int64)  # one lookup per bin edge, not per event
+        # one lookup per bin edge, not per event; the last bin ends at ``stop`` (events at t >= t1 are not counted)
+        idx = np.array([self._event_index(int(e)) for e in np.minimum(edges, stop)], np.int64)
         return edges[:-1], np.diff(idx)
 
     def points(self, t0: int | None = None, t1: int | None = None) -> LidarPoints:
