@@ -7,6 +7,24 @@ import sys
 import threading
 
 
+def load_engine(spec: str):
+    """``package.module:function`` -> the callable (an alternative calibration engine)."""
+    import importlib
+
+    from evlcal.service.errors import ServiceError
+
+    mod, _, func = spec.partition(":")
+    if not mod or not func:
+        raise ServiceError(f"--engine must be MODULE:FUNCTION, got {spec!r}")
+    try:
+        fn = getattr(importlib.import_module(mod), func)
+    except (ImportError, AttributeError) as exc:
+        raise ServiceError(f"--engine {spec!r}: {exc}") from None
+    if not callable(fn):
+        raise ServiceError(f"--engine {spec!r} is not callable")
+    return fn
+
+
 def run(args) -> int:
     from evlcal.clients.zenoh_config import config_from_args
     from evlcal.service.buffers import BufferLimits
@@ -26,8 +44,9 @@ def run(args) -> int:
         print(f"evlcal serve: ready, instance {node.instance}, serving {node.namespace}/"
               f"{{{','.join(node.rig_patterns)}}}, store {node.store.path}", file=sys.stderr, flush=True)
 
+    engine = load_engine(args.engine) if args.engine else None
     run_service(cfg, stop, ready=ready, namespace=args.namespace, rigs=args.rigs, store=args.store,
-                limits=limits, queue_bytes=int(args.queue_mb * 1024 ** 2),
+                limits=limits, engine=engine, queue_bytes=int(args.queue_mb * 1024 ** 2),
                 max_payload=int(args.max_packet_mb * 1024 ** 2), job_workers=args.jobs)
     print("evlcal serve: stopped", file=sys.stderr, flush=True)
     return 0
@@ -45,4 +64,6 @@ def register(sub) -> None:
     p.add_argument("--queue-mb", type=float, default=512.0, help="per-rig ingest queue limit in MiB")
     p.add_argument("--max-packet-mb", type=float, default=64.0, help="largest accepted packet payload in MiB")
     p.add_argument("--jobs", type=int, default=1, help="calibrations run at once")
+    p.add_argument("--engine", metavar="MODULE:FUNCTION",
+                   help="calibration engine (default: evlcal.service.calibrator.calibrate)")
     p.set_defaults(func=run)

@@ -1,0 +1,188 @@
+"""Replay and the service across processes: a zenoh router process, an ``evlcal serve`` process
+and client processes, all on 127.0.0.1 (free ports, multicast off, everything closed in finally)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from evlcal.clients.replay import parse_rate
+from evlcal.clients.sdk import Rig
+from evlcal.clients.zenoh_config import loopback_config
+from evlcal.service.errors import ServiceError
+from evlcal.service.io import write_native
+
+from zenoh_helpers import digest, free_port, make_recording, wait_until
+
+TESTS = Path(__file__).parent
+PY = sys.executable
+EVLCAL = [PY, "-m", "evlcal.clients.cli"]
+
+
+def _env():
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(TESTS), env.get("PYTHONPATH", "")])
+    return env
+
+
+class Procs:
+    """Started subprocesses, their stderr in files; all stopped in ``close()``."""
+
+    def __init__(self, tmp: Path):
+        self.tmp = tmp
+        self.procs: list[tuple[subprocess.Popen, Path]] = []
+
+    def start(self, name: str, argv: list[str], ready: str | None = None, timeout: float = 30.0):
+        err = self.tmp / f"{name}.stderr"
+        out = self.tmp / f"{name}.stdout"
+        p = subprocess.Popen(argv, stdout=open(out, "wb"), stderr=open(err, "wb"), env=_env(), cwd=self.tmp)
+        self.procs.append((p, err))
+        if ready:
+            def is_ready():
+                if p.poll() is not None:
+                    raise AssertionError(f"{name} exited {p.returncode}: {err.read_text()[-2000:]}")
+                return ready in err.read_text()
+            wait_until(is_ready, timeout)
+        return p
+
+    def close(self) -> None:
+        for p, _ in reversed(self.procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p, _ in reversed(self.procs):
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+
+
+def _config(path: Path, mode: str, connect: str) -> Path:
+    path.write_text(textwrap.dedent(f"""\
+        // zenoh config of a test process: {mode} through the test router, loopback only
+        {{
+          mode: "{mode}",
+          connect: {{ endpoints: ["{connect}"] }},
+          scouting: {{ multicast: {{ enabled: false }} }},
+        }}
+        """))
+    return path
+
+
+STREAMER = r"""
+import sys, time, numpy as np
+from evlcal.clients.sdk import Rig
+from evlcal.clients.zenoh_config import make_config, open_session
+from evlcal.service.recording import EventArray
+from zenoh_helpers import CAMERA
+session = open_session(make_config(sys.argv[1]))
+try:
+    rig = Rig(session, sys.argv[2])
+    rig.wait_for_service(20)
+    rig.send_camera_info(CAMERA)
+    t = 1_000_000_000
+    x = (np.arange(10_000) % 346).astype(np.uint16)
+    y = (np.arange(10_000) % 260).astype(np.uint16)
+    p = np.ones(10_000, np.int8)
+    for k in range(100_000):
+        rig.send_events(EventArray(x, y, t + np.arange(10_000) * 100, p))
+        t += 1_000_000
+        if k == 5:
+            print("streaming", file=sys.stderr, flush=True)
+        time.sleep(0.002)
+finally:
+    session.close()
+"""
+
+
+def test_parse_rate():
+    assert parse_rate("max") is None and parse_rate("MAX") is None and parse_rate("2.5") == 2.5
+    for bad in ("fast", "0", "-1", "nan"):
+        with pytest.raises(ServiceError, match="--rate"):
+            parse_rate(bad)
+
+
+def test_service_and_clients_in_separate_processes_through_a_router(tmp_path):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    rec = make_recording(seed=21, seconds=1.0, rate=300_000)
+    write_native(tmp_path / "rec.h5", rec)
+    svc_cfg = _config(tmp_path / "service.json5", "client", endpoint)
+    cli_cfg = _config(tmp_path / "client.json5", "client", endpoint)
+    procs = Procs(tmp_path)
+    session = None
+    try:
+        procs.start("router", EVLCAL + ["router", "--listen", endpoint, "--config",
+                                        str(_router_config(tmp_path, endpoint))], ready="ready")
+        service = procs.start("serve", EVLCAL + ["serve", "--config", str(svc_cfg), "--store",
+                                                 str(tmp_path / "svc.sqlite"), "--engine",
+                                                 "zenoh_helpers:digest_engine"], ready="ready")
+        session = zenoh.open(loopback_config(mode="client", connect=[endpoint]))
+        rig = Rig(session, "cam0", timeout=5.0)
+        rig.wait_for_service(20)
+
+        # 1. a client process streams and vanishes (SIGKILL) mid-stream: the service carries on
+        streamer = procs.start("streamer", [PY, "-c", STREAMER, str(cli_cfg), "dying"], ready="streaming")
+        dying = Rig(session, "dying", timeout=5.0)
+        wait_until(lambda: dying.status()["buffer"]["accepted"]["events"] >= 100_000, 20)
+        streamer.kill()
+        streamer.wait(5)
+        time.sleep(0.3)
+        st = dying.status()
+        assert st["rejected"] == {} and st["buffer"]["events"]["count"] % 10_000 == 0  # whole packets only
+        n_kept = st["buffer"]["events"]["count"]
+        assert n_kept >= 100_000 and dying.status()["buffer"]["events"]["count"] == n_kept
+        assert service.poll() is None
+
+        # 2. `evlcal replay` in its own process at max speed: everything arrives, the served
+        #    calibration sees exactly the recording (what the offline engine sees on the same file)
+        rp = subprocess.run(EVLCAL + ["replay", str(tmp_path / "rec.h5"), "--rig", "cam0", "--rate", "max",
+                                      "--quiet", "--config", str(cli_cfg)],
+                            capture_output=True, text=True, timeout=60, env=_env())
+        assert rp.returncode == 0, rp.stderr
+        sent = json.loads(rp.stdout.strip().splitlines()[-1])
+        assert sent["events"] == rec.event_count and sent["scans"] == rec.scan_count
+        wait_until(lambda: rig.status()["buffer"]["accepted"]["events"] >= rec.event_count, 20)
+        res = rig.calibrate(progress=False, timeout=30)
+        from evlcal.service.io import open_recording
+
+        offline = digest(open_recording(tmp_path / "rec.h5"))
+        assert res.result == {**offline, "params": res.result["params"]}
+        assert rig.status()["rejected"] == {}
+
+        # 3. the service stops cleanly on SIGTERM and a new process serves the same history
+        service.send_signal(signal.SIGTERM)
+        assert service.wait(15) == 0
+        procs.start("serve2", EVLCAL + ["serve", "--config", str(svc_cfg), "--store", str(tmp_path / "svc.sqlite")],
+                    ready="ready")
+        rig.wait_for_service(20)
+        assert [h["job_id"] for h in rig.history()] == [res.job_id]
+        assert rig.result().result == res.result
+    finally:
+        if session is not None:
+            session.close()
+        procs.close()
+
+
+def test_cli_reports_bad_input_in_one_line(tmp_path):
+    r = subprocess.run(EVLCAL + ["replay", str(tmp_path / "missing.h5"), "--rig", "x", "--rate", "fast"],
+                       capture_output=True, text=True, timeout=60, env=_env())
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--rate" in r.stderr and "'fast'" in r.stderr
+    r = subprocess.run(EVLCAL + ["serve", "--rigs", "a/b"], capture_output=True, text=True, timeout=60,
+                       env=_env(), cwd=tmp_path)
+    assert r.returncode == 2 and "--rigs pattern 'a/b'" in r.stderr and r.stderr.count("\n") == 1
+
+
+def _router_config(tmp: Path, endpoint: str) -> Path:
+    path = tmp / "router.json5"
+    path.write_text('{ mode: "router", scouting: { multicast: { enabled: false } } }\n')
+    return path
