@@ -31,16 +31,22 @@ included), ``I_X = inv(Cov_X)``; when the system is singular (no prior on X and 
 the data does not see) it is the Schur complement on X of the dense Hessian
 (:func:`x_information`).  It is expressed in the CAMERA frame: the right perturbation
 ``X Exp([w, v])`` rotates about the camera axes and moves the camera centre along them.
-To compare rotations with translations it is scaled, ``S I_X S`` with
-``S = diag(1, 1, 1, l, l, l)`` and ``l`` the median camera depth of the edge points (a
-translation ``v`` shifts pixels by about ``f v / l``, a rotation ``w`` by ``f w``), so the
-eigenvalues are in pixel-equivalent rad^-2.  An eigen-direction is WEAK when its standard
-deviation ``1/sqrt(lambda)`` exceeds ``max_weak_std`` (default 0.0175: 1 deg, or 1.75 % of
-the depth) or ``lambda_max / lambda > max_condition`` (default 1e4: 100x weaker than the best
-direction); any weak direction makes the scene ``ill_conditioned``.  Weak directions are
-named in words ("translation along camera y", or a weighted mix).  When the information is
-singular GTSAM's Marginals fails; the covariance is then the inverse of the information
-with its eigenvalues floored at ``1e-12 * lambda_max`` (huge, honest variances).
+Two rules name WEAK directions; any weak direction makes the scene ``ill_conditioned``:
+
+* geometry (scale-free): to compare rotations with translations the information is scaled,
+  ``S I_X S`` with ``S = diag(1, 1, 1, l, l, l)`` and ``l`` the median camera depth of the
+  edge points (a translation ``v`` shifts pixels by about ``f v / l``, a rotation ``w`` by
+  ``f w``); an eigen-direction is weak when ``lambda_max / lambda > max_condition``
+  (default 1e4: its std is 100x that of the best-constrained direction), whatever the
+  amount of data;
+* uncertainty (absolute): in tolerance units ``D^-1 Cov_X D^-1`` with ``D = diag(1 deg x3,
+  0.1 m x3)`` (``max_std_rotation_deg``, ``max_std_translation_m``), an eigen-direction whose
+  std exceeds 1 is weak: the data do not pin X down to 1 deg / 10 cm along it.
+
+Weak directions are named in words in the camera frame ("translation along camera y", or a
+weighted mix of the axes) with their 1-sigma size in degrees and metres.  When the
+information is singular GTSAM's Marginals fails; the covariance is then the inverse of the
+information with its eigenvalues floored at ``1e-12 * lambda_max`` (huge, honest variances).
 
 Weak prior on X: by default both modes add a prior at the start value of X with sigmas
 ``x_prior_sigmas = (0.5 rad, 1.0 m)`` (information 4 rad^-2 and 1 m^-2, some 1e6 below what
@@ -114,7 +120,8 @@ class Window:
     """One event window's inputs to the graph.
 
     index: k (>= 0), used in the keys.  t_ns: window time, int64 ns.
-    points (N,3) m in lidar0; centroids (N,2), normals (N,2) in undistorted pixels.
+    points (N,3) m in lidar0; centroids (N,2), normals (N,2) in undistorted pixels
+    (N = 0 is allowed: the window then only carries its pose prior and rotation factors).
     lidar_pose: 4x4 or Pose3 ``T_lidar0_lidark`` (GICP; also the initial value).
     lidar_information: 6x6 [rot, trans] information of lidar_pose, or None = hold L_k fixed.
     omega: (3,) rad/s camera body angular velocity, or None; omega_information: its 3x3.
@@ -168,20 +175,26 @@ class GraphOptions:
     relative_error_tol: float = 1e-10
     absolute_error_tol: float = 1e-12
     max_condition: float = 1e4
-    max_weak_std: float = 0.0175
+    max_std_rotation_deg: float = 1.0
+    max_std_translation_m: float = 0.1
     length_scale_m: float | None = None
     x_prior_sigmas: tuple | None = (0.5, 1.0)
 
 
 @dataclass
 class WeakDirection:
-    """A poorly constrained direction of X: ``vector`` is unit in scaled coordinates
-    [rad, rad, rad, m/l, m/l, m/l] (camera frame), ``std`` its scaled standard deviation."""
+    """A poorly constrained direction of X (camera frame).
+
+    ``reason``: "geometry" (condition rule) or "uncertainty" (tolerance rule).  ``vector``:
+    unit eigenvector in that rule's scaled coordinates, ``std`` the standard deviation in
+    them; ``rotation_deg`` / ``translation_m``: how far 1 sigma along it moves X."""
 
     name: str
-    eigenvalue: float
+    reason: str
     std: float
     vector: np.ndarray
+    rotation_deg: float
+    translation_m: float
 
 
 @dataclass
@@ -198,13 +211,15 @@ class ObservabilityReport:
     std_rotation_deg: np.ndarray
     std_translation_m: np.ndarray
     max_condition: float
-    max_weak_std: float
+    max_std_rotation_deg: float
+    max_std_translation_m: float
 
     def summary(self) -> str:
         """One line: status and the weak directions in words."""
         if not self.ill_conditioned:
             return f"well conditioned (condition {self.condition_number:.3g})"
-        names = "; ".join(f"{w.name} (std {w.std:.3g})" for w in self.weak_directions)
+        names = "; ".join(f"{w.name} (1 sigma: {w.rotation_deg:.3g} deg, {w.translation_m:.3g} m)"
+                          for w in self.weak_directions)
         return f"ill_conditioned (condition {self.condition_number:.3g}): weak {names}"
 
     def to_dict(self) -> dict:
@@ -216,13 +231,15 @@ class ObservabilityReport:
             "eigenvalues": [float(v) for v in self.eigenvalues],
             "eigenvectors": self.eigenvectors.tolist(),
             "weak_directions": [
-                {"name": w.name, "eigenvalue": float(w.eigenvalue), "std": float(w.std), "vector": w.vector.tolist()}
+                {"name": w.name, "reason": w.reason, "std": float(w.std), "vector": w.vector.tolist(),
+                 "rotation_deg": float(w.rotation_deg), "translation_m": float(w.translation_m)}
                 for w in self.weak_directions
             ],
             "std_rotation_deg": [float(v) for v in self.std_rotation_deg],
             "std_translation_m": [float(v) for v in self.std_translation_m],
             "max_condition": float(self.max_condition),
-            "max_weak_std": float(self.max_weak_std),
+            "max_std_rotation_deg": float(self.max_std_rotation_deg),
+            "max_std_translation_m": float(self.max_std_translation_m),
         }
 
 
@@ -249,6 +266,38 @@ class GraphSolution:
     freeze: str | None = None
     stages: list = field(default_factory=list)
     values: gtsam.Values | None = None
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary of X: pose, covariance, per-axis stds, status ("ok" or
+        "ill_conditioned"), reprojection statistics (``ppre_px``) and the observability report."""
+        q = self.X.rotation().toQuaternion()
+        sd = np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
+        r = self.reprojection
+
+        def num(v):
+            return float(v) if np.isfinite(v) else None
+
+        return {
+            "T_lidar_camera": self.T_lidar_camera.tolist(),
+            "quaternion_wxyz": [q.w(), q.x(), q.y(), q.z()],
+            "translation_m": [float(v) for v in self.X.translation()],
+            "covariance": self.covariance.tolist(),
+            "covariance_from_marginals": bool(self.covariance_from_marginals),
+            "std_rotation_deg": [float(v) for v in np.degrees(sd[:3])],
+            "std_translation_m": [float(v) for v in sd[3:]],
+            "status": "ill_conditioned" if self.observability.ill_conditioned else "ok",
+            "ppre_px": num(r.ppre_px),
+            "reprojection": {"n_points": r.n_points, "n_behind": r.n_behind, "ppre_px": num(r.ppre_px),
+                             "median_px": num(r.median_px), "rmse_px": num(r.rmse_px), "p90_px": num(r.p90_px)},
+            "observability": self.observability.to_dict(),
+            "windows_used": len(self.lidar_poses),
+            "windows_with_edges": len(self.residuals),
+            "error_initial": num(self.error_initial),
+            "error_final": num(self.error_final),
+            "iterations": int(self.iterations),
+            "freeze": self.freeze,
+            "stages": [s[0] for s in self.stages],
+        }
 
 
 def pose_prior_factor(key: int, pose, information) -> gtsam.PriorFactorPose3:
@@ -335,31 +384,52 @@ def describe_direction(vector, min_share: float = 0.1) -> str:
     return out
 
 
-def observability_report(information, covariance, length_scale_m: float,
-                         max_condition: float = 1e4, max_weak_std: float = 0.0175) -> ObservabilityReport:
-    """Eigen-analysis of the 6x6 information of X (rule in the module docstring)."""
+def observability_report(information, covariance, length_scale_m: float, max_condition: float = 1e4,
+                         max_std_rotation_deg: float = 1.0, max_std_translation_m: float = 0.1) -> ObservabilityReport:
+    """Eigen-analysis of the 6x6 information and covariance of X (rules in the module docstring)."""
     info = as_array("information", information, (6, 6))
     cov = as_array("covariance", covariance, (6, 6))
     ell = float(length_scale_m)
     if not np.isfinite(ell) or ell <= 0:
         raise FactorInputError(f"length_scale_m: must be a positive number, got {length_scale_m}")
-    S = np.diag([1.0, 1.0, 1.0, ell, ell, ell])
-    scaled = S @ info @ S
-    lam, vec = np.linalg.eigh(0.5 * (scaled + scaled.T))
-    lmax = float(lam[-1])
-    lmin = float(lam[0])
-    cond = lmax / lmin if lmin > 0 else float("inf")
+    for name, val in (("max_condition", max_condition), ("max_std_rotation_deg", max_std_rotation_deg),
+                      ("max_std_translation_m", max_std_translation_m)):
+        if not np.isfinite(val) or val <= 0:
+            raise FactorInputError(f"{name}: must be a positive number, got {val}")
+
+    def moved(scale: np.ndarray, u: np.ndarray, std: float):
+        xi = scale * u * std
+        return float(np.degrees(np.linalg.norm(xi[:3]))), float(np.linalg.norm(xi[3:]))
+
     weak = []
+    S = np.array([1.0, 1.0, 1.0, ell, ell, ell])
+    scaled = S[:, None] * info * S[None, :]
+    lam, vec = np.linalg.eigh(0.5 * (scaled + scaled.T))
+    lmax, lmin = float(lam[-1]), float(lam[0])
+    cond = lmax / lmin if lmin > 0 else float("inf")
     for j in range(6):
         lj = float(lam[j])
-        std = 1.0 / np.sqrt(lj) if lj > 0 else float("inf")
-        if lj <= 0 or std > max_weak_std or lmax > max_condition * lj:
-            weak.append(WeakDirection(describe_direction(vec[:, j]), lj, float(std), vec[:, j].copy()))
+        if lj <= 0 or lmax > max_condition * lj:
+            std = 1.0 / np.sqrt(max(lj, 1e-300))
+            weak.append(WeakDirection(describe_direction(vec[:, j]), "geometry", float(std), vec[:, j].copy(),
+                                      *moved(S, vec[:, j], std)))
+    D = np.array([np.radians(max_std_rotation_deg)] * 3 + [float(max_std_translation_m)] * 3)
+    cs = cov / D[:, None] / D[None, :]
+    mu, w = np.linalg.eigh(0.5 * (cs + cs.T))
+    names = {x.name for x in weak}
+    for j in range(5, -1, -1):
+        if mu[j] > 1.0:
+            name = describe_direction(w[:, j])
+            if name not in names:
+                std = float(np.sqrt(mu[j]))
+                weak.append(WeakDirection(name, "uncertainty", std, w[:, j].copy(), *moved(D, w[:, j], std)))
+                names.add(name)
     sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     return ObservabilityReport(
         information=info, length_scale_m=ell, eigenvalues=lam, eigenvectors=vec, condition_number=cond,
         weak_directions=weak, ill_conditioned=bool(weak), std_rotation_deg=np.degrees(sd[:3]),
-        std_translation_m=sd[3:], max_condition=float(max_condition), max_weak_std=float(max_weak_std))
+        std_translation_m=sd[3:], max_condition=float(max_condition),
+        max_std_rotation_deg=float(max_std_rotation_deg), max_std_translation_m=float(max_std_translation_m))
 
 
 def _floored_inverse(info: np.ndarray) -> np.ndarray:
@@ -383,10 +453,11 @@ class _WindowBuilder:
                                  min_depth_m=o.min_depth_m, lidar_pose=w.lidar_pose)
 
     def window_factors(self, w: Window, prev: Window | None, X0: gtsam.Pose3):
-        """(factor list, edge factor, {key: initial value}) for window ``w``."""
+        """(factor list, edge factor or None, {key: initial value}) for window ``w``; the edge
+        factor comes first in the list, and is absent for a window without associations."""
         o = self.options
-        edge = self.edge_factor(w)
-        factors = [edge.factor]
+        edge = self.edge_factor(w) if len(w.points) else None
+        factors = [] if edge is None else [edge.factor]
         init = {}
         if w.lidar_information is not None:
             factors.append(pose_prior_factor(lidar_key(w.index), w.lidar_pose, w.lidar_information))
@@ -458,7 +529,8 @@ class CalibrationGraph:
             for f in factors:
                 graph.add(f)
             init.update(wi)
-            edges[w.index] = edge
+            if edge is not None:
+                edges[w.index] = edge
             if w.omega is not None:
                 prev = w
         if freeze is not None:
@@ -531,7 +603,7 @@ def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations) ->
     cov, info, from_marg = _x_marginals(graph, result)
     dz = np.concatenate(depths) if depths else np.zeros(0)
     ell = o.length_scale_m if o.length_scale_m is not None else (float(np.median(dz)) if dz.size else 1.0)
-    obs = observability_report(info, cov, ell, o.max_condition, o.max_weak_std)
+    obs = observability_report(info, cov, ell, o.max_condition, o.max_std_rotation_deg, o.max_std_translation_m)
     lidar_poses = {w.index: (result.atPose3(lidar_key(w.index)).matrix() if result.exists(lidar_key(w.index))
                              else w.lidar_pose.matrix()) for w in windows.values()}
     cam = {w.index: result.atRot3(rotation_key(w.index)).matrix()
@@ -597,8 +669,9 @@ class IncrementalCalibrationGraph:
         init.update(wi)
         res = self.isam.update(graph, _values_from(init))
         self._started = True
-        self._edge_index[window.index] = int(res.getNewFactorsIndices()[first_edge_pos])
-        self._edges[window.index] = edge
+        if edge is not None:
+            self._edge_index[window.index] = int(res.getNewFactorsIndices()[first_edge_pos])
+            self._edges[window.index] = edge
         self.windows[window.index] = window
         self._last_t = window.t_ns
         if window.omega is not None:
@@ -612,12 +685,16 @@ class IncrementalCalibrationGraph:
         w = self.windows[index]
         nw = Window(w.index, w.t_ns, points, centroids, normals, w.lidar_pose, w.lidar_information,
                     w.omega, w.omega_information, w.camera_rotation)
-        edge = self._builder.edge_factor(nw)
         graph = gtsam.NonlinearFactorGraph()
-        graph.add(edge.factor)
-        res = self.isam.update(graph, gtsam.Values(), [self._edge_index[index]])
-        self._edge_index[index] = int(res.getNewFactorsIndices()[0])
-        self._edges[index] = edge
+        edge = self._builder.edge_factor(nw) if len(nw.points) else None
+        if edge is not None:
+            graph.add(edge.factor)
+        remove = [self._edge_index.pop(index)] if index in self._edge_index else []
+        res = self.isam.update(graph, gtsam.Values(), remove)
+        self._edges.pop(index, None)
+        if edge is not None:
+            self._edge_index[index] = int(res.getNewFactorsIndices()[0])
+            self._edges[index] = edge
         self.windows[index] = nw
         self.update(self.extra_updates)
 

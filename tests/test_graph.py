@@ -17,6 +17,7 @@ from evlcal.factors import (
     Window,
     describe_direction,
     lidar_key,
+    observability_report,
     rotation_key,
     x_information,
 )
@@ -159,6 +160,34 @@ def test_degenerate_without_prior_falls_back_to_dense_information():
     assert np.all(np.linalg.eigvalsh(sol.covariance) > 0)
 
 
+def test_observability_rules_on_constructed_information():
+    # geometry rule: one direction 1e5 times weaker than the rest (length scale 1 m)
+    info = np.diag([1e6] * 5 + [10.0])
+    rep = observability_report(info, np.linalg.inv(info), 1.0)
+    assert rep.ill_conditioned and rep.condition_number == pytest.approx(1e5)
+    assert [(w.name, w.reason) for w in rep.weak_directions] == [("translation along camera z", "geometry")]
+    assert rep.weak_directions[0].translation_m == pytest.approx(10.0**-0.5)
+    assert rep.weak_directions[0].rotation_deg == pytest.approx(0.0, abs=1e-9)
+    # a milder 1e3 condition is not weak by geometry, but the 0.32 m std along camera z
+    # still trips the absolute tolerance (0.1 m)
+    info = np.diag([1e4] * 5 + [10.0])
+    rep = observability_report(info, np.linalg.inv(info), 1.0)
+    assert [(w.name, w.reason) for w in rep.weak_directions] == [("translation along camera z", "uncertainty")]
+    # uncertainty rule only: isotropic but 1.7 deg rotation std, 3 cm translation std
+    sr, st = np.radians(1.7), 0.03
+    cov = np.diag([sr**2] * 3 + [st**2] * 3)
+    rep = observability_report(np.linalg.inv(cov), cov, 1.0)
+    assert rep.condition_number < 10
+    assert sorted(w.name for w in rep.weak_directions if w.reason == "uncertainty") == [
+        "rotation about camera x", "rotation about camera y", "rotation about camera z"]
+    assert all(w.rotation_deg == pytest.approx(1.7) for w in rep.weak_directions)
+    np.testing.assert_allclose(rep.std_rotation_deg, 1.7)
+    np.testing.assert_allclose(rep.std_translation_m, 0.03)
+    # comfortably constrained: nothing weak
+    cov = np.diag([np.radians(0.05) ** 2] * 3 + [0.005**2] * 3)
+    assert not observability_report(np.linalg.inv(cov), cov, 5.0).ill_conditioned
+
+
 def test_describe_direction_words():
     assert describe_direction([0, 0, 0, 0, -1, 0]) == "translation along camera y"
     assert describe_direction([0.8, 0, 0, 0, 0.6, 0]) == "0.80 rotation about camera x + 0.60 translation along camera y"
@@ -197,3 +226,40 @@ def test_fixed_lidar_poses_without_information():
     assert not values.exists(lidar_key(0)) and values.exists(rotation_key(0)) and values.exists(X_KEY)
     e_rot, e_tr, _ = pose_error(scene.X, sol.X)
     assert e_rot < 0.05 and e_tr < 0.005, (e_rot, e_tr)
+
+
+def test_windows_without_associations_and_json_summary():
+    import json
+
+    scene = make_scene(12, n_windows=6)
+    empty = scene.windows[2]
+    g = CalibrationGraph(INTR, GraphOptions(sigma_px=0.5))
+    for w in scene.windows:
+        if w.index == 2:
+            w = Window(2, w.t_ns, np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), w.lidar_pose,
+                       w.lidar_information, w.omega, w.omega_information)
+        g.add_window(w)
+    X0 = perturb(scene.X, np.random.default_rng(12), 2.0, 0.05)
+    sol = g.solve(X0)
+    assert 2 not in sol.residuals and 2 in sol.lidar_poses and 2 in sol.camera_rotations
+    e_rot, e_tr, _ = pose_error(scene.X, sol.X)
+    assert e_rot < 0.05 and e_tr < 0.005
+    d = json.loads(json.dumps(sol.to_dict()))
+    np.testing.assert_allclose(np.array(d["T_lidar_camera"]), sol.T_lidar_camera)
+    q = np.array(d["quaternion_wxyz"])
+    assert abs(np.linalg.norm(q) - 1) < 1e-12
+    np.testing.assert_allclose(gtsam.Rot3.Quaternion(*q).matrix(), sol.T_lidar_camera[:3, :3], atol=1e-12)
+    assert d["status"] == "ok" and d["windows_used"] == 6 and d["windows_with_edges"] == 5
+    assert d["ppre_px"] == pytest.approx(sol.reprojection.ppre_px)
+    # incremental: a window first added without rows, then given its association
+    inc = IncrementalCalibrationGraph(INTR, X0, GraphOptions(sigma_px=0.5))
+    for w in scene.windows:
+        if w.index == 2:
+            w = Window(2, w.t_ns, np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), w.lidar_pose,
+                       w.lidar_information, w.omega, w.omega_information)
+        inc.add_window(w)
+    inc.replace_association(2, empty.points, empty.centroids, empty.normals)
+    inc.update(3)
+    full = _graph(scene).solve(X0)
+    d_rot, d_tr, _ = pose_error(full.X, inc.estimate())
+    assert d_rot < 1e-3 and d_tr < 1e-4, (d_rot, d_tr)
