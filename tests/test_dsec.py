@@ -356,6 +356,7 @@ def test_m3ed_layout(tmp_path):
         _check_equal(rec.events(t0, t0 + 77_000_000), x[m], y[m], t[m], p[m])
     r = DsecRecording(path, group="prophesee/right")
     assert r.camera.fx == 1040.5 and r.event_count == 30_000
+    assert open_recording(path, events_topic="/prophesee/right").event_count == 30_000
     _check_equal(r.events(), *_truth(*right, t_offset=0))
     # an explicit camera overrides the file's calibration
     assert DsecRecording(path, camera=CAM).camera == CAM

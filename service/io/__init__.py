@@ -51,7 +51,8 @@ def open_recording(path: str | Path, *, camera: CameraModel | str | Path | None 
 
     ``camera`` (a :class:`CameraModel` or a ROS ``camera_calibration`` / Kalibr YAML
     path) overrides or supplies the intrinsics; ``events_topic``/``lidar_topic``
-    override the topic auto-detection of bags.
+    override the topic auto-detection of bags; for a DSEC / M3ED HDF5 file ``events_topic``
+    names the events group (e.g. ``/prophesee/right``).
     """
     fmt = detect_format(path)
     cam = _load_camera(camera)
@@ -60,7 +61,7 @@ def open_recording(path: str | Path, *, camera: CameraModel | str | Path | None 
     if fmt == "dsec":
         from .dsec import DsecRecording
 
-        return DsecRecording(path, camera=cam)
+        return DsecRecording(path, camera=cam, group=events_topic)  # e.g. prophesee/right of an M3ED file
     from .rosbag import BagRecording
 
     return BagRecording(path, camera=cam, events_topic=events_topic, lidar_topic=lidar_topic)
