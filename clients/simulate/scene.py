@@ -1,0 +1,256 @@
+"""Scene geometry: one-sided textured rectangles (quads), rooms and boxes built from them.
+
+Frames and units: metres.  A scene is first built in a *room* frame (z up,
+floor at z = 0) by a preset, then moved into the simulator's *world* frame
+(the LiDAR frame during the static stage) with :meth:`Scene.transformed`.
+
+A :class:`Quad` is ``{o + s u + r v : 0 <= s <= a, 0 <= r <= b}`` with unit,
+orthogonal ``u, v``; its normal ``n = u x v`` points to the side it is seen
+from (inwards for room walls, outwards for box faces).  Each quad carries
+texture *patches*: polygons in its ``(s, r)`` coordinates with their own
+visible albedo and near-infrared (NIR) reflectivity.  Geometric edges
+(box edges, room corners) are kept as :class:`GeoEdge` records with the two
+quads that meet there, so the simulator can tell occluding from crease edges.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from evlcal.service.errors import SimulationError
+
+__all__ = ["Patch", "Quad", "GeoEdge", "Scene", "room_quads", "box_quads", "cast_rays"]
+
+
+@dataclass
+class Patch:
+    """A texture polygon on a quad: vertices (P,2) in the quad's (s, r) metres.
+
+    ``kind`` is ``"both"`` (albedo and NIR differ from the quad's base),
+    ``"albedo"`` (visible only to the camera, NIR equals the base) or ``"nir"``
+    (visible only to the LiDAR, albedo equals the base).
+    """
+
+    poly: np.ndarray
+    albedo: float
+    nir: float
+    kind: str
+
+
+@dataclass
+class Quad:
+    """One-sided textured rectangle (see module doc).  ``name`` is for humans."""
+
+    o: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    a: float
+    b: float
+    albedo: float
+    nir: float
+    name: str = ""
+    patches: list[Patch] = field(default_factory=list)
+    grain: float = 0.02  # relative amplitude of fine albedo texture (below the event threshold)
+
+    @property
+    def n(self) -> np.ndarray:
+        return np.cross(self.u, self.v)
+
+    def corners(self) -> np.ndarray:
+        o, u, v = self.o, self.u, self.v
+        return np.array([o, o + self.a * u, o + self.a * u + self.b * v, o + self.b * v])
+
+    def to_world(self, s: np.ndarray, r: np.ndarray) -> np.ndarray:
+        return self.o + np.asarray(s)[..., None] * self.u + np.asarray(r)[..., None] * self.v
+
+    def transformed(self, T: np.ndarray) -> "Quad":
+        R, t = T[:3, :3], T[:3, 3]
+        return Quad(R @ self.o + t, R @ self.u, R @ self.v, self.a, self.b, self.albedo, self.nir,
+                    self.name, self.patches, self.grain)
+
+    def describe(self) -> dict:
+        return {"name": self.name, "o": self.o.tolist(), "u": self.u.tolist(), "v": self.v.tolist(),
+                "a": float(self.a), "b": float(self.b), "albedo": float(self.albedo), "nir": float(self.nir)}
+
+
+@dataclass
+class GeoEdge:
+    """A geometric edge p0-p1 where quads ``qa`` and ``qb`` meet (indices into Scene.quads).
+
+    ``contact`` marks an edge where a box stands on another surface (always a crease).
+    """
+
+    p0: np.ndarray
+    p1: np.ndarray
+    qa: int
+    qb: int
+    contact: bool = False
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, np.float64)
+    return v / np.linalg.norm(v)
+
+
+def room_quads(size, albedo: dict, nir: dict) -> tuple[list[Quad], list[tuple[int, int, np.ndarray, np.ndarray]]]:
+    """Inward-facing floor, ceiling and four walls of ``[0,Lx]x[0,Ly]x[0,Lz]``.
+
+    Returns the quads (floor, ceiling, wall_x0, wall_x1, wall_y0, wall_y1) and the
+    12 corner edges as (ia, ib, p0, p1) with indices into that list.
+    """
+    Lx, Ly, Lz = (float(v) for v in size)
+    ex, ey, ez = np.eye(3)
+    q = [
+        Quad(np.zeros(3), ex, ey, Lx, Ly, albedo["floor"], nir["floor"], "floor"),
+        Quad(np.array([0, 0, Lz]), ey, ex, Ly, Lx, albedo["ceiling"], nir["ceiling"], "ceiling"),
+        Quad(np.zeros(3), ey, ez, Ly, Lz, albedo["wall"], nir["wall"], "wall_x0"),
+        Quad(np.array([Lx, Ly, 0]), -ey, ez, Ly, Lz, albedo["wall"], nir["wall"], "wall_x1"),
+        Quad(np.array([Lx, 0, 0]), -ex, ez, Lx, Lz, albedo["wall"], nir["wall"], "wall_y0"),
+        Quad(np.array([0, Ly, 0]), ex, ez, Lx, Lz, albedo["wall"], nir["wall"], "wall_y1"),
+    ]
+    P = lambda x, y, z: np.array([x, y, z], float)  # noqa: E731
+    edges = [
+        (0, 2, P(0, 0, 0), P(0, Ly, 0)), (0, 3, P(Lx, 0, 0), P(Lx, Ly, 0)),
+        (0, 4, P(0, 0, 0), P(Lx, 0, 0)), (0, 5, P(0, Ly, 0), P(Lx, Ly, 0)),
+        (1, 2, P(0, 0, Lz), P(0, Ly, Lz)), (1, 3, P(Lx, 0, Lz), P(Lx, Ly, Lz)),
+        (1, 4, P(0, 0, Lz), P(Lx, 0, Lz)), (1, 5, P(0, Ly, Lz), P(Lx, Ly, Lz)),
+        (2, 4, P(0, 0, 0), P(0, 0, Lz)), (2, 5, P(0, Ly, 0), P(0, Ly, Lz)),
+        (3, 4, P(Lx, 0, 0), P(Lx, 0, Lz)), (3, 5, P(Lx, Ly, 0), P(Lx, Ly, Lz)),
+    ]
+    return q, edges
+
+
+def box_quads(center, size, yaw: float, albedo: float, nir: float, name: str,
+              face_albedo: dict | None = None) -> tuple[list[Quad], list[tuple[int, int, np.ndarray, np.ndarray]]]:
+    """Outward-facing faces of a box (room frame, z up) and its 12 edges.
+
+    ``center`` is the box centre, ``size`` (dx, dy, dz), ``yaw`` the rotation about z (rad).
+    Faces are ordered +x, -x, +y, -y, +z (top), -z (bottom); edges as (ia, ib, p0, p1)
+    with face indices local to this list.  ``face_albedo`` may override per face name.
+    """
+    c = np.asarray(center, float)
+    hx, hy, hz = (0.5 * float(v) for v in size)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    ex = np.array([cy, sy, 0.0])
+    ey = np.array([-sy, cy, 0.0])
+    ez = np.array([0.0, 0.0, 1.0])
+    fa = face_albedo or {}
+    # (name, origin, u, v, a, b) with u x v = outward normal
+    spec = [
+        ("+x", c + hx * ex - hy * ey - hz * ez, ey, ez, 2 * hy, 2 * hz),
+        ("-x", c - hx * ex + hy * ey - hz * ez, -ey, ez, 2 * hy, 2 * hz),
+        ("+y", c + hy * ey + hx * ex - hz * ez, -ex, ez, 2 * hx, 2 * hz),
+        ("-y", c - hy * ey - hx * ex - hz * ez, ex, ez, 2 * hx, 2 * hz),
+        ("+z", c + hz * ez - hx * ex - hy * ey, ex, ey, 2 * hx, 2 * hy),
+        ("-z", c - hz * ez - hx * ex - hy * ey, ey, ex, 2 * hy, 2 * hx),
+    ]
+    quads = [Quad(o, u, v, a, b, fa.get(nm, albedo), nir, f"{name}{nm}") for nm, o, u, v, a, b in spec]
+    corner = lambda i, j, k: c + i * hx * ex + j * hy * ey + k * hz * ez  # noqa: E731
+    edges = []
+    # edges parallel to z: between an x face and a y face
+    for fi, i in ((0, 1), (1, -1)):
+        for fj, j in ((2, 1), (3, -1)):
+            edges.append((fi, fj, corner(i, j, -1), corner(i, j, 1)))
+    # edges parallel to x (between a y face and top/bottom) and to y (between an x face and top/bottom)
+    for fk, k in ((4, 1), (5, -1)):
+        for fj, j in ((2, 1), (3, -1)):
+            edges.append((fj, fk, corner(-1, j, k), corner(1, j, k)))
+        for fi, i in ((0, 1), (1, -1)):
+            edges.append((fi, fk, corner(i, -1, k), corner(i, 1, k)))
+    return quads, edges
+
+
+class Scene:
+    """Quads, geometric edges and point lights (room or world frame, metres).
+
+    ``lights`` is a list of ``(position (3,), power)``; ``ambient`` the
+    irradiance every surface gets regardless of lights (inter-reflections).
+    """
+
+    def __init__(self, name: str, quads: list[Quad], edges: list[GeoEdge], lights: list[tuple[np.ndarray, float]],
+                 ambient: float, frame: str = "room"):
+        if not quads:
+            raise SimulationError(f"scene {name!r} has no surfaces")
+        self.name = name
+        self.quads = quads
+        self.edges = edges
+        self.lights = lights
+        self.ambient = float(ambient)
+        self.frame = frame
+        self._pack()
+
+    def _pack(self) -> None:
+        self.O = np.array([q.o for q in self.quads])
+        self.U = np.array([q.u for q in self.quads])
+        self.V = np.array([q.v for q in self.quads])
+        self.N = np.cross(self.U, self.V)
+        self.A = np.array([q.a for q in self.quads])
+        self.B = np.array([q.b for q in self.quads])
+
+    def transformed(self, T: np.ndarray, frame: str) -> "Scene":
+        """The same scene with every coordinate mapped by ``T`` (4x4)."""
+        R, t = T[:3, :3], T[:3, 3]
+        quads = [q.transformed(T) for q in self.quads]
+        edges = [GeoEdge(R @ e.p0 + t, R @ e.p1 + t, e.qa, e.qb, e.contact) for e in self.edges]
+        lights = [(R @ p + t, w) for p, w in self.lights]
+        return Scene(self.name, quads, edges, lights, self.ambient, frame)
+
+    def add(self, quads: list[Quad], edges: list[tuple[int, int, np.ndarray, np.ndarray]],
+            contact_faces: tuple[int, ...] = ()) -> None:
+        """Append quads and their local edges (edges touching a face in ``contact_faces`` are contacts)."""
+        base = len(self.quads)
+        self.quads.extend(quads)
+        for ia, ib, p0, p1 in edges:
+            self.edges.append(GeoEdge(p0, p1, base + ia, base + ib, ia in contact_faces or ib in contact_faces))
+        self._pack()
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray, chunk: int = 32768):
+        """Cast rays; returns (t, quad index, s, r), t = inf / index -1 where nothing is hit.
+
+        ``origins`` (3,) or (M,3), ``dirs`` (M,3) (any length; t is in units of |dir|).
+        """
+        return cast_rays(self, origins, dirs, chunk)
+
+
+def cast_rays(scene: Scene, origins, dirs, chunk: int = 32768):
+    dirs = np.asarray(dirs, np.float64)
+    M = dirs.shape[0]
+    origins = np.asarray(origins, np.float64)
+    single = origins.ndim == 1
+    t_out = np.full(M, np.inf)
+    k_out = np.full(M, -1, np.int32)
+    s_out = np.zeros(M)
+    r_out = np.zeros(M)
+    NUV = np.concatenate([scene.N, scene.U, scene.V], axis=0).T  # (3, 3K)
+    K = len(scene.quads)
+    nO = np.einsum("kj,kj->k", scene.N, scene.O)
+    uO = np.einsum("kj,kj->k", scene.U, scene.O)
+    vO = np.einsum("kj,kj->k", scene.V, scene.O)
+    for i0 in range(0, M, chunk):
+        d = dirs[i0:i0 + chunk]
+        c = origins if single else origins[i0:i0 + chunk]
+        proj = d @ NUV
+        dn, du, dv = proj[:, :K], proj[:, K:2 * K], proj[:, 2 * K:]
+        if single:
+            cn, cu, cv = c @ scene.N.T, c @ scene.U.T, c @ scene.V.T
+        else:
+            cp = c @ NUV
+            cn, cu, cv = cp[:, :K], cp[:, K:2 * K], cp[:, 2 * K:]
+        num = nO - cn
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = num / dn
+        s = (cu - uO) + t * du
+        r = (cv - vO) + t * dv
+        ok = (dn < -1e-12) & (t > 1e-6) & (s >= 0) & (s <= scene.A) & (r >= 0) & (r <= scene.B)
+        t = np.where(ok, t, np.inf)
+        k = np.argmin(t, axis=1)
+        rows = np.arange(len(k))
+        tk = t[rows, k]
+        hit = np.isfinite(tk)
+        t_out[i0:i0 + chunk] = tk
+        k_out[i0:i0 + chunk] = np.where(hit, k, -1)
+        s_out[i0:i0 + chunk] = s[rows, k]
+        r_out[i0:i0 + chunk] = r[rows, k]
+    return t_out, k_out, s_out, r_out
