@@ -128,8 +128,13 @@ class _Ros1Storage:
                                      "msgdef": defs[key]})
 
     def close(self) -> None:
+        self._chunk = b""
+        self._chunk_pos = -1
         if self._mm is not None:
-            self._mm.close()
+            try:
+                self._mm.close()
+            except BufferError:  # a view is still alive (e.g. in a traceback); the GC unmaps it later
+                pass
             self._mm = None
         self._file.close()
         try:

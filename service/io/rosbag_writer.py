@@ -108,7 +108,7 @@ def _cloud_bytes(layout: str, pts, stamp: int, scan_no: int) -> tuple[np.ndarray
         arr["t"] = rel
         arr["reflectivity"] = np.clip(np.rint(pts.reflectivity), 0, 65535)
         arr["ring"] = _rings(xyz)
-        arr["range"] = np.rint(np.linalg.norm(xyz, axis=1) * 1000.0)
+        arr["range"] = np.rint(np.nan_to_num(np.linalg.norm(xyz, axis=1), posinf=0.0) * 1000.0)
     elif layout == "velodyne":
         arr["ring"] = _rings(xyz)
         arr["time"] = (rel / 1e9).astype(np.float32)
