@@ -125,7 +125,9 @@ class Window:
     lidar_pose: 4x4 or Pose3 ``T_lidar0_lidark`` (GICP; also the initial value).
     lidar_information: 6x6 [rot, trans] information of lidar_pose, or None = hold L_k fixed.
     omega: (3,) rad/s camera body angular velocity, or None; omega_information: its 3x3.
-    camera_rotation: optional 3x3 initial ``R_cam0_camk`` (default ``R_X^T R_L R_X``).
+    camera_rotation: optional 3x3 initial ``R_cam0_camk`` (default ``R_X^T R_L R_X``);
+    camera_rotation_information: optional 3x3 (rad^-2) making ``camera_rotation`` a prior on
+    R_k as well (e.g. ``R = I`` for the first window when the motion starts from rest).
     """
 
     index: int
@@ -138,6 +140,7 @@ class Window:
     omega: np.ndarray | None = None
     omega_information: np.ndarray | None = None
     camera_rotation: np.ndarray | None = None
+    camera_rotation_information: np.ndarray | None = None
 
     def __post_init__(self):
         if int(self.index) < 0:
@@ -158,6 +161,12 @@ class Window:
             self.omega_information = as_information(f"window {self.index} omega_information", self.omega_information, 3)
         if self.camera_rotation is not None:
             self.camera_rotation = as_rot3(f"window {self.index} camera_rotation", self.camera_rotation)
+        if self.camera_rotation_information is not None:
+            if self.camera_rotation is None or self.omega is None:
+                raise FactorInputError(f"window {self.index}: camera_rotation_information needs camera_rotation "
+                                       "and omega (R_k exists only for windows with an angular velocity)")
+            self.camera_rotation_information = as_information(
+                f"window {self.index} camera_rotation_information", self.camera_rotation_information, 3)
 
 
 @dataclass
@@ -472,6 +481,9 @@ class _WindowBuilder:
             key_l = None if w.lidar_information is None else lidar_key(w.index)
             factors.append(HandEyeFactor(X_KEY, key_l, rotation_key(w.index), sigma_rad=o.hand_eye_sigma_rad,
                                          lidar_pose=w.lidar_pose).factor)
+            if w.camera_rotation_information is not None:
+                factors.append(gtsam.PriorFactorRot3(rotation_key(w.index), w.camera_rotation,
+                                                     gtsam.noiseModel.Gaussian.Information(w.camera_rotation_information)))
             if prev is not None and prev.omega is not None:
                 dt = (w.t_ns - prev.t_ns) * 1e-9
                 if 0 < dt <= o.max_between_dt_s:
@@ -684,7 +696,7 @@ class IncrementalCalibrationGraph:
             raise FactorInputError(f"replace_association: no window with index {index}")
         w = self.windows[index]
         nw = Window(w.index, w.t_ns, points, centroids, normals, w.lidar_pose, w.lidar_information,
-                    w.omega, w.omega_information, w.camera_rotation)
+                    w.omega, w.omega_information, w.camera_rotation, w.camera_rotation_information)
         graph = gtsam.NonlinearFactorGraph()
         edge = self._builder.edge_factor(nw) if len(nw.points) else None
         if edge is not None:

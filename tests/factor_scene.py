@@ -44,7 +44,7 @@ def perturb(X: gtsam.Pose3, rng, rot_deg: float, trans_m: float) -> gtsam.Pose3:
 
 def make_scene(seed: int, n_windows: int = 10, n_lines: int = 30, pts_per_line: int = 12,
                noise_px: float = 0.5, outlier_frac: float = 0.05, parallel: bool = False,
-               yaw_only: bool = False) -> Scene:
+               yaw_only: bool = False, omega_sigma: float = OMEGA_SIGMA) -> Scene:
     rng = np.random.default_rng(seed)
     X = gtsam.Pose3(gtsam.Rot3(R_NOMINAL).compose(gtsam.Rot3.Expmap(np.radians(3.0) * rng.normal(size=3))),
                     np.array([0.05, -0.10, 0.08]) + 0.03 * rng.normal(size=3))
@@ -89,10 +89,10 @@ def make_scene(seed: int, n_windows: int = 10, n_lines: int = 30, pts_per_line: 
         eps[out] += rng.choice([-1.0, 1.0], out.sum()) * rng.uniform(10, 30, out.sum())
         c = u + rng.uniform(-3, 3, m)[:, None] * tau - eps[:, None] * nrm
         L_meas = L[k].retract(GICP_SIGMA * rng.normal(size=6))
-        w_meas = omegas[k] + OMEGA_SIGMA * rng.normal(size=3)
+        w_meas = omegas[k] + omega_sigma * rng.normal(size=3)
         windows.append(Window(index=k, t_ns=int(1e9 + k * dt * 1e9), points=P[ok], centroids=c, normals=nrm,
                               lidar_pose=L_meas.matrix(), lidar_information=lidar_info, omega=w_meas,
-                              omega_information=np.eye(3) * OMEGA_SIGMA**-2))
+                              omega_information=np.eye(3) * omega_sigma**-2))
     return Scene(X, L, R, windows)
 
 

@@ -263,3 +263,54 @@ def test_windows_without_associations_and_json_summary():
     full = _graph(scene).solve(X0)
     d_rot, d_tr, _ = pose_error(full.X, inc.estimate())
     assert d_rot < 1e-3 and d_tr < 1e-4, (d_rot, d_tr)
+
+
+def test_motion_alone_recovers_extrinsic_rotation_and_flags_translation():
+    # no edge rows at all: GICP rotations + CMax angular velocities through the hand-eye and
+    # between factors determine R_X (AX = XB); the translation is left to the weak prior
+    scene = make_scene(13, n_windows=10, omega_sigma=0.002)
+    g = CalibrationGraph(INTR, GraphOptions(sigma_px=0.5, hand_eye_sigma_rad=2e-4))
+    for w in scene.windows:
+        g.add_window(Window(w.index, w.t_ns, np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), w.lidar_pose,
+                            w.lidar_information, w.omega, w.omega_information))
+    X0 = perturb(scene.X, np.random.default_rng(13), 3.0, 0.05)
+    sol = g.solve(X0)
+    e_rot, _, xi = pose_error(scene.X, sol.X)
+    assert e_rot < 0.6, e_rot
+    assert np.all(sol.observability.std_rotation_deg < 0.4)
+    # consistent with its covariance (chi2(3) 99.9 % point: 16.3)
+    assert xi[:3] @ np.linalg.solve(sol.covariance[:3, :3], xi[:3]) < 16.3
+    np.testing.assert_allclose(sol.X.translation(), X0.translation(), atol=1e-6)
+    obs = sol.observability
+    assert obs.ill_conditioned
+    # the three translation directions (any basis of them: the weak prior is isotropic)
+    geo = [w for w in obs.weak_directions if w.reason == "geometry"]
+    assert len(geo) == 3 and all("rotation" not in w.name for w in geo), [w.name for w in geo]
+    assert np.linalg.matrix_rank(np.array([w.vector[3:] for w in geo]), tol=0.5) == 3
+    assert all(w.translation_m > 0.5 for w in geo)
+
+
+def test_camera_rotation_prior_anchors_the_rotation_chain():
+    # anchoring R_0 to cam0 (known here: the scene's truth) adds absolute hand-eye information
+    # and pins the chain's gauge
+    scene = make_scene(13, n_windows=10, omega_sigma=0.002)
+    X0 = perturb(scene.X, np.random.default_rng(13), 3.0, 0.05)
+    sols = []
+    for anchored in (False, True):
+        g = CalibrationGraph(INTR, GraphOptions(sigma_px=0.5, hand_eye_sigma_rad=2e-4))
+        for w in scene.windows:
+            extra = {}
+            if anchored and w.index == 0:
+                extra = dict(camera_rotation=scene.R[0].matrix(), camera_rotation_information=np.eye(3) * 1e-4**-2)
+            g.add_window(Window(w.index, w.t_ns, np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), w.lidar_pose,
+                                w.lidar_information, w.omega, w.omega_information, **extra))
+        sols.append(g.solve(X0))
+    free, anchored = sols
+    # (a modest gain here: R_0 is a 0.17 rad rotation, so it adds about one more axis pair)
+    assert np.trace(anchored.covariance[:3, :3]) < 0.9 * np.trace(free.covariance[:3, :3])
+    np.testing.assert_allclose(anchored.camera_rotations[0], scene.R[0].matrix(), atol=1e-3)
+    _, _, xi = pose_error(scene.X, anchored.X)
+    assert xi[:3] @ np.linalg.solve(anchored.covariance[:3, :3], xi[:3]) < 16.3
+    with pytest.raises(FactorInputError, match="camera_rotation_information needs"):
+        w = scene.windows[0]
+        Window(0, 0, w.points, w.centroids, w.normals, w.lidar_pose, camera_rotation_information=np.eye(3))
