@@ -77,6 +77,19 @@ def test_nees_over_seeds_is_consistent():
     assert max(rot_err) < 0.05, rot_err
 
 
+def test_nees_without_outliers_and_plain_loss_is_chi2_6():
+    # the Gaussian case: Marginals' covariance should match the spread of the estimate
+    nees = []
+    for seed in range(10, 26):
+        scene = make_scene(seed, n_windows=8, n_lines=25, pts_per_line=10, outlier_frac=0.0)
+        X0 = perturb(scene.X, np.random.default_rng(seed + 100), 2.0, 0.05)
+        sol = _graph(scene, loss="none").solve(X0)
+        _, _, xi = pose_error(scene.X, sol.X)
+        nees.append(float(xi @ np.linalg.solve(sol.covariance, xi)))
+    # mean of 16 chi2(6) draws: 6 +- 0.87 (1 sigma)
+    assert 4.0 < np.mean(nees) < 8.5, nees
+
+
 def test_outliers_matter_without_robust_loss():
     scene = make_scene(3, outlier_frac=0.15)
     X0 = perturb(scene.X, np.random.default_rng(3), 2.0, 0.05)
