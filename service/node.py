@@ -16,8 +16,9 @@ Key expressions (``<ns>`` = namespace, default ``evlcal``; ``<rig>`` = rig id), 
 ``<ns>/<rig>/estimate``     publisher    ``evlcal.estimate/1`` online estimates (iSAM2; not yet)
 ==========================  ===========  ==============================================
 
-Subscriber callbacks only copy the payload into a per-rig bounded queue (bytes),
-counting what overflows; a per-rig ingest thread decodes and buffers.
+Subscriber callbacks only copy the payload into a per-rig bounded queue (bytes); when it
+is full they wait a bounded time for room (so BLOCK publishers slow down instead of losing
+data), then drop and count; a per-rig ingest thread decodes and buffers.
 Calibrations run in worker threads; the queryable replies with the job id.
 Every bad input becomes a per-rig counter, a line in ``status.last_errors`` and,
 for queries, a ``reply_err`` carrying an ``evlcal.error/1`` document.
@@ -118,13 +119,16 @@ class ServiceNode:
 
     ``rigs``: comma-separated globs of the rig ids served.  ``store``: a :class:`Store` or a
     path to its SQLite file.  ``engine``: see :data:`Engine`.  ``queue_bytes``: per-rig ingest
-    queue bound.  ``max_payload``: largest accepted packet payload (bytes).
+    queue bound; when it is full a subscriber callback waits up to ``queue_wait_s`` for room
+    (back-pressure on BLOCK publishers) before dropping the packet as ``queue_overflow``.
+    ``max_payload``: largest accepted packet payload (bytes).
     """
 
     def __init__(self, session: zenoh.Session, *, namespace: str = "evlcal", rigs: str = "*",
                  store: Store | str | Path = ":memory:", engine: Engine | None = None,
                  limits: BufferLimits | None = None, queue_bytes: int = 512 * 1024 ** 2,
-                 max_payload: int = 64 * 1024 ** 2, job_workers: int = 1, max_rigs: int = 64):
+                 max_payload: int = 64 * 1024 ** 2, job_workers: int = 1, max_rigs: int = 64,
+                 queue_wait_s: float = 2.0):
         ns = str(namespace).strip("/")
         if not ns or any(c in ns for c in "*$?#"):
             raise ServiceError(f"namespace {namespace!r} must be a plain key expression without wildcards")
@@ -137,6 +141,7 @@ class ServiceNode:
         self.engine = engine or default_engine
         self.limits = limits or BufferLimits()
         self.queue_bytes = int(queue_bytes)
+        self.queue_wait_s = float(queue_wait_s)
         self.max_payload = int(max_payload)
         self.max_rigs = int(max_rigs)
         self.instance = uuid.uuid4().hex[:12]
@@ -263,14 +268,21 @@ class ServiceNode:
                                     f"{self.max_payload + wire.HEADER_SIZE} bytes")
             return
         data = sample.payload.to_bytes()
+        overflow = False
         with rig.cond:
-            if rig.queued + size > rig.queue_bytes:
-                overflow = True
-            else:
-                overflow = False
+            # a full queue holds the sender back (zenoh's receive path waits, BLOCK publishers wait
+            # with it) for at most queue_wait_s, then the packet is dropped and counted
+            deadline = time.monotonic() + self.queue_wait_s
+            while rig.queued + size > rig.queue_bytes:
+                left = deadline - time.monotonic()
+                if size > rig.queue_bytes or left <= 0 or self._stop.is_set():
+                    overflow = True
+                    break
+                rig.cond.wait(left)
+            if not overflow:
                 rig.queue.append((stream, data))
                 rig.queued += size
-                rig.cond.notify()
+                rig.cond.notify_all()
         if overflow:
             rig.reject("queue_overflow", f"{stream} packet of {size} bytes dropped: ingest queue full "
                                          f"({rig.queued} of {rig.queue_bytes} bytes)")
@@ -284,6 +296,7 @@ class ServiceNode:
                     return
                 stream, data = rig.queue.popleft()
                 rig.queued -= len(data)
+                rig.cond.notify_all()  # room for a waiting subscriber callback
             try:
                 self._ingest(rig, stream, data)
             except EvlcalError as exc:

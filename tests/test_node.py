@@ -190,6 +190,21 @@ def test_queue_overflow_is_counted_not_fatal(sessions, ns):
             rig.close()
 
 
+def test_full_queue_holds_the_sender_back_without_loss(sessions, ns):
+    srv, cli = sessions
+    rec = make_recording(seed=16, seconds=1.0, rate=400_000)
+    with ServiceNode(srv, namespace=ns, queue_bytes=250_000, engine=digest_engine) as node:
+        rig = Rig(cli, "r", namespace=ns, packet_events=10_000)  # 90 kB packets, room for two
+        try:
+            rig.wait_for_service()
+            _stream(rec, rig)  # 40 event packets sent as fast as zenoh goes
+            wait_until(_accepted(rig, rec.event_count, rec.scan_count))
+            assert rig.status()["rejected"] == {}
+            assert digest(node.rig("r").buffer.snapshot()) == digest(rec)
+        finally:
+            rig.close()
+
+
 def test_query_parameters_are_validated(sessions, ns):
     srv, cli = sessions
     with ServiceNode(srv, namespace=ns, engine=digest_engine):

@@ -47,7 +47,8 @@ def run(args) -> int:
     engine = load_engine(args.engine) if args.engine else None
     run_service(cfg, stop, ready=ready, namespace=args.namespace, rigs=args.rigs, store=args.store,
                 limits=limits, engine=engine, queue_bytes=int(args.queue_mb * 1024 ** 2),
-                max_payload=int(args.max_packet_mb * 1024 ** 2), job_workers=args.jobs)
+                max_payload=int(args.max_packet_mb * 1024 ** 2), job_workers=args.jobs,
+                queue_wait_s=args.queue_wait_s)
     print("evlcal serve: stopped", file=sys.stderr, flush=True)
     return 0
 
@@ -62,6 +63,8 @@ def register(sub) -> None:
     p.add_argument("--buffer-seconds", type=float, default=120.0, help="per-rig buffer limit in data seconds")
     p.add_argument("--buffer-mb", type=float, default=2048.0, help="per-rig buffer limit in MiB")
     p.add_argument("--queue-mb", type=float, default=512.0, help="per-rig ingest queue limit in MiB")
+    p.add_argument("--queue-wait-s", type=float, default=2.0,
+                   help="how long a full ingest queue holds the sender back before dropping a packet")
     p.add_argument("--max-packet-mb", type=float, default=64.0, help="largest accepted packet payload in MiB")
     p.add_argument("--jobs", type=int, default=1, help="calibrations run at once")
     p.add_argument("--engine", metavar="MODULE:FUNCTION",

@@ -1,0 +1,165 @@
+"""Sustained ingest over loopback: events/s (plus LiDAR points/s) that the service accepts.
+
+Run by hand:  .venv/bin/python benchmarks/bench_ingest.py [--seconds 3] [--packet-ms 1,10,40]
+
+An ``evlcal serve`` process (peer mode, listening on 127.0.0.1, multicast off) receives;
+this process streams synthetic events at 12 M events/s of data time and LiDAR scans of
+24 000 points at 10 Hz (240 k points/s), as fast as zenoh (BLOCK congestion control)
+lets it, with the SDK (encoding included).  The rate is the data sent divided by the
+wall time from the first packet until the service reports everything accepted; the
+service "keeps up" when nothing is rejected or dropped.  Prints one JSON line per
+packet size and, with --append, appends a row to benchmarks/RESULTS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from evlcal.clients.sdk import Rig
+from evlcal.clients.zenoh_config import loopback_config
+from evlcal.service.camera import CameraModel
+from evlcal.service.recording import EventArray, LidarPoints
+
+ROOT = Path(__file__).resolve().parents[1]
+CAMERA = CameraModel(346, 260, 250.0, 250.0, 173.0, 130.0)
+EVENT_RATE = 12_000_000
+SCAN_HZ, SCAN_POINTS = 10, 24_000
+
+
+def free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def make_data(seconds: float, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    n = int(seconds * EVENT_RATE)
+    t = np.sort(rng.integers(0, int(seconds * 1e9), n)) + 1_000_000_000
+    ev = EventArray(rng.integers(0, 346, n).astype(np.uint16), rng.integers(0, 260, n).astype(np.uint16), t,
+                    np.where(rng.random(n) < 0.5, 1, -1).astype(np.int8))
+    scans = []
+    period = int(1e9 / SCAN_HZ)
+    for k in range(int(seconds * SCAN_HZ)):
+        tt = 1_000_000_000 + k * period + np.sort(rng.integers(0, period, SCAN_POINTS))
+        scans.append(LidarPoints(rng.normal(0, 5, (SCAN_POINTS, 3)).astype(np.float32),
+                                 rng.uniform(0, 255, SCAN_POINTS).astype(np.float32), tt, k))
+    return ev, scans
+
+
+def run_once(rig: Rig, ev: EventArray, scans, packet_ms: float) -> dict:
+    win = int(packet_ms * 1e6)
+    t_lo, t_hi = int(ev.t[0]), int(ev.t[-1]) + 1
+    bounds = np.searchsorted(ev.t, np.arange(t_lo, t_hi + win, win))
+    scan_end = [int(s.t.max()) for s in scans]
+    nxt = 0
+    packets = 0
+    t0 = time.perf_counter()
+    for i in range(len(bounds) - 1):  # one packet per window
+        a, b = int(bounds[i]), int(bounds[i + 1])
+        w_end = t_lo + (i + 1) * win
+        while nxt < len(scans) and scan_end[nxt] < w_end:
+            rig.send_scan(scans[nxt], scan_id=nxt)
+            nxt += 1
+        if b > a:
+            packets += rig.send_events(ev[a:b])
+    for k in range(nxt, len(scans)):
+        rig.send_scan(scans[k], scan_id=k)
+    t_sent = time.perf_counter() - t0
+    want_ev, want_sc = len(ev), len(scans)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        st = rig.status()
+        acc = st["buffer"]["accepted"]
+        if (acc["events"] >= want_ev and acc["scans"] >= want_sc) or st["rejected"]:
+            break
+        time.sleep(0.01)
+    t_done = time.perf_counter() - t0
+    st = rig.status()
+    data_s = (t_hi - t_lo) / 1e9
+    return {"packet_ms": packet_ms, "packets": packets, "events": want_ev, "points": want_sc * SCAN_POINTS,
+            "accepted_events": st["buffer"]["accepted"]["events"], "accepted_scans": st["buffer"]["accepted"]["scans"],
+            "rejected": st["rejected"], "dropped": st["buffer"]["dropped"],
+            "send_s": round(t_sent, 3), "wall_s": round(t_done, 3),
+            "events_per_s": round(want_ev / t_done), "points_per_s": round(want_sc * SCAN_POINTS / t_done),
+            "realtime_factor": round(data_s / t_done, 2)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=3.0, help="data seconds per run (12 M events/s)")
+    ap.add_argument("--packet-ms", default="1,10,40", help="data time per event packet, comma-separated")
+    ap.add_argument("--append", action="store_true", help="append the results to benchmarks/RESULTS.md")
+    args = ap.parse_args()
+    ev, scans = make_data(args.seconds)
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    tmp = Path(tempfile.mkdtemp(prefix="evlcal-bench-"))
+    cfg = tmp / "service.json5"
+    cfg.write_text(f'{{ mode: "peer", listen: {{ endpoints: ["{endpoint}"] }}, '
+                   f'scouting: {{ multicast: {{ enabled: false }} }} }}\n')
+    err = open(tmp / "serve.stderr", "wb")
+    svc = subprocess.Popen([sys.executable, "-m", "evlcal.clients.cli", "serve", "--config", str(cfg),
+                            "--store", str(tmp / "s.sqlite"), "--buffer-mb", "4096"], stderr=err, cwd=tmp)
+    import zenoh
+
+    session = None
+    results = []
+    try:
+        deadline = time.monotonic() + 30
+        while b"ready" not in (tmp / "serve.stderr").read_bytes():
+            if svc.poll() is not None or time.monotonic() > deadline:
+                raise SystemExit(f"service did not start: {(tmp / 'serve.stderr').read_text()}")
+            time.sleep(0.05)
+        session = zenoh.open(loopback_config(connect=[endpoint]))
+        for k, pm in enumerate(float(x) for x in args.packet_ms.split(",")):
+            rig = Rig(session, f"bench{k}", packet_events=1 << 20)
+            rig.wait_for_service(20)
+            rig.send_camera_info(CAMERA)
+            r = run_once(rig, ev, scans, pm)
+            rig.reset()  # free the service's memory before the next run
+            rig.close()
+            print(json.dumps(r), flush=True)
+            results.append(r)
+    finally:
+        if session is not None:
+            session.close()
+        svc.send_signal(signal.SIGTERM)
+        try:
+            svc.wait(15)
+        except subprocess.TimeoutExpired:
+            svc.kill()
+    if args.append:
+        stamp = subprocess.run(["date", "-u", "+%Y-%m-%d %H:%M UTC"], capture_output=True, text=True).stdout.strip()
+        lines = [f"\n## bench_ingest.py — {stamp}\n",
+                 f"Machine: {os.cpu_count()} cores, {platform.platform()}, Python {platform.python_version()}; "
+                 f"service in its own process, client in another, zenoh peer over tcp/127.0.0.1; "
+                 f"{args.seconds:g} s of data at 12 M events/s + 240 k points/s (24 k-point scans at 10 Hz); "
+                 f"other engineers' jobs share the 2 cores.\n",
+                 "| packet (ms of data) | packets | events/s accepted | points/s | x real time | rejected/dropped |",
+                 "|---:|---:|---:|---:|---:|---|"]
+        for r in results:
+            lines.append(f"| {r['packet_ms']:g} | {r['packets']} | {r['events_per_s'] / 1e6:.1f} M | "
+                         f"{r['points_per_s'] / 1e3:.0f} k | {r['realtime_factor']} | "
+                         f"{r['rejected'] or 'none'} / {r['dropped'] or 'none'} |")
+        with open(ROOT / "benchmarks" / "RESULTS.md", "a") as f:
+            f.write("\n".join(lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
