@@ -170,12 +170,18 @@ def test_streaming_windows_are_exact(tmp_path, rec, fmt):
     b = BagRecording(path)
     truth = rec.all_events
     decoded = []
-    orig = b._message_events
-    b._message_events = lambda k, raw: decoded.append(k) or orig(k, raw)
+    orig = b._st.iter_raw
+
+    def counting(cid, k0=0, k1=None, what=""):
+        for item in orig(cid, k0, k1, what):
+            decoded.append(item[0])
+            yield item
+
+    b._st.iter_raw = counting
     t0, t1 = T0 + 123_456_789, T0 + 131_000_001
     assert_events_equal(b.events(t0, t1), truth.time_slice(t0, t1))
-    # only the messages whose event times meet the 7.5 ms window are decoded (packets are 5 ms)
-    assert 1 <= len(decoded) <= 3
+    # only the messages whose event times meet the 7.5 ms window are read (packets are 5 ms)
+    assert 1 <= len(decoded) <= 3 and len(set(decoded)) == len(decoded)
     for a, c in [(None, T0 + 1), (T0 + 599_999_000, None), (T0 - 10, T0 + 10), (T0 + 10**10, T0 + 2 * 10**10)]:
         assert_events_equal(b.events(a, c), truth.time_slice(a, c))
     chunks = list(b.iter_events(50_000_000))

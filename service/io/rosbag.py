@@ -438,6 +438,7 @@ class BagRecording(Recording):
     def __init__(self, path: str | Path, camera: CameraModel | None = None, events_topic: str | None = None,
                  lidar_topic: str | None = None):
         self.path = Path(path)
+        self._path_s = str(self.path)
         if not self.path.exists():
             raise ReaderError(f"{self.path}: no such file or directory")
         self.report = RecordingReport()
@@ -459,7 +460,7 @@ class BagRecording(Recording):
 
     # ---- set-up ---------------------------------------------------------------------------
     def _what(self, topic: str) -> str:
-        return f"{self.path}: topic {topic}"
+        return f"{self._path_s}: topic {topic}"
 
     def _select(self, role: str, wanted: str | None, types: tuple[str, ...], option: str):
         conns = self._st.connections
@@ -545,6 +546,7 @@ class BagRecording(Recording):
         n_ev = ev["count"] if ev else 0
         n_li = li["count"] if li else 0
         self._m_n = np.zeros(n_ev, np.int64)
+        self._m_raw = np.zeros(n_ev, np.int64)
         self._m_tmin = np.zeros(n_ev, np.int64)
         self._m_tmax = np.zeros(n_ev, np.int64)
         self._evt3_states: dict[int, rm.Evt3State | None] = {}
@@ -585,7 +587,7 @@ class BagRecording(Recording):
         self._finish_scan_index(n_li)
 
     def _grow_events(self, n: int) -> None:
-        for name in ("_m_n", "_m_tmin", "_m_tmax"):
+        for name in ("_m_n", "_m_raw", "_m_tmin", "_m_tmax"):
             a = getattr(self, name)
             setattr(self, name, np.concatenate([a, np.zeros(n - a.shape[0], np.int64)]))
 
@@ -614,8 +616,12 @@ class BagRecording(Recording):
         return head, x, y, t, p
 
     def _index_event_message(self, k: int, raw, topic: str) -> None:
-        head, x, y, t, p = self._decode_events_raw(k, raw, topic)
+        if self._ev["type"] in rm.EVENT_ARRAY_TYPES:  # times only; x, y stay views for the sensor check
+            head, t, x, y = rm.decode_event_array_times(raw, self._st.cdr, f"{self._what(topic)} message {k}")
+        else:
+            head, x, y, t, _ = self._decode_events_raw(k, raw, topic)
         self._ev_seen += 1
+        self._m_raw[k] = t.size
         if head.width and head.height:
             if self._ev_msg_size is None:
                 self._ev_msg_size = (head.width, head.height)
@@ -751,22 +757,43 @@ class BagRecording(Recording):
             x, y, t, p = x[keep], y[keep], t[keep], p[keep]
         return EventArray(x, y, t, p)
 
-    def _read_messages(self, ks: np.ndarray) -> list[EventArray]:
-        """Decoded events of messages ``ks`` (sorted message numbers), reading their span once."""
-        if not ks.size:
-            return []
-        want = set(ks.tolist())
-        out = []
-        for k, _, raw in self._st.iter_raw(self._ev["id"], int(ks[0]), int(ks[-1]) + 1, self._what(self._ev["topic"])):
-            if k in want:
-                out.append(self._message_events(k, raw))
-        return out
+    def _read_messages(self, ks: np.ndarray) -> EventArray:
+        """Events of messages ``ks`` (sorted message numbers), reading their span once, sorted by time.
 
-    @staticmethod
-    def _sorted(parts: list[EventArray]) -> EventArray:
-        ev = EventArray.concatenate(parts)
-        if not ev.is_sorted():
-            ev = ev[np.argsort(ev.t, kind="stable")]
+        Event arrays without dropped events are decoded straight into preallocated columns; when the
+        index found no backwards step, message order is time order and no sort (or check) is needed.
+        """
+        if not ks.size:
+            return EventArray.empty()
+        want = np.zeros(int(ks[-1]) - int(ks[0]) + 1, bool)
+        want[ks - ks[0]] = True
+        k0 = int(ks[0])
+        total = int(self._m_n[ks].sum())
+        x = np.empty(total, np.uint16)
+        y = np.empty(total, np.uint16)
+        t = np.empty(total, np.int64)
+        p = np.empty(total, np.int8)
+        direct = self._ev["type"] in rm.EVENT_ARRAY_TYPES
+        what = self._what(self._ev["topic"])
+        pos = 0
+        for k, _, raw in self._st.iter_raw(self._ev["id"], k0, int(ks[-1]) + 1, what):
+            if not want[k - k0]:
+                continue
+            n = int(self._m_n[k])
+            if direct and n == self._m_raw[k]:
+                rm.decode_event_array_into(raw, self._st.cdr, x[pos:pos + n], y[pos:pos + n], t[pos:pos + n],
+                                           p[pos:pos + n], f"{what} message {k}")
+            else:
+                ev = self._message_events(k, raw)
+                if len(ev) != n:
+                    raise ReaderError(f"{what} message {k}: {len(ev)} events, the index says {n} "
+                                      f"(the bag changed since it was opened?)")
+                x[pos:pos + n], y[pos:pos + n], t[pos:pos + n], p[pos:pos + n] = ev.x, ev.y, ev.t, ev.p
+            pos += n
+        ev = EventArray(x, y, t, p)
+        if self.backwards_events:
+            order = np.argsort(t, kind="stable")
+            ev = ev[order]
         return ev
 
     def events(self, t0: int | None = None, t1: int | None = None) -> EventArray:
@@ -781,7 +808,7 @@ class BagRecording(Recording):
         ks = np.flatnonzero(m)
         if not ks.size:
             return EventArray.empty()
-        ev = self._sorted(self._read_messages(ks))
+        ev = self._read_messages(ks)
         if t0 is None and t1 is None:
             return ev
         return ev.time_slice(t0, t1)
@@ -796,7 +823,7 @@ class BagRecording(Recording):
             self._cache.move_to_end(b)
             return self._cache[b]
         ks = np.sort(self._order[self._b_first[b]:self._b_stop[b]])
-        ev = self._sorted(self._read_messages(ks))
+        ev = self._read_messages(ks)
         self._cache[b] = ev
         if len(self._cache) > self._CACHE:
             self._cache.popitem(last=False)

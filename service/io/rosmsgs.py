@@ -58,6 +58,7 @@ __all__ = [
     "MessageHead",
     "decode_event_array",
     "decode_event_array_times",
+    "decode_event_array_into",
     "encode_event_array",
     "decode_event_packet",
     "decode_mono",
@@ -427,6 +428,26 @@ def decode_event_array(raw, cdr: bool, what: str = "message"):
     x = cols["x"].astype(np.uint16)
     y = cols["y"].astype(np.uint16)
     return head, x, y, t, p
+
+
+def decode_event_array_into(raw, cdr: bool, x, y, t, p, what: str = "message") -> int:
+    """Decode an ``EventArray`` straight into the preallocated columns ``x, y, t, p`` (numpy slices
+    of at least the message's length; int64 ``t``, int8 ``p``).  Returns the number of events."""
+    head, n, base, layout, endian = _event_array_prefix(raw, cdr, what)
+    if n > len(t):
+        raise ReaderError(f"{what}: {n} events, but room for {len(t)} (the bag changed since it was indexed?)")
+    cols = _read_struct_array(raw, base, n, _EV_FIELDS[cdr], layout, endian, ("x", "y", "sec", "nsec", "p"))
+    tt = t[:n]
+    tt[...] = cols["sec"]
+    tt *= 1_000_000_000
+    tt += cols["nsec"]
+    x[:n] = cols["x"]
+    y[:n] = cols["y"]
+    pp = p[:n]
+    pp[...] = cols["p"]
+    pp *= 2
+    pp -= 1
+    return n
 
 
 def decode_event_array_times(raw, cdr: bool, what: str = "message"):
