@@ -45,6 +45,7 @@ class CameraModel:
     distortion: str = "none"
     coeffs: tuple[float, ...] = ()
     _lut: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
+    _r2max: float | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         model = str(self.distortion).lower()
@@ -196,12 +197,53 @@ class CameraModel:
         b = np.concatenate([xn, np.ones((xn.shape[0], 1))], axis=1)
         return b / np.linalg.norm(b, axis=1, keepdims=True)
 
+    def max_normalized_radius2(self) -> float:
+        """Largest squared normalized radius ``x^2 + y^2`` up to which the distortion is monotonic.
+
+        Beyond it a radial polynomial folds back: far off-axis points (a spinning LiDAR's)
+        would land inside the image, even mirrored.  ``inf`` when the model never folds.
+        Found from the radial terms, then shrunk by 5 % for the tangential ones (which move
+        the fold by well under 1 % for real lenses).  Cached.
+        """
+        if self._r2max is None:
+            r2max = np.inf
+            if self.distortion == "plumb_bob":
+                k1, k2, _, _, k3 = self.coeffs
+                # d/dr [r (1 + k1 r^2 + k2 r^4 + k3 r^6)] = 1 + 3 k1 s + 5 k2 s^2 + 7 k3 s^3, s = r^2
+                coef = [7 * k3, 5 * k2, 3 * k1, 1.0]
+            elif self.distortion == "equidistant":
+                k1, k2, k3, k4 = self.coeffs
+                # d/dth [th (1 + k1 th^2 + ... + k4 th^8)] in u = th^2; th < pi/2 for z > 0
+                coef = [9 * k4, 7 * k3, 5 * k2, 3 * k1, 1.0]
+            else:
+                coef = None
+            if coef is not None:
+                coef = np.trim_zeros(np.asarray(coef, float), "f")
+                roots = np.roots(coef) if coef.size > 1 else np.empty(0)
+                real = roots[(np.abs(roots.imag) < 1e-12) & (roots.real > 0)].real
+                if real.size:
+                    s0 = float(real.min())
+                    if self.distortion == "plumb_bob":
+                        r2max = 0.95 * s0
+                    elif np.sqrt(s0) < np.pi / 2:
+                        r2max = float(np.tan(np.sqrt(0.95 * s0)) ** 2)
+            self._r2max = r2max
+        return self._r2max
+
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Camera-frame points (N,3) -> (raw pixels (N,2), mask of points in front, z > 0)."""
+        """Camera-frame points (N,3) -> (raw pixels (N,2), mask of valid projections).
+
+        A projection is valid when the point is in front (z > 0) and inside the range where
+        the lens model is monotonic (:meth:`max_normalized_radius2`); pixels of invalid
+        points are computed all the same but meaningless.
+        """
         p = np.asarray(points, np.float64).reshape(-1, 3)
         front = p[:, 2] > 1e-9
         z = np.where(front, p[:, 2], 1.0)
         xn = p[:, :2] / z[:, None]
+        r2max = self.max_normalized_radius2()
+        if np.isfinite(r2max):
+            front &= np.einsum("ij,ij->i", xn, xn) < r2max
         return self.normalized_to_pixels(xn), front
 
     def in_image(self, uv: np.ndarray, margin: float = 0.0) -> np.ndarray:

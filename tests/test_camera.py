@@ -316,3 +316,29 @@ def test_missing_yaml_file(tmp_path):
 
 def test_parse_camera_yaml_text():
     assert parse_camera_yaml(ROS_YAML, "inline") == CameraModel(**PLUMB)
+
+
+def test_fold_over_points_are_not_valid_projections():
+    """Far off-axis points whose distortion polynomial folds back must not count as projected."""
+    cam = CameraModel(**PLUMB)
+    # s = r^2 = 6: radial factor 1 - 0.35*6 + 0.15*36 - 0.02*216 < 0 -> mirrored next to the principal point
+    uv, ok = cam.project(np.array([[2.45, 0.0, 1.0], [0.3, 0.2, 1.0]]))
+    assert cam.in_image(uv)[0], "the folded point really lands in the image"
+    assert ok.tolist() == [False, True]
+    # ground truth: along a ray fan, the distorted radius increases exactly over the valid set
+    r = np.linspace(0.0, 3.0, 30001)[1:]
+    for ang in np.linspace(0, 2 * np.pi, 16, endpoint=False):
+        pts = np.column_stack([r * np.cos(ang), r * np.sin(ang), np.ones_like(r)])
+        uv, ok = cam.project(pts)
+        rd = np.hypot(uv[:, 0] - cam.cx, (uv[:, 1] - cam.cy) * cam.fx / cam.fy)
+        grows = np.diff(rd) > 0
+        fold = np.flatnonzero(~grows)[0]          # where the distorted radius stops increasing
+        last_valid = np.flatnonzero(ok).max()
+        assert ok[: last_valid + 1].all() and not ok[last_valid + 1:].any()
+        assert last_valid < fold                  # nothing past the fold is valid ...
+        assert r[last_valid] ** 2 > 0.9 * r[fold] ** 2  # ... and little before it is lost
+        assert r[last_valid] ** 2 > 3.0           # far beyond the image corner (r^2 ~ 1.1)
+    # a fisheye model without a fold keeps every point in front; behind stays invalid
+    eq = CameraModel(**EQUI)
+    _, ok = eq.project(np.array([[50.0, 0.0, 1.0], [0.0, 0.0, -1.0]]))
+    assert ok.tolist() == [True, False]
