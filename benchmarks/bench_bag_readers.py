@@ -1,7 +1,7 @@
 """Bag reader speed on one core: ROS 1 bag (and optionally ROS 2 sqlite3 / mcap) against the native file.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_bag_readers.py [--events 10000000] [--seconds 20]
-        [--packet-ms 10] [--ros2] [--append]
+        [--packet-ms 10] [--ros2] [--lz4] [--append]
 
 Writes a synthetic recording (uniform events over 640x480, Livox CustomMsg scans of 1000 points at
 10 Hz) with ``write_ros1_bag`` (``dvs_msgs/EventArray``, one message per packet) and ``write_native``,
@@ -92,6 +92,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--packet-ms", type=float, default=10.0)
     ap.add_argument("--ros2", action="store_true", help="also ROS 2 sqlite3 and mcap bags")
+    ap.add_argument("--lz4", action="store_true", help="also an lz4-compressed ROS 1 bag")
     ap.add_argument("--dir", default=None)
     ap.add_argument("--append", action="store_true")
     a = ap.parse_args()
@@ -111,6 +112,12 @@ def main() -> int:
         nat = write_native(d / "bench.h5", rec)
         out.append(f"write_native: {time.perf_counter() - t:.1f} s")
         files = [("native", nat), ("rosbag1", bag)]
+        if a.lz4:
+            t = time.perf_counter()
+            p = write_ros1_bag(d / "bench_lz4.bag", rec, lidar_layout="livox_custom", event_packet_ns=packet_ns,
+                               compression="lz4")
+            out.append(f"write_ros1_bag(lz4): {time.perf_counter() - t:.1f} s")
+            files.append(("rosbag1 lz4", p))
         if a.ros2:
             for storage in ("sqlite3", "mcap"):
                 t = time.perf_counter()
