@@ -27,7 +27,7 @@ def _fmt_s(ns: int) -> str:
 def describe(rec: Recording, bins: int = 60) -> str:
     lines = [f"source: {rec.source}"]
     for t in rec.report.topics:
-        lines.append(f"  topic {t.get('name')}  [{t.get('type')}]  {t.get('count', '?')} messages")
+        lines.append(f"  topic {t.get('name')}  [{t.get('type')}]  {t.get('count', '?')} {t.get('unit', 'messages')}")
     try:
         t0, t1 = rec.time_range()
         lines.append(f"time range: {t0} .. {t1} ns  ({_fmt_s(t1 - t0)})")

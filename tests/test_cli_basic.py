@@ -68,6 +68,7 @@ def test_inspect_native(files, capsys):
     code, out, err = _run(capsys, "inspect", files["native"])
     assert code == 0 and err == ""
     assert "events: 12345" in out
+    assert "topic /events  [native]  12345 events" in out and "topic /lidar  [native]  7 scans" in out
     assert "scans: 7, points: 7000" in out
     assert "livox_avia (solid_state)" in out
     assert "camera: 346x260, fx=255.30" in out
@@ -88,6 +89,7 @@ def test_inspect_dsec_with_and_without_camera(files, capsys):
     code, out, _ = _run(capsys, "inspect", files["dsec"])
     assert code == 0
     assert "events: 5000" in out and "scans: 0, points: 0" in out
+    assert "topic /events  [dsec]  5000 events" in out
     assert "camera: none" in out and "warning:" in out and "no camera intrinsics" in out
     code, out, _ = _run(capsys, "inspect", files["dsec"], "--camera", files["yaml"], "--json")
     assert code == 0

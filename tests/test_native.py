@@ -321,3 +321,19 @@ def test_layout_on_disk(native_file, mem):
 def test_camera_override(native_file):
     other = CameraModel(346, 260, 300, 300, 173, 130)
     assert open_recording(native_file, camera=other).camera == other
+
+
+def test_writer_stopped_by_an_error_marks_the_file_incomplete(tmp_path):
+    ev = random_events(3000, 10**9, seed=6)
+    path = tmp_path / "partial.h5"
+    with pytest.raises(RuntimeError, match="source broke"):
+        with NativeWriter(path, camera=CAM) as w:
+            w.append_events(ev[:1000])
+            raise RuntimeError("source broke")
+    with NativeRecording(path) as rec:
+        _eq_events(rec.events(), ev[:1000])
+        assert any("incomplete" in m and "RuntimeError: source broke" in m for m in rec.report.warnings)
+    # a normal close is not marked
+    write_native(tmp_path / "full.h5", MemoryRecording(ev, camera=CAM))
+    with NativeRecording(tmp_path / "full.h5") as rec:
+        assert rec.report.warnings == []

@@ -235,7 +235,7 @@ class DsecRecording(Recording):
         if "ouster" in f:
             self.report.warn(f"{self.path}: the /ouster LiDAR packets are not decoded; events only")
         self.source = f"{self.path} ({layout} events /{g})"
-        self.report.topics = [{"name": f"/{g}", "type": layout, "count": self.event_count}]
+        self.report.topics = [{"name": f"/{g}", "type": layout, "count": self.event_count, "unit": "events"}]
 
     def _build_index(self) -> np.ndarray:
         t = self._ev["t"]

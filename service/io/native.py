@@ -145,7 +145,10 @@ class NativeWriter:
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is not None and not self._closed:
+            # keep what was written (a valid file) but say it stops early; readers warn
+            self._f.attrs["incomplete"] = f"{exc_type.__name__}: {exc}"[:500]
         self.close()
 
 
@@ -207,8 +210,11 @@ class NativeRecording(Recording):
         self.extra = self._json_attr("extra_json", "{}")
         self.source = f"{self.path} (native; {a.get('source', '')})"
         self.event_count = int(self._ev["t"].shape[0])
-        self.report = RecordingReport(topics=[{"name": "/events", "type": "native", "count": self.event_count},
-                                              {"name": "/lidar", "type": "native", "count": len(self.scan_table)}])
+        self.report = RecordingReport(topics=[
+            {"name": "/events", "type": "native", "count": self.event_count, "unit": "events"},
+            {"name": "/lidar", "type": "native", "count": len(self.scan_table), "unit": "scans"}])
+        if "incomplete" in a:
+            self.report.warn(f"{self.path}: incomplete recording, the writer stopped on an error: {a['incomplete']}")
 
     def _json_attr(self, name: str, default: str):
         raw = self._f.attrs.get(name, default)
