@@ -69,7 +69,13 @@ import numpy as np
 
 from ._checks import as_array, as_information, as_intrinsics, as_pose3, as_rot3, right_jacobian_inverse
 from .errors import FactorInputError
-from .point_to_edge import DEFAULT_MIN_DEPTH_M, PointToEdgeFactor, ReprojectionStats, reprojection_stats
+from .point_to_edge import (
+    DEFAULT_MIN_DEPTH_M,
+    PointToEdgeFactor,
+    ReprojectionStats,
+    point_to_edge_residuals,
+    reprojection_stats,
+)
 from .rotation import HandEyeFactor, omega_between_measurement, rotation_between_factor
 
 __all__ = [
@@ -85,6 +91,7 @@ __all__ = [
     "CalibrationGraph",
     "IncrementalCalibrationGraph",
     "describe_direction",
+    "evaluate_windows",
     "freeze_factor",
     "observability_report",
     "pose_prior_factor",
@@ -441,6 +448,29 @@ def observability_report(information, covariance, length_scale_m: float, max_con
         max_std_rotation_deg=float(max_std_rotation_deg), max_std_translation_m=float(max_std_translation_m))
 
 
+def evaluate_windows(windows, T_lidar_camera, intrinsics, lidar_poses=None,
+                     min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> dict:
+    """Point-to-edge residuals ``{k: (d px, valid)}`` of windows at a given extrinsic.
+
+    ``lidar_poses`` {k: 4x4 or Pose3} overrides each window's own ``lidar_pose`` (e.g. the
+    refined poses of a solution); windows without associations are skipped.  Feed the
+    result to :func:`~evlcal.factors.point_to_edge.reprojection_stats` for ``ppre_px``, e.g.
+    on held-out windows.
+    """
+    X = as_pose3("T_lidar_camera", T_lidar_camera)
+    K = as_intrinsics(intrinsics)
+    out = {}
+    for w in windows:
+        if not isinstance(w, Window):
+            raise FactorInputError(f"windows: expected Window items, got {type(w).__name__}")
+        if len(w.points) == 0:
+            continue
+        L = w.lidar_pose if lidar_poses is None or w.index not in lidar_poses else \
+            as_pose3(f"lidar_poses[{w.index}]", lidar_poses[w.index])
+        out[w.index] = point_to_edge_residuals(L.compose(X), w.points, w.centroids, w.normals, K, min_depth_m)
+    return out
+
+
 def _floored_inverse(info: np.ndarray) -> np.ndarray:
     lam, vec = np.linalg.eigh(info)
     floor = 1e-12 * max(float(lam[-1]), 1e-300)
@@ -679,7 +709,7 @@ class IncrementalCalibrationGraph:
         for f in factors:
             graph.add(f)
         init.update(wi)
-        res = self.isam.update(graph, _values_from(init))
+        res = self._isam_update(f"adding window {window.index}", graph, _values_from(init))
         self._started = True
         if edge is not None:
             self._edge_index[window.index] = int(res.getNewFactorsIndices()[first_edge_pos])
@@ -702,7 +732,7 @@ class IncrementalCalibrationGraph:
         if edge is not None:
             graph.add(edge.factor)
         remove = [self._edge_index.pop(index)] if index in self._edge_index else []
-        res = self.isam.update(graph, gtsam.Values(), remove)
+        res = self._isam_update(f"replacing window {index}'s association", graph, gtsam.Values(), remove)
         self._edges.pop(index, None)
         if edge is not None:
             self._edge_index[index] = int(res.getNewFactorsIndices()[0])
@@ -713,7 +743,16 @@ class IncrementalCalibrationGraph:
     def update(self, n: int = 1) -> None:
         """Run ``n`` more ISAM2 updates (relinearisation steps) without new data."""
         for _ in range(int(n)):
-            self.isam.update()
+            self._isam_update("relinearising")
+
+    def _isam_update(self, what: str, *args):
+        try:
+            return self.isam.update(*args)
+        except RuntimeError as exc:
+            lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+            raise FactorInputError(
+                f"iSAM2 failed while {what}: {' '.join(lines[:2]) or repr(exc)} "
+                "(an unconstrained variable? keep options.x_prior_sigmas set)") from None
 
     def estimate(self) -> np.ndarray:
         """Current ``T_lidar_camera`` (4x4)."""

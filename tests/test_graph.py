@@ -16,6 +16,7 @@ from evlcal.factors import (
     IncrementalCalibrationGraph,
     Window,
     describe_direction,
+    evaluate_windows,
     lidar_key,
     observability_report,
     rotation_key,
@@ -327,3 +328,35 @@ def test_camera_rotation_prior_anchors_the_rotation_chain():
     with pytest.raises(FactorInputError, match="camera_rotation_information needs"):
         w = scene.windows[0]
         Window(0, 0, w.points, w.centroids, w.normals, w.lidar_pose, camera_rotation_information=np.eye(3))
+
+
+def test_evaluate_windows_at_truth_and_held_out_ppre():
+    from evlcal.factors import reprojection_stats
+
+    scene = make_scene(14, n_windows=8, outlier_frac=0.0)
+    fit, held = scene.windows[:6], scene.windows[6:]
+    g = CalibrationGraph(INTR, GraphOptions(sigma_px=0.5))
+    for w in fit:
+        g.add_window(w)
+    X0 = perturb(scene.X, np.random.default_rng(14), 2.0, 0.05)
+    sol = g.solve(X0)
+    # at the true X and true L_k the residuals are exactly the injected noise (sigma 0.5 px)
+    truth = evaluate_windows(scene.windows, scene.X, INTR, lidar_poses={k: L for k, L in enumerate(scene.L)})
+    d = np.concatenate([v[0] for v in truth.values()])
+    assert 0.45 < np.std(d) < 0.55
+    # held-out windows (their GICP poses): the solution beats the start, and is near the noise floor
+    before = reprojection_stats(evaluate_windows(held, X0, INTR).values())
+    after = reprojection_stats(evaluate_windows(held, sol.X, INTR).values())
+    assert after.rmse_px < 0.2 * before.rmse_px
+    assert after.rmse_px < 1.0
+
+
+def test_isam2_unconstrained_first_window_is_a_clear_error():
+    scene = make_scene(15, n_windows=2)
+    w = scene.windows[0]
+    inc = IncrementalCalibrationGraph(INTR, scene.X, GraphOptions(x_prior_sigmas=None))
+    with pytest.raises(FactorInputError, match="iSAM2 failed while adding window 0: Indeterminate"):
+        inc.add_window(Window(0, w.t_ns, np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), w.lidar_pose,
+                              w.lidar_information, w.omega, w.omega_information))
+    with pytest.raises(FactorInputError, match="no window added"):
+        IncrementalCalibrationGraph(INTR, scene.X).estimate()
