@@ -56,6 +56,17 @@ wander along them (measured: 400 m along camera y on the parallel-edge scene of 
 keeps GTSAM's Marginals defined, and shows in the covariance as a std of about the prior
 sigma on the weak directions.
 
+Covariance honesty (measured on the synthetic line scene of tests/factor_scene.py): with the
+plain Gaussian loss and no outliers the mean NEES of X over 16 seeds is 5.0 (chi2(6): 6);
+with the default Cauchy loss and 5 % gross outliers it is 3.6 over 8 seeds: the Cauchy
+weights of the inliers (< 1) make Marginals conservative.  Neither accounts for errors the
+model does not know (association bias, correlated residuals): the calibrator scales it.
+
+The paper's pipeline as a baseline: windows with ``lidar_information=None`` (L_k held at
+the GICP pose) and ``omega=None`` (no rotation factors) leave edge factors on X alone.
+``hand_eye_sigma_rad`` (default 2e-3 rad) stands for what the hand-eye identity does not
+model (time offset, rolling deskew error); the GICP and CMax informations carry the rest.
+
 Incremental mode: :class:`IncrementalCalibrationGraph` (gtsam.ISAM2) adds windows as they
 come (the same weak prior makes the first window alone solvable).
 """
