@@ -362,3 +362,27 @@ def test_m3ed_layout(tmp_path):
     assert DsecRecording(path, camera=CAM).camera == CAM
     with pytest.raises(ReaderError, match=r"no group /prophesee/middle"):
         DsecRecording(path, group="prophesee/middle")
+
+
+def test_empty_events_file(tmp_path):
+    path = write_dsec(tmp_path / "empty.h5", np.zeros(0, np.uint16), np.zeros(0, np.uint16),
+                      np.zeros(0, np.uint32), np.zeros(0, np.uint8), index=False)
+    with DsecRecording(path, camera=CAM) as rec:
+        assert rec.event_count == 0 and len(rec.events()) == 0 and len(rec.events(0, 10**19)) == 0
+        assert list(rec.iter_events(10**6)) == []
+        assert rec.summary()["time_range_ns"] is None
+
+
+def test_wide_integer_columns_without_camera(tmp_path):
+    """Exports with int32 pixels: values that do not fit uint16 raw pixels are dropped, not wrapped."""
+    x, y, t, p = _events(n=1000, dur_us=10_000, seed=8)
+    x32 = x.astype(np.int32)
+    x32[10] = -1
+    x32[20] = 70_000
+    path = write_dsec(tmp_path / "wide.h5", x32, y.astype(np.int32), t.astype(np.int64), p.astype(np.int8))
+    with DsecRecording(path) as rec:
+        ev = rec.events()
+        keep = np.ones(1000, bool)
+        keep[[10, 20]] = False
+        _check_equal(ev, *(c[keep] for c in _truth(x, y, t, p)))
+        assert rec.report.dropped == {"events_outside_sensor": 2}
