@@ -93,8 +93,10 @@ class RigBuffer:
         """Forget all data, camera info and duplicate memory (``reset``)."""
         with getattr(self, "_lock", threading.Lock()):
             self._events: deque[EventArray] = deque()
-            self._scans: deque[tuple[LidarPoints, int]] = deque()
+            self._scans: deque[tuple[LidarPoints, int, int, int]] = deque()  # points, stamp, t_min, t_max
             self._bytes = 0
+            self._n_events = 0
+            self._n_points = 0
             self._ev_stream = _Stream()
             self._scan_stream = _Stream()
             self.camera: CameraModel | None = None
@@ -127,6 +129,7 @@ class RigBuffer:
             st.last_t = int(events.t[-1])
             self._events.append(events)
             self._bytes += events.nbytes
+            self._n_events += n
             self.accepted["event_packets"] += 1
             self.accepted["events"] += n
             self._enforce()
@@ -147,8 +150,9 @@ class RigBuffer:
             st.last_t = int(stamp)
             if not len(points):
                 return
-            self._scans.append((points, int(stamp)))
+            self._scans.append((points, int(stamp), int(points.t.min()), int(points.t.max())))
             self._bytes += points.nbytes
+            self._n_points += len(points)
             self.accepted["scans"] += 1
             self.accepted["points"] += len(points)
             self._enforce()
@@ -164,15 +168,15 @@ class RigBuffer:
     def _enforce(self) -> None:
         """Drop oldest chunks beyond the limits (lock held)."""
         newest = max(self._ev_stream.last_t or -(1 << 62),
-                     int(self._scans[-1][0].t.max()) if self._scans else -(1 << 62))
+                     self._scans[-1][3] if self._scans else -(1 << 62))
         horizon = newest - self.limits.max_ns
         while self._events and int(self._events[0].t[-1]) < horizon:
             self._pop_events("events_age")
-        while self._scans and int(self._scans[0][0].t.max()) < horizon:
+        while self._scans and self._scans[0][3] < horizon:
             self._pop_scan("scans_age")
         while self._bytes > self.limits.max_bytes and (self._events or self._scans):
             ev_t = int(self._events[0].t[0]) if self._events else None
-            sc_t = int(self._scans[0][0].t.min()) if self._scans else None
+            sc_t = self._scans[0][2] if self._scans else None
             if sc_t is None or (ev_t is not None and ev_t <= sc_t):
                 self._pop_events("events_bytes")
             else:
@@ -181,11 +185,13 @@ class RigBuffer:
     def _pop_events(self, reason: str) -> None:
         ev = self._events.popleft()
         self._bytes -= ev.nbytes
+        self._n_events -= len(ev)
         self._drop(reason, len(ev))
 
     def _pop_scan(self, reason: str) -> None:
-        pts, _ = self._scans.popleft()
+        pts = self._scans.popleft()[0]
         self._bytes -= pts.nbytes
+        self._n_points -= len(pts)
         self._drop(reason, 1)
         self._drop(reason.replace("scans", "points"), len(pts))
 
@@ -199,20 +205,18 @@ class RigBuffer:
         with self._lock:
             report = RecordingReport(topics=[{"name": f"{self.rig}/events"}, {"name": f"{self.rig}/lidar"}],
                                      dropped=dict(self.dropped))
-            return BufferedRecording(list(self._events), list(self._scans), camera=self.camera,
+            return BufferedRecording(list(self._events), [(p, s) for p, s, _, _ in self._scans], camera=self.camera,
                                      lidar=self.lidar, source=f"zenoh:{self.rig}", report=report)
 
     def summary(self) -> dict:
         """Buffered counts and time ranges (what ``status`` reports)."""
         with self._lock:
-            ev = list(self._events)
-            sc = list(self._scans)
+            ev, sc = self._events, self._scans
             d = {
-                "events": {"count": int(sum(len(e) for e in ev)), "chunks": len(ev),
+                "events": {"count": self._n_events, "chunks": len(ev),
                            "t0_ns": int(ev[0].t[0]) if ev else None, "t1_ns": int(ev[-1].t[-1]) if ev else None},
-                "scans": {"count": len(sc), "points": int(sum(len(p) for p, _ in sc)),
-                          "t0_ns": int(min(int(p.t.min()) for p, _ in sc)) if sc else None,
-                          "t1_ns": int(max(int(p.t.max()) for p, _ in sc)) if sc else None},
+                "scans": {"count": len(sc), "points": self._n_points,
+                          "t0_ns": sc[0][2] if sc else None, "t1_ns": sc[-1][3] if sc else None},
                 "bytes": int(self._bytes),
                 "limits": self.limits.to_dict(),
                 "accepted": dict(self.accepted),

@@ -178,17 +178,17 @@ class ServiceNode:
     def close(self) -> None:
         """Undeclare subscribers and queryables, stop threads, mark running jobs failed."""
         self._stop.set()
+        for rig in list(self._rigs.values()):  # wake callbacks waiting for queue room first
+            with rig.cond:
+                rig.cond.notify_all()
+        with self._jobs_cond:
+            self._jobs_cond.notify_all()
         for d in self._decls:
             try:
                 d.undeclare()
             except Exception:  # already gone with the session
                 pass
         self._decls.clear()
-        with self._jobs_cond:
-            self._jobs_cond.notify_all()
-        for rig in list(self._rigs.values()):
-            with rig.cond:
-                rig.cond.notify_all()
         for rig in list(self._rigs.values()):
             if rig.thread is not None:
                 rig.thread.join(timeout=2.0)

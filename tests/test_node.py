@@ -22,15 +22,27 @@ from evlcal.service.protocol import camera_info_doc, dumps
 from evlcal.service.recording import EventArray, LidarPoints
 from evlcal.service.store import Store
 
-from zenoh_helpers import CAMERA, LIDAR, digest, digest_engine, make_recording, session_pair, wait_until
+from zenoh_helpers import (CAMERA, LIDAR, digest, digest_engine, free_port, make_recording, session_pair,
+                           wait_until)
 
 VECTORS = Path(__file__).parent / "wire_vectors"
 
 
 @pytest.fixture(scope="module")
-def sessions():
-    with session_pair() as pair:
-        yield pair
+def _pair():
+    port = free_port()
+    with session_pair(port) as (srv, cli):
+        yield srv, cli, f"tcp/127.0.0.1:{port}"
+
+
+@pytest.fixture
+def sessions(_pair):
+    return _pair[:2]
+
+
+@pytest.fixture
+def endpoint(_pair):
+    return _pair[2]
 
 
 @pytest.fixture
@@ -330,6 +342,38 @@ def test_engine_failures_end_jobs_as_failed(sessions, ns, monkeypatch):
     with ServiceNode(srv, namespace=ns):
         rig.wait_for_service()
         assert rig.calibrate(progress=False).result == {"source": "zenoh:r", "n": 0}
+
+
+def test_estimates_reach_watchers_and_the_watch_command(sessions, endpoint, ns, tmp_path, capsys):
+    srv, cli = sessions
+    from evlcal.clients.cli import main
+
+    with ServiceNode(srv, namespace=ns) as node:
+        rig = Rig(cli, "r", namespace=ns)
+        rig.wait_for_service()
+        assert list(rig.watch(timeout=0.2)) == []  # nothing fake is published
+        got = []
+        t = threading.Thread(target=lambda: got.extend(rig.watch(timeout=5, count=2)))
+        t.start()
+        probe = srv.declare_publisher(f"{ns}/r/estimate")
+        wait_until(lambda: probe.matching_status)
+        probe.undeclare()
+        docs = [{"schema": "evlcal.estimate/1", "rig": "r", "t_ns": k, "T_lidar_camera": np.eye(4).tolist()}
+                for k in (1, 2)]
+        for d in docs:
+            node.publish_estimate("r", d)
+        t.join(10)
+        assert got == docs
+        with pytest.raises(ServiceError, match="'schema' = 'x'"):
+            node.publish_estimate("r", {"schema": "x"})
+        # `evlcal watch ID --status` through the shared zenoh options
+        cfg = tmp_path / "c.json5"
+        cfg.write_text('{ mode: "peer", scouting: { multicast: { enabled: false } } }')
+        assert main(["watch", "r", "--status", "--config", str(cfg), "--connect", endpoint,
+                     "--namespace", ns]) == 0
+        st = __import__("json").loads(capsys.readouterr().out)
+        assert st["schema"] == "evlcal.status/1" and st["rig"] == "r"
+        assert st["service"]["instance"] == node.instance
 
 
 def test_rigs_pattern_splits_rigs_between_instances(sessions, ns):

@@ -31,9 +31,9 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def session_pair():
+def session_pair(port: int | None = None):
     """(service session listening on a free loopback port, client session connected to it)."""
-    port = free_port()
+    port = port or free_port()
     a = zenoh.open(loopback_config(listen=[f"tcp/127.0.0.1:{port}"]))
     try:
         b = zenoh.open(loopback_config(connect=[f"tcp/127.0.0.1:{port}"]))

@@ -263,13 +263,7 @@ def _decode_events(mv, h: Header, t, off: int, sensor) -> EventPacket:
         if not bool(np.all((p == 1) | (p == -1))):
             bad = int(np.flatnonzero((p != 1) & (p != -1))[0])
             raise MalformedPacket("bad_polarity", f"event {bad} field 'p' = {int(p[bad])}, expected -1 or +1")
-    return EventPacket(h, _wrap_events(x, y, t, p))
-
-
-def _wrap_events(x, y, t, p) -> EventArray:
-    ev = EventArray.__new__(EventArray)  # columns are already checked and typed: no copy
-    ev.x, ev.y, ev.t, ev.p = x, y, t, p
-    return ev
+    return EventPacket(h, EventArray._trusted(x, y, t, p))  # columns checked and typed above: no copy
 
 
 def _decode_scan(mv, h: Header, t, off: int) -> ScanPacket:
@@ -286,7 +280,7 @@ def _decode_scan(mv, h: Header, t, off: int) -> ScanPacket:
             bad = int(np.flatnonzero(~np.isfinite(refl))[0])
             raise MalformedPacket("nan_coordinates", f"scan {h.scan_id} point {bad} has non-finite field "
                                                      f"'reflectivity' = {float(refl[bad])}")
-    pts = LidarPoints.__new__(LidarPoints)
+    pts = LidarPoints.__new__(LidarPoints)  # columns checked and typed above: no copy
     pts.xyz, pts.reflectivity, pts.t = xyz, refl, t
     pts.scan = np.full(n, h.scan_id, np.int32)
     return ScanPacket(h, pts)
