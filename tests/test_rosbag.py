@@ -465,3 +465,39 @@ def test_cli_inspect_and_convert(tmp_path, rec, capsys):
     bad.write_bytes(b"#ROSBAG V2.0\n" + b"\x00" * 100)
     assert main(["inspect", str(bad)]) == 2
     assert "bad.bag" in capsys.readouterr().err
+
+
+# ---- containers --------------------------------------------------------------------------------
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_ros2_storage_file_and_directory_without_metadata(tmp_path, rec, storage):
+    path = write_ros2_bag(tmp_path / "r2", rec, storage=storage)
+    f = next(p for p in path.iterdir() if p.suffix in (".db3", ".mcap"))
+    assert_events_equal(open_recording(f).events(), rec.all_events)
+    (path / "metadata.yaml").unlink()
+    b = open_recording(path)
+    assert_events_equal(b.events(), rec.all_events)
+    assert b.scan_count == rec.scan_count
+
+
+@pytest.mark.parametrize("compression", ["lz4", "bz2"])
+def test_ros1_compressed_chunks(tmp_path, rec, compression):
+    b = BagRecording(write_ros1_bag(tmp_path / "z.bag", rec, compression=compression, lidar_layout="livox_custom"))
+    assert_events_equal(b.events(), rec.all_events)
+    t0, t1 = T0 + 200_000_000, T0 + 210_000_000
+    assert_events_equal(b.events(t0, t1), rec.all_events.time_slice(t0, t1))
+    np.testing.assert_array_equal(b.points().t, rec.all_points.t)
+
+
+def test_ros1_topic_with_several_connections(tmp_path):
+    """Two publishers on one topic: the messages of both connections are merged in time order."""
+    path = tmp_path / "multi.bag"
+    with raw_bag(path, "ros1") as w:
+        a = w.w.add_connection("/dvs/events", "dvs_msgs/msg/EventArray", typestore=w.store, callerid="/a")
+        c = w.w.add_connection("/dvs/events", "dvs_msgs/msg/EventArray", typestore=w.store, callerid="/b")
+        w.write(a, T0 + 10, w.events([1], [1], [T0 + 10], [1], T0 + 10))
+        w.write(c, T0 + 20, w.events([2], [2], [T0 + 20], [1], T0 + 20))
+        w.write(a, T0 + 30, w.events([3], [3], [T0 + 30], [-1], T0 + 30))
+    b = BagRecording(path)
+    assert b.event_count == 3 and b.report.topics[0]["count"] == 3
+    np.testing.assert_array_equal(b.events().x, [1, 2, 3])
+    np.testing.assert_array_equal(b.events(T0 + 15, T0 + 31).t, [T0 + 20, T0 + 30])

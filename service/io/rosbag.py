@@ -579,6 +579,12 @@ class BagRecording(Recording):
         if ev is not None and self._ev_seen < n_ev:
             raise ReaderError(f"{self.path}: topic {ev_topic}: the bag index lists {n_ev} messages but only "
                               f"{self._ev_seen} could be read (truncated bag?)")
+        if ev is not None and self._st.ros_version == 2 and n_ev > 1:
+            tms = self._st.times(ev["id"])
+            ties = int(np.count_nonzero(np.diff(tms) == 0))
+            if ties:
+                self.report.warn(f"topic {ev_topic}: {ties} messages share their receive time with the previous "
+                                 f"one; window reads rely on the storage returning them in a stable order")
         if self._evt3_offset is not None:
             nz = self._m_n > 0
             self._m_tmin[nz] += self._evt3_offset
@@ -781,8 +787,11 @@ class BagRecording(Recording):
                 continue
             n = int(self._m_n[k])
             if direct and n == self._m_raw[k]:
-                rm.decode_event_array_into(raw, self._st.cdr, x[pos:pos + n], y[pos:pos + n], t[pos:pos + n],
-                                           p[pos:pos + n], f"{what} message {k}")
+                got = rm.decode_event_array_into(raw, self._st.cdr, x[pos:pos + n], y[pos:pos + n],
+                                                 t[pos:pos + n], p[pos:pos + n], f"{what} message {k}")
+                if got != n:
+                    raise ReaderError(f"{what} message {k}: {got} events, the index says {n} "
+                                      f"(the bag changed since it was opened?)")
             else:
                 ev = self._message_events(k, raw)
                 if len(ev) != n:
