@@ -47,7 +47,13 @@ def as_information(name: str, value, dim: int) -> np.ndarray:
 
 
 def as_intrinsics(value) -> tuple[float, float, float, float]:
-    """``(fx, fy, cx, cy)`` of the ideal pinhole image in pixels, fx, fy > 0."""
+    """``(fx, fy, cx, cy)`` of the ideal pinhole image in pixels, fx, fy > 0, from a 4-vector
+    or a 3x3 ``K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` (no skew)."""
+    if np.shape(value) == (3, 3):
+        K = as_array("intrinsics", value, (3, 3))
+        if abs(K[0, 1]) > 1e-12 or np.max(np.abs(K[2] - [0, 0, 1])) > 1e-12 or abs(K[1, 0]) > 1e-12:
+            raise FactorInputError(f"intrinsics: K must be [[fx,0,cx],[0,fy,cy],[0,0,1]], got {K.tolist()}")
+        value = (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     arr = as_array("intrinsics", value, (4,))
     if arr[0] <= 0 or arr[1] <= 0:
         raise FactorInputError(f"intrinsics: focal lengths must be > 0, got fx={arr[0]}, fy={arr[1]}")

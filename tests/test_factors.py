@@ -187,6 +187,13 @@ def test_noise_and_input_errors_name_the_field():
         point_to_edge_residuals(L.compose(X), P, c[:3], n, INTR)
     with pytest.raises(FactorInputError, match="intrinsics"):
         point_to_edge_residuals(L.compose(X), P, c, n, (0.0, 1.0, 1.0, 1.0))
+    # a 3x3 K is accepted and equals the 4-vector form; skew is refused
+    K = np.array([[INTR[0], 0, INTR[2]], [0, INTR[1], INTR[3]], [0, 0, 1.0]])
+    np.testing.assert_array_equal(point_to_edge_residuals(L.compose(X), P, c, n, K)[0],
+                                  point_to_edge_residuals(L.compose(X), P, c, n, INTR)[0])
+    K[0, 1] = 0.5
+    with pytest.raises(FactorInputError, match="intrinsics: K must be"):
+        point_to_edge_residuals(L.compose(X), P, c, n, K)
     with pytest.raises(FactorInputError, match="at least one point"):
         PointToEdgeFactor(X_KEY, KL, np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), INTR)
 
