@@ -99,12 +99,15 @@ class raw_bag:
     def events(self, x, y, t, p, stamp: int, width: int = 640, height: int = 480) -> bytes:
         return rm.encode_event_array(x, y, t, p, stamp=stamp, width=width, height=height, cdr=self.cdr)
 
-    def cloud(self, stamp: int, fields: list[tuple[str, int, int]], step: int, data: np.ndarray, n: int) -> bytes:
+    def cloud(self, stamp: int, fields: list[tuple[str, int, int]], step: int, data: np.ndarray, n: int, *,
+              height: int = 1, row_step: int | None = None, big_endian: bool = False) -> bytes:
+        """A PointCloud2 of ``height`` rows of ``n`` points (``row_step`` bytes per row, default packed)."""
         PF = self.store.types["sensor_msgs/msg/PointField"]
         PC = self.store.types["sensor_msgs/msg/PointCloud2"]
-        msg = PC(header=self.header(stamp), height=1, width=n,
-                 fields=[PF(name=a, offset=o, datatype=d, count=1) for a, o, d in fields], is_bigendian=False,
-                 point_step=step, row_step=step * n, data=np.asarray(data, np.uint8).reshape(-1), is_dense=True)
+        msg = PC(header=self.header(stamp), height=height, width=n,
+                 fields=[PF(name=a, offset=o, datatype=d, count=1) for a, o, d in fields], is_bigendian=big_endian,
+                 point_step=step, row_step=step * n if row_step is None else row_step,
+                 data=np.asarray(data, np.uint8).reshape(-1), is_dense=True)
         return self.serialize(msg, "sensor_msgs/msg/PointCloud2")
 
     def camera_info(self, stamp: int, model: str, D, width: int = 640, height: int = 480) -> bytes:

@@ -501,3 +501,30 @@ def test_ros1_topic_with_several_connections(tmp_path):
     assert b.event_count == 3 and b.report.topics[0]["count"] == 3
     np.testing.assert_array_equal(b.events().x, [1, 2, 3])
     np.testing.assert_array_equal(b.events(T0 + 15, T0 + 31).t, [T0 + 20, T0 + 30])
+
+
+@pytest.mark.parametrize("big_endian", [False, True])
+def test_organized_cloud_with_row_padding(tmp_path, big_endian):
+    """An Ouster-like organised cloud: 2 rows x 3 points, 8 padding bytes after each row, ring field."""
+    e = ">" if big_endian else "<"
+    dt = np.dtype({"names": ["x", "y", "z", "t", "ring"], "formats": [e + "f4"] * 3 + [e + "u4", e + "u2"],
+                   "offsets": [0, 4, 8, 12, 16], "itemsize": 20})
+    pts = np.zeros((2, 3), dt)
+    pts["x"] = np.arange(6).reshape(2, 3) + 1.5
+    pts["y"], pts["z"] = -2.0, 0.25
+    pts["t"] = np.arange(6).reshape(2, 3) * 1000
+    pts["ring"] = [[0, 0, 0], [1, 1, 1]]
+    rows = np.zeros((2, 68), np.uint8)
+    rows[:, :60] = pts.view(np.uint8).reshape(2, 60)
+    path = tmp_path / "org.bag"
+    with raw_bag(path, "ros1") as w:
+        c = w.conn("/os_cloud_node/points", "sensor_msgs/msg/PointCloud2")
+        w.write(c, T0, w.cloud(T0, [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("t", 12, 6), ("ring", 16, 4)], 20,
+                               rows, 3, height=2, row_step=68, big_endian=big_endian))
+    b = BagRecording(path)
+    got = b.points()
+    np.testing.assert_array_equal(got.xyz[:, 0], np.arange(6) + 1.5)
+    np.testing.assert_array_equal(got.t, T0 + np.arange(6) * 1000)
+    assert b.lidar.kind == "spinning" and b.lidar.deskewable
+    np.testing.assert_array_equal(got.reflectivity, np.zeros(6, np.float32))
+    assert any("no 'reflectivity' or 'intensity' field" in s for s in b.report.warnings)

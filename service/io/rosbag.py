@@ -46,7 +46,8 @@ Reflectivity
     The ``reflectivity`` field, else ``intensity``, as float32 clipped to
     [0, 255] without scaling.  uint16 fields (Ouster) are taken as they are:
     Ouster's calibrated reflectivity is already 0-255 (values above are
-    retro-reflectors and are clipped), and a fixed scale would ruin it.
+    retro-reflectors and are clipped), and a fixed scale would ruin it.  A cloud
+    with neither field gets reflectivity 0 and a warning.
 
 Bad data
     Non-finite points and points at exactly (0, 0, 0) (no return) are dropped and
@@ -747,6 +748,9 @@ class BagRecording(Recording):
             self.report.warn(f"topic {li['topic']}: PointCloud2 without per-point time (fields "
                              f"{', '.join(lay.get('fields', []))}); every point gets its message stamp and the "
                              f"recording cannot be deskewed")
+        if li["type"] == rm.POINTCLOUD2_TYPE and rows and lay.get("reflectivity_field") is None:
+            self.report.warn(f"topic {li['topic']}: PointCloud2 has no 'reflectivity' or 'intensity' field; "
+                             f"reflectivity is 0 for every point")
         if self.backwards_scans:
             self.report.warn(f"topic {li['topic']}: scan stamps go backwards {self.backwards_scans} times")
         if len(self._lidar_rules) > 1:
