@@ -89,10 +89,12 @@ class CmaxConfig:
     margin_px         canvas margin around the undistorted sensor (pixels).
     max_events        at most this many events per window are used (time-uniform stride).
     coarse_events     size of the subsample on which BFGS runs before the full refinement.
+    subsample_scale   pyramid level (canvas downscale) of that BFGS (the refinement is at 1).
     coarse_scales     pyramid levels (canvas downscale factors) for (re-)initialisation.
     omega_max         range of the initial grid search (rad/s) per axis.
     max_iters         BFGS iterations per level.
     xtol_px           convergence: step below this image displacement (pixels, at rms tau).
+    sub_xtol_px       the same for the subsample BFGS (level pixels; Newton refines after it).
     newton_steps      Newton steps on all events with the finite-difference Hessian.
     hessian_step_px   finite-difference step for the curvature (pixels at rms tau).
     edge_sigmas       edge pixels: smoothed sharp image above mean + this many std.
@@ -103,11 +105,13 @@ class CmaxConfig:
     polarity: bool = False
     margin_px: int = 8
     max_events: int = 400_000
-    coarse_events: int = 12_000
-    coarse_scales: tuple[int, ...] = (4, 2)
+    coarse_events: int = 8_000
+    subsample_scale: int = 2
+    coarse_scales: tuple[int, ...] = (4,)
     omega_max: float = 6.0
     max_iters: int = 40
     xtol_px: float = 0.01
+    sub_xtol_px: float = 0.05
     newton_steps: int = 2
     hessian_step_px: float = 0.4
     edge_sigmas: float = 2.0
@@ -116,8 +120,8 @@ class CmaxConfig:
     def __post_init__(self):
         checks = {"sigma_px": self.sigma_px > 0, "margin_px": self.margin_px >= 0,
                   "max_events": self.max_events >= 100, "coarse_events": self.coarse_events >= 100,
-                  "omega_max": self.omega_max > 0, "max_iters": self.max_iters >= 1,
-                  "xtol_px": self.xtol_px > 0, "newton_steps": self.newton_steps >= 0,
+                  "subsample_scale": self.subsample_scale >= 1, "omega_max": self.omega_max > 0, "max_iters": self.max_iters >= 1,
+                  "xtol_px": self.xtol_px > 0, "sub_xtol_px": self.sub_xtol_px > 0, "newton_steps": self.newton_steps >= 0,
                   "hessian_step_px": self.hessian_step_px > 0, "edge_sigmas": self.edge_sigmas >= 0,
                   "edge_min_neighbors": 0 <= self.edge_min_neighbors <= 8}
         for name, ok in checks.items():
@@ -217,6 +221,11 @@ def warp_normalized(xn: np.ndarray, tau: np.ndarray, omega) -> np.ndarray:
     return np.stack([X / Z, Y / Z], axis=1)
 
 
+def _cross(a, b) -> np.ndarray:
+    """Cross product of two 3-vectors (np.cross is slow for one pair)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def _rotate(x, y, tau, tau2, w):
     """``Exp(w tau) [x, y, 1]`` for all events: returns X, Y, Z and the coefficient arrays."""
     wx, wy, wz = (float(v) for v in w)
@@ -251,138 +260,244 @@ class WindowObjective:
     ``xn, yn`` undistorted normalized coordinates, ``tau`` seconds relative to ``t_k``,
     ``weight`` per-event vote (None = 1).  ``scale`` downsamples the canvas (level pixels
     are ``scale`` undistorted pixels).  ``dtype`` float32 (fast) or float64 (checks).
+
+    Implementation: per window, a row matrix ``E = [tau, gamma, beta, alpha, x, y, 1,
+    beta x, beta y, alpha x, alpha y]`` with ``alpha = tau A``, ``beta = tau^2 B``,
+    ``gamma = tau^3 C`` (coefficients of :func:`rotation_coefficients`, series in tau^2
+    whose powers of tau are precomputed, so one small matrix product gives them all).
+    Then ``K Exp(w tau) b = Mw @ E[2:]`` is one more matrix product: ``K (b + alpha w x b +
+    beta w x (w x b))``.  The gradient's per-event cross product ``X' x df/dX'`` is linear in
+    ``(df/du, df/dv)`` with coefficients polynomial in the warped pixel offsets, so the sum
+    over events is again a matrix product.  The votes go into a grid padded by two cells
+    on every side; coordinates are clipped into it, so an event off the canvas votes into
+    the padding, which the variance ignores (and whose gradient is zero: a clipped event's
+    2x2 footprint lies wholly in the padding).  Events are processed in chunks of ``chunk`` so that each chunk's
+    arrays stay in the CPU cache (padding events sit far off the canvas).
     """
 
+    _MAX_TERMS = 5                      # series terms (in tau^2) for alpha, beta, gamma
+
     def __init__(self, camera: CameraModel, canvas: Canvas, xn, yn, tau, weight=None, *,
-                 scale: int = 1, sigma_px: float = 1.0, dtype=np.float32):
-        self.dtype = np.dtype(dtype)
-        self.x = np.ascontiguousarray(xn, self.dtype)
-        self.y = np.ascontiguousarray(yn, self.dtype)
-        self.tau = np.ascontiguousarray(tau, self.dtype)
-        self.tau2 = self.tau * self.tau
-        self.weight = None if weight is None else np.ascontiguousarray(weight, self.dtype)
-        self.n = int(self.x.shape[0])
+                 scale: int = 1, sigma_px: float = 1.0, dtype=np.float32, chunk: int = 16384):
+        self.dtype = dt = np.dtype(dtype)
+        n = int(np.shape(xn)[0])
+        self.n = n
         self.scale = int(scale)
         self.canvas = canvas
         self.sigma = float(sigma_px)
+        k = 2 * int(math.ceil(3.0 * self.sigma)) + 1      # kernel truncated at 3 sigma
+        self._ksize = (k, k)
         self.W = int(math.ceil(canvas.width / scale))
         self.H = int(math.ceil(canvas.height / scale))
         self.P = self.W * self.H
+        self._Wp, self._Hp = self.W + 4, self.H + 4          # padded grid, canvas at [2:H+2, 2:W+2]
         self.fx = camera.fx / scale
         self.fy = camera.fy / scale
-        self.cx = (camera.cx - canvas.u0) / scale
+        self.cx = (camera.cx - canvas.u0) / scale          # canvas coordinates
         self.cy = (camera.cy - canvas.v0) / scale
+        self._cxp, self._cyp = self.cx + 2.0, self.cy + 2.0  # padded-grid coordinates
         self.evaluations = 0
-        self._idx4 = np.empty((4, self.n), np.intp)
-        self._w4 = np.empty((4, self.n), np.float64)
+        nc = max(1, -(-n // int(chunk)))
+        L = max(1, -(-n // nc))                              # equal chunks
+        self._nc, self._L = nc, L
+        npad = nc * L
+        t64 = np.zeros(npad)
+        t64[:n] = np.asarray(tau, np.float64)
+        self.tau = t64[:n]
+        self.tau2 = (self.tau * self.tau).astype(dt)
+        self._tau2max = float(self.tau2.max(initial=0.0))
+        m = 2 * (self._MAX_TERMS - 1) + 3                    # powers tau^1 .. tau^(2K+3)
+        powers = np.empty((m, npad), np.float64)
+        powers[0] = t64
+        for j in range(1, m):
+            np.multiply(powers[j - 1], t64, out=powers[j])
+        self._powers = np.ascontiguousarray(powers.astype(dt).reshape(m, nc, L).transpose(1, 0, 2))
+        E = np.empty((11, npad), dt)
+        E[4] = 1e4                                           # padding: far off the canvas
+        E[5] = 1e4
+        E[4, :n] = xn
+        E[5, :n] = yn
+        E[6] = 1.0
+        self.E = np.ascontiguousarray(E.reshape(11, nc, L).transpose(1, 0, 2))   # (nc, 11, L)
+        if weight is None:
+            self.weight = None
+        else:
+            wpad = np.zeros(npad, dt)
+            wpad[:n] = weight
+            self.weight = wpad.reshape(nc, L)
+        self._uvz = np.empty((nc, 3, L), dt)
+        self._axy = np.empty((nc, 2, L), dt)
+        self._idx4 = np.empty((nc, 4, L), np.intp)
+        self._w4 = np.empty((nc, 4, L), np.float64)
+        self._offsets = np.array([0, 1, self._Wp, self._Wp + 1], np.intp)[:, None]
+        self._grad_pad = np.zeros((self._Hp, self._Wp), dt)
+        self._q6 = np.empty((6, L), dt)
+        self._q6[0] = 1.0
+        self._g2 = np.empty((2, L), dt)
+        self._wg = np.empty((2, 3, L), dt)
+        fx, fy = self.fx, self.fy
+        self._Lu = np.array([[0, 0, 0, 0, -1 / fy, 0], [fx, 0, 0, 1 / fx, 0, 0], [0, 0, -fx / fy, 0, 0, 0]])
+        self._Lv = np.array([[-fy, 0, 0, 0, 0, -1 / fy], [0, 0, 0, 0, 1 / fx, 0], [0, fy / fx, 0, 0, 0, 0]])
 
     # -- pieces --------------------------------------------------------------------------
-    def _warp(self, omega):
-        X, Y, Z, B, C = _rotate(self.x, self.y, self.tau, self.tau2, omega)
-        iz = np.reciprocal(Z)
-        uc = X * iz
-        uc *= self.fx
-        uc += self.cx
-        vc = Y * iz
-        vc *= self.fy
-        vc += self.cy
-        return X, Y, Z, iz, uc, vc, B, C
+    def _series_matrix(self, w: np.ndarray):
+        """(4, 2K+3) coefficients turning powers of tau into [tau, gamma, beta, alpha], or
+        None when the rotation in the window is too large for the series (closed form)."""
+        n2 = float(w @ w)
+        smax = self._tau2max * n2
+        if smax > 0.25:
+            return None
+        tol = 1e-9 if self.dtype == np.float32 else 1e-17
+        K, term = 0, 1.0
+        while K < self._MAX_TERMS - 1:
+            K += 1
+            term *= smax / ((2 * K) * (2 * K + 1))
+            if term < tol:
+                break
+        cf = np.zeros((4, 2 * K + 3))
+        cf[0, 0] = 1.0                                                     # tau
+        for j in range(K + 1):
+            sj = (-n2) ** j
+            cf[3, 2 * j] = sj / math.factorial(2 * j + 1)                  # alpha: tau^(2j+1)
+            cf[2, 2 * j + 1] = sj / math.factorial(2 * j + 2)              # beta:  tau^(2j+2)
+            cf[1, 2 * j + 2] = sj / math.factorial(2 * j + 3)              # gamma: tau^(2j+3)
+        return cf.astype(self.dtype)
 
-    def _vote(self, uc, vc):
-        W, H = self.W, self.H
-        m = (uc >= 0) & (uc < W - 1) & (vc >= 0) & (vc < H - 1)
-        np.clip(uc, 0, W - 1.001, out=uc)
-        np.clip(vc, 0, H - 1.001, out=vc)
-        x0f = np.floor(uc)
-        y0f = np.floor(vc)
-        ax = uc - x0f
-        ay = vc - y0f
-        x0 = x0f.astype(np.intp)
-        y0 = y0f.astype(np.intp)
-        mw = m.astype(self.dtype)
-        if self.weight is not None:
-            mw *= self.weight
-        idx4, w4 = self._idx4, self._w4
-        np.multiply(y0, W, out=idx4[0])
-        idx4[0] += x0
-        np.add(idx4[0], 1, out=idx4[1])
-        np.add(idx4[0], W, out=idx4[2])
-        np.add(idx4[0], W + 1, out=idx4[3])
-        bx = ax * mw               # ax m
-        np.multiply(bx, ay, out=w4[3])                  # ax ay m
-        np.subtract(bx, w4[3], out=w4[1])               # ax (1-ay) m
-        np.multiply(ay, mw, out=w4[2])
-        w4[2] -= w4[3]                                   # (1-ax) ay m
-        np.subtract(mw, bx, out=w4[0])
-        w4[0] -= w4[2]                                   # (1-ax)(1-ay) m
-        img = np.bincount(idx4.ravel(), weights=w4.ravel(), minlength=self.P)
-        return img.astype(self.dtype).reshape(H, W), ax, ay, mw
+    def _closed_form(self, c: int, n2: float) -> None:
+        Ec = self.E[c]
+        t = self._powers[c, 0].astype(np.float64)
+        s = t * t * n2
+        A, B, C = rotation_coefficients(s, np.float64, s_max=float(s.max(initial=0.0)))
+        Ec[0] = t
+        Ec[1] = C * t * t * t
+        Ec[2] = B * t * t
+        Ec[3] = A * t
 
-    def _blur(self, img):
-        return cv2.GaussianBlur(img, (0, 0), self.sigma, borderType=cv2.BORDER_CONSTANT)
+    def _warp_matrix(self, w: np.ndarray) -> np.ndarray:
+        wx, wy, wz = w
+        W1 = np.array([[0, -wz, wy], [wz, 0, -wx], [-wy, wx, 0]])    # [w]x
+        W2 = W1 @ W1                                                  # [w]x^2
+        K = np.array([[self.fx, 0, self._cxp], [0, self.fy, self._cyp], [0, 0, 1.0]])
+        # columns for E[2:11] = [beta, alpha, x, y, 1, beta x, beta y, alpha x, alpha y]
+        M = np.zeros((3, 9))
+        M[:, 2:5] = np.eye(3)
+        M[:, 0] = W2[:, 2]
+        M[:, 5] = W2[:, 0]
+        M[:, 6] = W2[:, 1]
+        M[:, 1] = W1[:, 2]
+        M[:, 7] = W1[:, 0]
+        M[:, 8] = W1[:, 1]
+        return (K @ M).astype(self.dtype)
+
+    def _warp_vote(self, w: np.ndarray):
+        """Warp every chunk and fill the voting indices / weights; returns the raw image."""
+        cf = self._series_matrix(w)
+        Mw = self._warp_matrix(w)
+        n2 = float(w @ w)
+        Wp, Hp = self._Wp, self._Hp
+        L = self._L
+        for c in range(self._nc):
+            Ec = self.E[c]
+            if cf is not None:
+                np.matmul(cf, self._powers[c, : cf.shape[1]], out=Ec[0:4])
+            else:
+                self._closed_form(c, n2)
+            np.multiply(Ec[2:4, None, :], Ec[4:6][None, :, :], out=Ec[7:11].reshape(2, 2, L))
+            uvz = self._uvz[c]
+            np.matmul(Mw, Ec[2:11], out=uvz)
+            iz = np.reciprocal(uvz[2], out=uvz[2])
+            uc = np.multiply(uvz[0], iz, out=uvz[0])
+            vc = np.multiply(uvz[1], iz, out=uvz[1])
+            np.clip(uc, 0, Wp - 2, out=uc)
+            np.clip(vc, 0, Hp - 2, out=vc)
+            ax, ay = self._axy[c]
+            x0 = np.floor(uc)
+            y0 = np.floor(vc)
+            np.subtract(uc, x0, out=ax)
+            np.subtract(vc, y0, out=ay)
+            y0 *= Wp
+            y0 += x0
+            np.add(y0.astype(np.intp)[None, :], self._offsets, out=self._idx4[c])
+            w4 = self._w4[c]
+            if self.weight is not None:
+                p = self.weight[c]
+                ax_w = ax * p
+                np.multiply(ax_w, ay, out=w4[3])                # ax ay p
+                np.subtract(ax_w, w4[3], out=w4[1])             # ax (1-ay) p
+                np.multiply(ay, p, out=w4[2])
+                w4[2] -= w4[3]                                   # (1-ax) ay p
+                np.subtract(p, ax_w, out=w4[0])
+                w4[0] -= w4[2]                                   # (1-ax)(1-ay) p
+            else:
+                np.multiply(ax, ay, out=w4[3])
+                np.subtract(ax, w4[3], out=w4[1])
+                np.subtract(ay, w4[3], out=w4[2])
+                np.subtract(1.0, ax, out=w4[0])
+                w4[0] -= w4[2]
+        img = np.bincount(self._idx4.ravel(), weights=self._w4.ravel(), minlength=Wp * Hp)
+        return img.reshape(Hp, Wp)[2:-2, 2:-2].astype(self.dtype)
+
+    def _blur(self, img, dst=None):
+        if dst is None:
+            return cv2.GaussianBlur(img, self._ksize, self.sigma, borderType=cv2.BORDER_CONSTANT)
+        return cv2.GaussianBlur(img, self._ksize, self.sigma, dst=dst, borderType=cv2.BORDER_CONSTANT)
 
     # -- public --------------------------------------------------------------------------
     def image(self, omega, smooth: bool = True) -> np.ndarray:
         """The (smoothed) image of warped events, (H, W) of this level."""
-        img = self._vote(*self._warp(np.asarray(omega, np.float64))[4:6])[0]
+        img = self._warp_vote(np.asarray(omega, np.float64))
         return self._blur(img) if smooth else img
 
     def warped_pixels(self, omega) -> np.ndarray:
-        """Warped event positions (N,2) in undistorted pixels (full resolution coordinates)."""
-        uc, vc = self._warp(np.asarray(omega, np.float64))[4:6]
-        return np.stack([self.canvas.u0 + self.scale * uc.astype(np.float64),
-                         self.canvas.v0 + self.scale * vc.astype(np.float64)], axis=1)
+        """Warped event positions (N,2) in undistorted pixels (full resolution coordinates),
+        clipped to the canvas (events off it sit on its border)."""
+        self._warp_vote(np.asarray(omega, np.float64))
+        uv = self._uvz[:, :2, :].transpose(1, 0, 2).reshape(2, -1)[:, : self.n].astype(np.float64) - 2.0
+        return np.stack([self.canvas.u0 + self.scale * uv[0], self.canvas.v0 + self.scale * uv[1]], axis=1)
 
     def value(self, omega) -> float:
         self.evaluations += 1
-        Is = self.image(omega).ravel()
-        mu = float(Is.mean(dtype=np.float64))
-        return float(np.vdot(Is, Is)) / self.P - mu * mu
+        mean, std = cv2.meanStdDev(self.image(omega))
+        return float(std[0, 0]) ** 2
 
     def value_and_grad(self, omega) -> tuple[float, np.ndarray]:
         """``f`` and ``df/domega`` (3,) at ``omega`` (rad/s)."""
         self.evaluations += 1
         w = np.asarray(omega, np.float64)
-        X, Y, Z, iz, uc, vc, B, C = self._warp(w)
-        img, ax, ay, mw = self._vote(uc, vc)
-        Is = self._blur(img)
-        mu = float(Is.mean(dtype=np.float64))
-        Is -= mu
-        f = float(np.vdot(Is.ravel(), Is.ravel())) / self.P
+        Is = self._blur(self._warp_vote(w))
+        mean, std = cv2.meanStdDev(Is)
+        f = float(std[0, 0]) ** 2
+        Is -= float(mean[0, 0])
         Is *= 2.0 / self.P
-        g4 = self._blur(Is).ravel()[self._idx4]            # (4, N): g00, g10, g01, g11
-        d = g4[3] - g4[2]
-        d -= g4[1]
-        d += g4[0]
-        gu = g4[1] - g4[0]
-        gu += ay * d
-        gu *= mw
-        gv = g4[2] - g4[0]
-        gv += ax * d
-        gv *= mw
-        p = gu * iz
-        p *= self.fx                                       # df/dX'
-        q = gv * iz
-        q *= self.fy                                       # df/dY'
-        r = p * X
-        r += q * Y
-        r *= iz
-        np.negative(r, out=r)                              # df/dZ'
-        cr = np.empty((3, self.n), self.dtype)             # c = X' x df/dX'
-        np.multiply(Y, r, out=cr[0])
-        cr[0] -= Z * q
-        np.multiply(Z, p, out=cr[1])
-        cr[1] -= X * r
-        np.multiply(X, q, out=cr[2])
-        cr[2] -= Y * p
-        wt = np.empty((3, self.n), self.dtype)
-        wt[0] = self.tau
-        np.multiply(B, self.tau2, out=wt[1])
-        np.multiply(C, self.tau2, out=wt[2])
-        wt[2] *= self.tau
-        S = (wt @ cr.T).astype(np.float64)                 # rows S0, S1, S2
-        g = S[0] - np.cross(w, S[1]) + np.cross(w, np.cross(w, S[2]))
-        return f, g
+        Gp = self._grad_pad
+        Gp[2:-2, 2:-2] = self._blur(Is)
+        G = Gp.ravel()
+        M = np.zeros((6, 6))
+        g2, q6, wg = self._g2, self._q6, self._wg
+        L = self._L
+        for c in range(self._nc):
+            g4 = G[self._idx4[c]]                              # (4, L): g00, g10, g01, g11
+            t1 = np.subtract(g4[1], g4[0], out=g4[1])          # g10 - g00
+            t2 = np.subtract(g4[3], g4[2], out=g4[3])          # g11 - g01
+            t3 = np.subtract(g4[2], g4[0], out=g4[2])          # g01 - g00
+            d = np.subtract(t2, t1, out=g4[0])
+            ax, ay = self._axy[c]
+            np.multiply(ay, d, out=g2[0])
+            g2[0] += t1                                        # df/du
+            np.multiply(ax, d, out=g2[1])
+            g2[1] += t3                                        # df/dv
+            if self.weight is not None:
+                g2 *= self.weight[c]
+            uvz = self._uvz[c]                                 # [1, du, dv, du^2, du dv, dv^2]
+            np.subtract(uvz[0], self._cxp, out=q6[1])
+            np.subtract(uvz[1], self._cyp, out=q6[2])
+            np.multiply(q6[1], q6[1], out=q6[3])
+            np.multiply(q6[1], q6[2], out=q6[4])
+            np.multiply(q6[2], q6[2], out=q6[5])
+            np.multiply(self.E[c, 0:3][None, :, :], g2[:, None, :], out=wg)   # [tau, gamma, beta] x [gu, gv]
+            M += wg.reshape(6, L) @ q6.T
+        S = M[0:3] @ self._Lu.T + M[3:6] @ self._Lv.T      # rows: sums with tau, gamma, beta
+        return f, S[0] - _cross(w, S[2]) + _cross(w, _cross(w, S[1]))
 
 
 # ---------------------------------------------------------------------------------------
@@ -486,9 +601,10 @@ class ContrastMaximizer:
         tau_rms = float(np.sqrt(np.mean(obj.tau2, dtype=np.float64))) if obj.n else 0.0
         return obj.scale / (self._f * max(tau_rms, 1e-6))
 
-    def _bfgs(self, obj: WindowObjective, w0: np.ndarray, max_step_px: float = 3.0):
+    def _bfgs(self, obj: WindowObjective, w0: np.ndarray, max_step_px: float = 3.0, xtol: float | None = None):
         """Maximise ``obj`` from ``w0``; returns (omega, f, converged, grad)."""
         cfg = self.config
+        xtol = cfg.xtol_px if xtol is None else float(xtol)
         unit = self._unit(obj)
         z = np.asarray(w0, np.float64) / unit
 
@@ -519,7 +635,7 @@ class ContrastMaximizer:
                     break
                 step *= 0.35
             if not accepted:
-                converged = float(np.linalg.norm(step * d)) < 10 * cfg.xtol_px
+                converged = float(np.linalg.norm(step * d)) < 10 * xtol
                 break
             s, y = zn - z, gn_vec - g
             sy = float(s @ y)
@@ -530,7 +646,7 @@ class ContrastMaximizer:
                 V = np.eye(3) - rho * np.outer(s, y)
                 Hinv = V @ Hinv @ V.T + rho * np.outer(s, s)
             z, F, g = zn, Fn, gn_vec
-            if float(np.linalg.norm(s)) < cfg.xtol_px:
+            if float(np.linalg.norm(s)) < xtol:
                 converged = True
                 break
         return z * unit, -F, converged, -g / unit
@@ -599,11 +715,10 @@ class ContrastMaximizer:
         else:
             w = np.asarray(omega0, np.float64)
             message.append("warm start")
-        sub = self.objective(events, t_k, stride=sub_stride)
-        w, _, conv_sub, _ = self._bfgs(sub, w)
+        sub = self.objective(events, t_k, stride=sub_stride, scale=cfg.subsample_scale)
+        w, _, conv_sub, _ = self._bfgs(sub, w, xtol=cfg.sub_xtol_px)
         evals += sub.evaluations
-        full = sub if sub_stride == full_stride else self.objective(events, t_k, stride=full_stride)
-        base_evals = full.evaluations if full is sub else 0
+        full = self.objective(events, t_k, stride=full_stride)
         f, g = full.value_and_grad(w)
         H = self.curvature(full, w, g)
         unit = self._unit(full)
@@ -621,7 +736,7 @@ class ContrastMaximizer:
             if fn <= f:
                 break
             w, f, g = w + step, fn, gn
-        evals += full.evaluations - base_evals
+        evals += full.evaluations
         eig = np.linalg.eigvalsh(H)
         neg_def = bool(np.all(eig < 0))
         gnorm_px = float(np.linalg.norm(np.linalg.solve(H, g))) / unit if neg_def else np.inf
