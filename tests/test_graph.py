@@ -109,8 +109,11 @@ def test_freeze_and_staged_solve():
     rot_only = g.solve(X0, freeze="translation")
     np.testing.assert_allclose(rot_only.X.translation(), X0.translation(), atol=1e-5)
     assert pose_error(scene.X, rot_only.X)[0] < pose_error(scene.X, X0)[0]
-    tr_only = g.solve(X0, freeze="rotation")
-    np.testing.assert_allclose(tr_only.X.rotation().matrix(), X0.rotation().matrix(), atol=1e-5)
+    # translation alone, from the true rotation: recovers the translation, rotation untouched
+    Xr = gtsam.Pose3(scene.X.rotation(), X0.translation())
+    tr_only = g.solve(Xr, freeze="rotation")
+    np.testing.assert_allclose(tr_only.X.rotation().matrix(), Xr.rotation().matrix(), atol=1e-5)
+    assert pose_error(scene.X, tr_only.X)[1] < 0.01
     staged = g.solve_staged(X0)
     assert [s[0] for s in staged.stages] == ["rotation", "translation", "all"]
     e_rot, e_tr, _ = pose_error(scene.X, staged.X)
