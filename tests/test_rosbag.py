@@ -528,3 +528,63 @@ def test_organized_cloud_with_row_padding(tmp_path, big_endian):
     assert b.lidar.kind == "spinning" and b.lidar.deskewable
     np.testing.assert_array_equal(got.reflectivity, np.zeros(6, np.float32))
     assert any("no 'reflectivity' or 'intensity' field" in s for s in b.report.warnings)
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "sqlite3"])
+def test_bag_without_event_or_lidar_topics(tmp_path, fmt):
+    path = bag_path(tmp_path, fmt)
+    with raw_bag(path, fmt) as w:
+        c = w.conn("/cam/camera_info", "sensor_msgs/msg/CameraInfo")
+        w.write(c, T0, w.camera_info(T0, "plumb_bob", [0.1, 0, 0, 0, 0]))
+    b = BagRecording(path)
+    assert b.event_count == 0 and b.scan_count == 0 and b.camera.coeffs == (0.1, 0.0, 0.0, 0.0, 0.0)
+    assert any("no event topic" in s for s in b.report.warnings)
+    assert any("no LiDAR topic" in s for s in b.report.warnings)
+    assert len(b.events()) == 0 and len(b.points()) == 0
+    with pytest.raises(RecordingError, match="no events and no LiDAR points"):
+        b.time_range()
+
+
+def test_scan_stamps_going_backwards_are_counted(tmp_path):
+    rec = make_recording(seed=8)
+    path = tmp_path / "sb.bag"
+    order = [0, 2, 1, 3, 5, 4]
+    with raw_bag(path, "ros1") as w:
+        c = w.conn("/livox/lidar", "livox_ros_driver2/msg/CustomMsg")
+        tab = rec.scan_table
+        for j, i in enumerate(order):  # received in this order
+            s = rec.all_points[int(tab.start[i]):int(tab.stop[i])]
+            raw = rm.encode_livox_custom(s.xyz, s.reflectivity, s.t, stamp=int(tab.stamp[i]),
+                                         timebase=int(s.t.min()), cdr=False)
+            w.write(c, T0 + 10 * j, raw)
+    b = BagRecording(path)
+    assert b.backwards_scans == 2 and any("scan stamps go backwards 2 times" in s for s in b.report.warnings)
+    np.testing.assert_array_equal(b.scan_table.stamp, rec.scan_table.stamp[order])
+    t0, t1 = T0 + 150_000_000, T0 + 250_000_000
+    m = rec.all_points.time_mask(t0, t1)
+    np.testing.assert_array_equal(np.sort(b.points(t0, t1).t), np.sort(rec.all_points.t[m]))
+
+
+def test_ros1_file_order_differs_from_receive_order(tmp_path):
+    """ROS 1 files may store messages out of receive-time order: the reader follows receive time."""
+    rec = make_recording(seed=9, n_events=3000)
+    path = tmp_path / "fo.bag"
+    ev, tab = rec.all_events, rec.scan_table
+    packets = [ev[i:i + 500] for i in range(0, len(ev), 500)]
+    with raw_bag(path, "ros1") as w:
+        ce = w.conn("/dvs/events", "dvs_msgs/msg/EventArray")
+        cl = w.conn("/livox/lidar", "livox_ros_driver2/msg/CustomMsg")
+        for j in [3, 0, 5, 1, 4, 2]:  # written shuffled, receive times in order
+            pk = packets[j]
+            w.write(ce, int(pk.t[-1]), w.events(pk.x, pk.y, pk.t, pk.p, int(pk.t[-1])))
+            s = rec.all_points[int(tab.start[j]):int(tab.stop[j])]
+            w.write(cl, int(s.t.max()), rm.encode_livox_custom(s.xyz, s.reflectivity, s.t, stamp=int(tab.stamp[j]),
+                                                               timebase=int(s.t.min()), cdr=False))
+    b = BagRecording(path)
+    assert b.backwards_events == 0 and b.backwards_scans == 0 and b.report.warnings[1:] == []
+    assert_events_equal(b.events(), ev)
+    t0, t1 = int(ev.t[700]), int(ev.t[2600])
+    assert_events_equal(b.events(t0, t1), ev.time_slice(t0, t1))
+    np.testing.assert_array_equal(b.scan_table.stamp, tab.stamp)
+    np.testing.assert_array_equal(b.points().t, rec.all_points.t)
+    np.testing.assert_array_equal(b.points(t0, t1).xyz, rec.all_points.xyz[rec.all_points.time_mask(t0, t1)])

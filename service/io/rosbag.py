@@ -192,7 +192,10 @@ class _Ros1Storage:
             yield k, int(tm), self._raw(int(cp), int(off), what)
 
     def iter_merged(self, cids, what: str = "") -> Iterator:
-        """``(cid, k, time, raw)`` of several connections in file order (each chunk read once)."""
+        """``(cid, k, time, raw)`` of several connections in receive-time order.
+
+        For a bag recorded normally that is also file order, so each chunk is read once.
+        """
         parts = []
         for cid in cids:
             ent = self._entries[cid]
@@ -201,7 +204,7 @@ class _Ros1Storage:
         if not parts:
             return
         allm = np.concatenate(parts)
-        allm = allm[np.lexsort((allm[:, 1], allm[:, 0]))]
+        allm = allm[np.lexsort((allm[:, 1], allm[:, 0], allm[:, 4]))]
         for cp, off, cid, k, tm in allm.tolist():
             yield cid, k, tm, self._raw(cp, off, what)
 
@@ -264,6 +267,8 @@ class _Ros2Storage:
                               f"the bag may be truncated") from None
 
     def iter_merged(self, cids, what: str = "") -> Iterator:
+        if not cids:  # rosbags reads every topic when given no connection
+            return
         counters = {cid: 0 for cid in cids}
         times = {cid: [] for cid in cids}
         for conn, tm, raw in self._messages([self._conns[c] for c in cids], what=what):
@@ -550,18 +555,20 @@ class BagRecording(Recording):
         self._m_raw = np.zeros(n_ev, np.int64)
         self._m_tmin = np.zeros(n_ev, np.int64)
         self._m_tmax = np.zeros(n_ev, np.int64)
+        self._m_first = np.zeros(n_ev, np.int64)  # first / last event time in stored order
+        self._m_last = np.zeros(n_ev, np.int64)
+        self._m_back = np.zeros(n_ev, np.int64)  # backward steps inside the message
+        self._m_step = np.zeros(n_ev, np.int64)  # largest backward step inside the message
         self._evt3_states: dict[int, rm.Evt3State | None] = {}
         self._evt3_offset: int | None = None
         self._evt3_state = None
         self._ev_sensor: tuple[int, int] | None = (self.camera.width, self.camera.height) if self.camera else None
         self._ev_msg_size: tuple[int, int] | None = None
         self._ev_seen = 0
-        self._prev_last: int | None = None
         self._largest_back = 0
         self._scan_rows: list[tuple[int, int, int, int, int]] = []  # (message k, kept, t_min, t_max, stamp)
         self._lidar_layout: dict | None = None
         self._lidar_rules: set[str] = set()
-        prev_stamp = None
         ev_topic = ev["topic"] if ev else ""
         li_topic = li["topic"] if li else ""
         for cid, k, _, raw in self._st.iter_merged(cids, f"{self.path}"):
@@ -574,9 +581,6 @@ class BagRecording(Recording):
                 pts, stamp = self._decode_scan(raw, li_topic, count=True)
                 if len(pts):
                     self._scan_rows.append((k, len(pts), int(pts.t.min()), int(pts.t.max()), stamp))
-                    if prev_stamp is not None and stamp < prev_stamp:
-                        self.backwards_scans += 1
-                    prev_stamp = stamp
         if ev is not None and self._ev_seen < n_ev:
             raise ReaderError(f"{self.path}: topic {ev_topic}: the bag index lists {n_ev} messages but only "
                               f"{self._ev_seen} could be read (truncated bag?)")
@@ -594,7 +598,7 @@ class BagRecording(Recording):
         self._finish_scan_index(n_li)
 
     def _grow_events(self, n: int) -> None:
-        for name in ("_m_n", "_m_raw", "_m_tmin", "_m_tmax"):
+        for name in ("_m_n", "_m_raw", "_m_tmin", "_m_tmax", "_m_first", "_m_last", "_m_back", "_m_step"):
             a = getattr(self, name)
             setattr(self, name, np.concatenate([a, np.zeros(n - a.shape[0], np.int64)]))
 
@@ -646,15 +650,13 @@ class BagRecording(Recording):
         if n:
             self._m_tmin[k] = t.min()
             self._m_tmax[k] = t.max()
+            self._m_first[k] = t[0]
+            self._m_last[k] = t[-1]
             d = np.diff(t)
             back = int(np.count_nonzero(d < 0))
             if back:
-                self._largest_back = max(self._largest_back, int(-d.min()))
-            if self._prev_last is not None and t[0] < self._prev_last:
-                back += 1
-                self._largest_back = max(self._largest_back, self._prev_last - int(t[0]))
-            self.backwards_events += back
-            self._prev_last = int(t[-1])
+                self._m_back[k] = back
+                self._m_step[k] = -int(d.min())
 
     def _sensor_mask(self, x, y):
         if self._ev_sensor is None:
@@ -668,6 +670,11 @@ class BagRecording(Recording):
         self.event_count = int(n.sum())
         nz = np.flatnonzero(n > 0)
         self._nz = nz
+        # backward steps in message order (bag receive time; ROS 1 files may store messages in another order):
+        # inside messages, and from one message's last event to the next non-empty message's first
+        cross = self._m_last[nz][:-1] - self._m_first[nz][1:]
+        self.backwards_events = int(self._m_back.sum()) + int(np.count_nonzero(cross > 0))
+        self._largest_back = max(int(self._m_step.max(initial=0)), int(cross.max(initial=0)))
         if self.backwards_events:
             self.report.warn(f"topic {self._ev['topic']}: event timestamps go backwards {self.backwards_events} times "
                              f"(largest step {self._largest_back} ns); events are returned sorted by time")
@@ -722,6 +729,8 @@ class BagRecording(Recording):
         rows = self._scan_rows
         if rows:
             a = np.array(rows, np.int64)
+            a = a[np.argsort(a[:, 0], kind="stable")]  # message (receive-time) order, not file order
+            self.backwards_scans = int(np.count_nonzero(np.diff(a[:, 4]) < 0))
             self._s_msg = a[:, 0]
             kept = a[:, 1]
             stop = np.cumsum(kept)
@@ -872,7 +881,8 @@ class BagRecording(Recording):
         msgs = self._s_msg[r0:r1]
         row_of = {int(m): r0 + j for j, m in enumerate(msgs)}
         parts = []
-        for k, _, raw in self._st.iter_raw(self._li["id"], int(msgs[0]), int(msgs[-1]) + 1, self._what(self._li["topic"])):
+        for k, _, raw in self._st.iter_raw(self._li["id"], int(msgs.min()), int(msgs.max()) + 1,
+                                           self._what(self._li["topic"])):
             r = row_of.get(k)
             if r is None:
                 continue
