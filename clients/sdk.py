@@ -26,7 +26,7 @@ from evlcal.service.protocol import (FINISHED_STATES, camera_info_doc, check_rig
                                      loads)
 from evlcal.service.recording import EventArray, LidarInfo, LidarPoints
 
-__all__ = ["Rig", "Result", "DEFAULT_PACKET_EVENTS"]
+__all__ = ["Rig", "Result", "Watch", "DEFAULT_PACKET_EVENTS"]
 
 DEFAULT_PACKET_EVENTS = 1 << 19  # events per packet (6.8 MB with uint32 time offsets)
 
@@ -236,19 +236,43 @@ class Rig:
             bar.close()
             sub.undeclare()
 
-    def watch(self, *, timeout: float | None = None, count: int | None = None) -> Iterator[dict]:
-        """Online estimates (``evlcal.estimate/1``) as they are published; stops after ``count``
-        documents or when none arrives for ``timeout`` seconds."""
-        q: queue.Queue = queue.Queue()
-        sub = self.session.declare_subscriber(self.key("estimate"), lambda s: q.put(s.payload.to_bytes()))
+    def watch(self, *, timeout: float | None = None, count: int | None = None) -> "Watch":
+        """Online estimates (``evlcal.estimate/1``) as they are published: an iterator that stops
+        after ``count`` documents or when none arrives for ``timeout`` seconds.  The subscriber is
+        declared at once (before iterating); ``close()`` it, or use it in a ``with`` block."""
+        return Watch(self.session, self.key("estimate"), timeout=timeout, count=count)
+
+
+class Watch:
+    """Iterator over the documents published on one key (see :meth:`Rig.watch`)."""
+
+    def __init__(self, session: zenoh.Session, key: str, *, timeout: float | None, count: int | None):
+        self._q: queue.Queue = queue.Queue()
+        self.timeout, self.count, self.n = timeout, count, 0
+        self._sub = session.declare_subscriber(key, lambda s: self._q.put(s.payload.to_bytes()))
+
+    def __iter__(self) -> Iterator[dict]:
+        return self
+
+    def __next__(self) -> dict:
+        if self._sub is None or (self.count is not None and self.n >= self.count):
+            self.close()
+            raise StopIteration
         try:
-            n = 0
-            while count is None or n < count:
-                try:
-                    data = q.get(timeout=timeout)
-                except queue.Empty:
-                    return
-                yield loads(data, "estimate")
-                n += 1
-        finally:
-            sub.undeclare()
+            data = self._q.get(timeout=self.timeout)
+        except queue.Empty:
+            self.close()
+            raise StopIteration from None
+        self.n += 1
+        return loads(data, "estimate")
+
+    def close(self) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+
+    def __enter__(self) -> "Watch":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

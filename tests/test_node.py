@@ -351,19 +351,22 @@ def test_estimates_reach_watchers_and_the_watch_command(sessions, endpoint, ns, 
     with ServiceNode(srv, namespace=ns) as node:
         rig = Rig(cli, "r", namespace=ns)
         rig.wait_for_service()
-        assert list(rig.watch(timeout=0.2)) == []  # nothing fake is published
-        got = []
-        t = threading.Thread(target=lambda: got.extend(rig.watch(timeout=5, count=2)))
-        t.start()
-        probe = srv.declare_publisher(f"{ns}/r/estimate")
-        wait_until(lambda: probe.matching_status)
-        probe.undeclare()
-        docs = [{"schema": "evlcal.estimate/1", "rig": "r", "t_ns": k, "T_lidar_camera": np.eye(4).tolist()}
-                for k in (1, 2)]
-        for d in docs:
-            node.publish_estimate("r", d)
-        t.join(10)
-        assert got == docs
+        with rig.watch(timeout=0.3) as w:
+            assert list(w) == []  # nothing fake is published
+        got: list = []
+        with rig.watch(timeout=5, count=2) as w:
+            reader = threading.Thread(target=lambda: got.extend(w))
+            reader.start()
+            sent = []
+            for k in range(200):  # until the subscription is routed and two documents are through
+                if len(got) >= 2:
+                    break
+                d = {"schema": "evlcal.estimate/1", "rig": "r", "t_ns": k, "T_lidar_camera": np.eye(4).tolist()}
+                node.publish_estimate("r", d)
+                sent.append(d)
+                __import__("time").sleep(0.05)
+            reader.join(10)
+        assert len(got) == 2 and got[0] in sent and got[1] == sent[sent.index(got[0]) + 1]
         with pytest.raises(ServiceError, match="'schema' = 'x'"):
             node.publish_estimate("r", {"schema": "x"})
         # `evlcal watch ID --status` through the shared zenoh options
