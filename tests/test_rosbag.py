@@ -440,7 +440,20 @@ def test_writer_refuses_bad_arguments(tmp_path, rec):
         write_ros2_bag(tmp_path / "y", rec, events_type="foo_msgs/msg/Events")
     write_ros1_bag(tmp_path / "z.bag", rec)
     with pytest.raises(RecordingError, match="exists"):
-        write_ros1_bag(tmp_path / "z.bag", rec)
+        write_ros1_bag(tmp_path / "z.bag", rec, overwrite=False)
+    small = make_recording(n_events=10, seed=1)
+    write_ros1_bag(tmp_path / "z.bag", small)  # replaced by default, like the native writer
+    assert BagRecording(tmp_path / "z.bag").event_count == 10
+    write_ros2_bag(tmp_path / "r2", rec)
+    with pytest.raises(RecordingError, match="exists"):
+        write_ros2_bag(tmp_path / "r2", small)
+    write_ros2_bag(tmp_path / "r2", small, overwrite=True)
+    assert BagRecording(tmp_path / "r2").event_count == 10
+    (tmp_path / "notabag").mkdir()
+    (tmp_path / "notabag" / "thesis.tex").write_text("precious")
+    with pytest.raises(RecordingError, match="not a ROS 2 bag"):
+        write_ros2_bag(tmp_path / "notabag", small, overwrite=True)
+    assert (tmp_path / "notabag" / "thesis.tex").read_text() == "precious"
 
 
 # ---- CLI ---------------------------------------------------------------------------------------

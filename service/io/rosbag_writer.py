@@ -224,11 +224,18 @@ def _messages(recording: Recording, b: _Builder, event_packet_ns: int, has_info:
 
 
 def _prepare(path, overwrite: bool) -> Path:
+    """Clear ``path`` for writing: a file is replaced when ``overwrite``; a directory only when it holds
+    nothing but ROS 2 bag files (metadata.yaml, *.db3, *.mcap and their .zstd), never anything else."""
     p = Path(path)
     if p.exists():
         if not overwrite:
             raise RecordingError(f"{p} exists; not overwriting (pass overwrite=True)")
         if p.is_dir():
+            alien = [c.name for c in p.iterdir()
+                     if c.name != "metadata.yaml" and not c.name.endswith((".db3", ".mcap", ".zstd"))]
+            if alien:
+                raise RecordingError(f"{p} is a directory that is not a ROS 2 bag (holds {', '.join(alien[:5])}); "
+                                     f"refusing to replace it")
             shutil.rmtree(p)
         else:
             p.unlink()
@@ -244,10 +251,11 @@ def write_ros1_bag(path, recording: Recording, *, events_topic: str = "/dvs/even
                    camera_info_topic: str = "/dvs/camera_info", lidar_topic: str = "/livox/lidar",
                    events_type: str = "dvs_msgs/msg/EventArray", lidar_layout: str = "livox_pointcloud2",
                    event_packet_ns: int = 10_000_000, event_encoding: str = "mono", compression: str | None = None,
-                   overwrite: bool = False) -> Path:
+                   overwrite: bool = True) -> Path:
     """Write ``recording`` as a ROS 1 bag at ``path`` (see the module doc); returns the path.
 
-    ``compression`` is None, ``"lz4"`` or ``"bz2"`` (chunk compression).
+    ``compression`` is None, ``"lz4"`` or ``"bz2"`` (chunk compression).  An existing file is
+    replaced (as the native writer does) unless ``overwrite=False``.
     """
     from rosbags.rosbag1 import Writer
 
@@ -275,7 +283,10 @@ def write_ros2_bag(path, recording: Recording, *, storage: str = "sqlite3", even
                    events_type: str = "dvs_msgs/msg/EventArray", lidar_layout: str = "livox_pointcloud2",
                    event_packet_ns: int = 10_000_000, event_encoding: str = "mono",
                    overwrite: bool = False) -> Path:
-    """Write ``recording`` as a ROS 2 bag directory at ``path`` (``storage`` ``"sqlite3"`` or ``"mcap"``)."""
+    """Write ``recording`` as a ROS 2 bag directory at ``path`` (``storage`` ``"sqlite3"`` or ``"mcap"``).
+
+    An existing directory is an error unless ``overwrite=True`` (and then only a ROS 2 bag is replaced).
+    """
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     if storage not in ("sqlite3", "mcap"):
