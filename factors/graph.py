@@ -60,7 +60,10 @@ Covariance honesty (measured on the synthetic line scene of tests/factor_scene.p
 plain Gaussian loss and no outliers the mean NEES of X over 16 seeds is 5.0 (chi2(6): 6);
 with the default Cauchy loss and 5 % gross outliers it is 3.6 over 8 seeds: the Cauchy
 weights of the inliers (< 1) make Marginals conservative.  Neither accounts for errors the
-model does not know (association bias, correlated residuals): the calibrator scales it.
+model does not know (association bias, correlated residuals).  :func:`clustered_covariance`
+gives the window-clustered sandwich instead (measured: with a 2 px bias shared within each
+of 12 windows, Marginals' mean NEES is 70, the clustered one 10); a bias common to all
+windows needs a floor that only the calibrator can set.
 
 The paper's pipeline as a baseline: windows with ``lidar_information=None`` (L_k held at
 the GICP pose) and ``omega=None`` (no rotation factors) leave edge factors on X alone.
@@ -101,6 +104,7 @@ __all__ = [
     "WeakDirection",
     "CalibrationGraph",
     "IncrementalCalibrationGraph",
+    "clustered_covariance",
     "describe_direction",
     "evaluate_windows",
     "freeze_factor",
@@ -293,6 +297,8 @@ class GraphSolution:
     freeze: str | None = None
     stages: list = field(default_factory=list)
     values: gtsam.Values | None = None
+    graph: gtsam.NonlinearFactorGraph | None = None
+    factor_windows: list | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready summary of X: pose, covariance, per-axis stds, status ("ok" or
@@ -482,6 +488,57 @@ def evaluate_windows(windows, T_lidar_camera, intrinsics, lidar_poses=None,
     return out
 
 
+def clustered_covariance(solution: GraphSolution, small_sample: bool = True) -> np.ndarray:
+    """Window-clustered (sandwich) covariance of X, robust to residuals correlated within a window.
+
+    With ``H = sum_f A_f^T A_f`` the whitened Gauss-Newton Hessian of all variables at the
+    solution (robust weights included) and ``s_k = sum_{f in window k} A_f^T b_f`` the
+    score of window k's factors (edge rows, pose prior, hand-eye, between to it):
+    ``Cov = [H^-1 (sum_k s_k s_k^T) H^-1]_XX``, times ``G / (G - 1)`` for G windows when
+    ``small_sample``.  Priors on X (and freezes) enter H but no cluster.  It replaces the
+    independence assumption of Marginals by independence BETWEEN windows; it needs many
+    windows (G >> 6) to be stable and, like any such estimate, it cannot see a bias common
+    to all windows.  Dense in the number of variables (O(n^3); n = 6 + 9 per window).
+    """
+    if solution.graph is None or solution.values is None or solution.factor_windows is None:
+        raise FactorInputError("clustered_covariance: the solution carries no graph/values/factor_windows")
+    graph, values = solution.graph, solution.values
+    keys = [X_KEY] + [k for k in values.keys() if k != X_KEY]
+    offset, n = {}, 0
+    for k in keys:
+        offset[k] = n
+        n += _key_dim(k)
+    H = np.zeros((n, n))
+    scores: dict = {}
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if f is None:
+            continue
+        A, b = f.linearize(values).jacobian()
+        cols = np.concatenate([np.arange(offset[k], offset[k] + _key_dim(k)) for k in f.keys()])
+        H[np.ix_(cols, cols)] += A.T @ A
+        w = solution.factor_windows[i] if i < len(solution.factor_windows) else None
+        if w is not None:
+            s = scores.setdefault(w, np.zeros(n))
+            s[cols] += A.T @ b
+    G = len(scores)
+    if G < 2:
+        raise FactorInputError(f"clustered_covariance: needs at least 2 windows, got {G}")
+    E = np.zeros((n, 6))
+    E[:6, :6] = np.eye(6)
+    try:
+        BX = np.linalg.solve(H, E)
+    except np.linalg.LinAlgError:
+        BX = np.linalg.lstsq(H, E, rcond=None)[0]
+    S = np.array([BX.T @ s for s in scores.values()])  # (G, 6)
+    cov = S.T @ S * (G / (G - 1.0) if small_sample else 1.0)
+    return 0.5 * (cov + cov.T)
+
+
+def _key_dim(key: int) -> int:
+    return 3 if gtsam.Symbol(key).chr() == ord("r") else 6
+
+
 def _floored_inverse(info: np.ndarray) -> np.ndarray:
     lam, vec = np.linalg.eigh(info)
     floor = 1e-12 * max(float(lam[-1]), 1e-300)
@@ -564,7 +621,8 @@ class CalibrationGraph:
         return sorted(self.windows.values(), key=lambda w: (w.t_ns, w.index))
 
     def build(self, initial_X, freeze: str | None = None, x_prior=None):
-        """``(graph, initial values, {k: PointToEdgeFactor})`` from X's start value.
+        """``(graph, initial values, {k: PointToEdgeFactor})`` from X's start value;
+        ``self.factor_windows[i]`` is then the window index of factor i (None for priors on X).
 
         ``freeze``: None, "translation" or "rotation" (stiff factor at ``initial_X``).
         ``x_prior``: optional ``(pose, 6x6 information)`` prior on X; without it the weak
@@ -577,10 +635,12 @@ class CalibrationGraph:
         init = {X_KEY: X0}
         edges = {}
         prev = None
+        self.factor_windows = []
         for w in self._ordered():
             factors, edge, wi = self._builder.window_factors(w, prev, X0)
             for f in factors:
                 graph.add(f)
+                self.factor_windows.append(w.index)
             init.update(wi)
             if edge is not None:
                 edges[w.index] = edge
@@ -592,6 +652,7 @@ class CalibrationGraph:
             graph.add(pose_prior_factor(X_KEY, x_prior[0], x_prior[1]))
         elif self.options.x_prior_sigmas is not None:
             graph.add(pose_prior_factor(X_KEY, X0, _weak_prior_information(self.options.x_prior_sigmas)))
+        self.factor_windows += [None] * (graph.size() - len(self.factor_windows))
         return graph, _values_from(init), edges
 
     def solve(self, initial_X, freeze: str | None = None, x_prior=None) -> GraphSolution:
@@ -606,6 +667,7 @@ class CalibrationGraph:
         e0 = float(graph.error(values))
         result = opt.optimize()
         sol = _solution(graph, result, edges, self.windows, o, e0, int(opt.iterations()))
+        sol.factor_windows = list(self.factor_windows)
         sol.freeze = freeze
         return sol
 
@@ -665,7 +727,7 @@ def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations) ->
         X=X, T_lidar_camera=X.matrix(), covariance=cov, covariance_from_marginals=from_marg, observability=obs,
         lidar_poses=lidar_poses, camera_rotations=cam, residuals=residuals, behind_camera=behind,
         reprojection=reprojection_stats(residuals.values()), error_initial=e0,
-        error_final=float(graph.error(result)), iterations=iterations, values=result)
+        error_final=float(graph.error(result)), iterations=iterations, values=result, graph=graph)
 
 
 class IncrementalCalibrationGraph:
@@ -691,6 +753,7 @@ class IncrementalCalibrationGraph:
         self.windows: dict[int, Window] = {}
         self._edges: dict[int, PointToEdgeFactor] = {}
         self._edge_index: dict[int, int] = {}
+        self._factor_window: dict[int, int | None] = {}
         self._last_t: int | None = None
         self._last_omega: Window | None = None
         self._started = False
@@ -721,6 +784,9 @@ class IncrementalCalibrationGraph:
             graph.add(f)
         init.update(wi)
         res = self._isam_update(f"adding window {window.index}", graph, _values_from(init))
+        new_idx = list(res.getNewFactorsIndices())
+        for pos, fi in enumerate(new_idx):
+            self._factor_window[int(fi)] = window.index if pos >= first_edge_pos else None
         self._started = True
         if edge is not None:
             self._edge_index[window.index] = int(res.getNewFactorsIndices()[first_edge_pos])
@@ -745,8 +811,11 @@ class IncrementalCalibrationGraph:
         remove = [self._edge_index.pop(index)] if index in self._edge_index else []
         res = self._isam_update(f"replacing window {index}'s association", graph, gtsam.Values(), remove)
         self._edges.pop(index, None)
+        for fi in remove:
+            self._factor_window.pop(fi, None)
         if edge is not None:
             self._edge_index[index] = int(res.getNewFactorsIndices()[0])
+            self._factor_window[self._edge_index[index]] = index
             self._edges[index] = edge
         self.windows[index] = nw
         self.update(self.extra_updates)
@@ -780,7 +849,9 @@ class IncrementalCalibrationGraph:
         self._need_data()
         graph = self.isam.getFactorsUnsafe()
         result = self.isam.calculateEstimate()
-        return _solution(graph, result, self._edges, self.windows, self.options, float("nan"), 0)
+        sol = _solution(graph, result, self._edges, self.windows, self.options, float("nan"), 0)
+        sol.factor_windows = [self._factor_window.get(i) for i in range(graph.size())]
+        return sol
 
     def _need_data(self):
         if not self._started:

@@ -44,7 +44,8 @@ def perturb(X: gtsam.Pose3, rng, rot_deg: float, trans_m: float) -> gtsam.Pose3:
 
 def make_scene(seed: int, n_windows: int = 10, n_lines: int = 30, pts_per_line: int = 12,
                noise_px: float = 0.5, outlier_frac: float = 0.05, parallel: bool = False,
-               yaw_only: bool = False, omega_sigma: float = OMEGA_SIGMA) -> Scene:
+               yaw_only: bool = False, omega_sigma: float = OMEGA_SIGMA,
+               window_bias_px: float = 0.0) -> Scene:
     rng = np.random.default_rng(seed)
     X = gtsam.Pose3(gtsam.Rot3(R_NOMINAL).compose(gtsam.Rot3.Expmap(np.radians(3.0) * rng.normal(size=3))),
                     np.array([0.05, -0.10, 0.08]) + 0.03 * rng.normal(size=3))
@@ -84,7 +85,7 @@ def make_scene(seed: int, n_windows: int = 10, n_lines: int = 30, pts_per_line: 
         tau /= np.linalg.norm(tau, axis=1, keepdims=True)
         nrm = np.c_[-tau[:, 1], tau[:, 0]]
         m = len(u)
-        eps = noise_px * rng.normal(size=m)
+        eps = noise_px * rng.normal(size=m) + window_bias_px * rng.normal()  # bias: shared by the window
         out = rng.random(m) < outlier_frac
         eps[out] += rng.choice([-1.0, 1.0], out.sum()) * rng.uniform(10, 30, out.sum())
         c = u + rng.uniform(-3, 3, m)[:, None] * tau - eps[:, None] * nrm

@@ -15,6 +15,7 @@ from evlcal.factors import (
     GraphOptions,
     IncrementalCalibrationGraph,
     Window,
+    clustered_covariance,
     describe_direction,
     evaluate_windows,
     lidar_key,
@@ -363,3 +364,31 @@ def test_isam2_unconstrained_first_window_is_a_clear_error():
                               w.lidar_information, w.omega, w.omega_information))
     with pytest.raises(FactorInputError, match="no window added"):
         IncrementalCalibrationGraph(INTR, scene.X).estimate()
+
+
+def test_clustered_covariance_survives_residuals_correlated_within_windows():
+    # a 2 px bias shared by all rows of a window (random per window): Marginals, which
+    # assumes independent rows, is overconfident; the window-clustered sandwich is not
+    nees_m, nees_c = [], []
+    for seed in range(10, 18):
+        scene = make_scene(seed, n_windows=12, n_lines=25, pts_per_line=10, outlier_frac=0.0, window_bias_px=2.0)
+        X0 = perturb(scene.X, np.random.default_rng(seed + 100), 2.0, 0.05)
+        sol = _graph(scene, loss="none").solve(X0)
+        _, _, xi = pose_error(scene.X, sol.X)
+        nees_m.append(float(xi @ np.linalg.solve(sol.covariance, xi)))
+        nees_c.append(float(xi @ np.linalg.solve(clustered_covariance(sol), xi)))
+    assert np.mean(nees_m) > 30, nees_m
+    # a 12-window estimate of a 6x6 covariance is itself noisy, which inflates NEES above 6
+    assert 3.0 < np.mean(nees_c) < 16.0, nees_c
+    # without correlation the two agree in size (within the clustered estimate's noise)
+    scene = make_scene(10, n_windows=12, n_lines=25, pts_per_line=10, outlier_frac=0.0)
+    sol = _graph(scene, loss="none").solve(perturb(scene.X, np.random.default_rng(1), 2.0, 0.05))
+    ratio = np.trace(clustered_covariance(sol)[:3, :3]) / np.trace(sol.covariance[:3, :3])
+    assert 0.3 < ratio < 3.0, ratio
+    # incremental solutions carry their factor-to-window map too
+    inc = IncrementalCalibrationGraph(INTR, scene.X, GraphOptions(sigma_px=0.5, loss="none"))
+    for w in scene.windows:
+        inc.add_window(w)
+    inc.update(3)
+    np.testing.assert_allclose(clustered_covariance(inc.solution()), clustered_covariance(sol), rtol=0.05,
+                               atol=1e-3 * np.abs(clustered_covariance(sol)).max())
