@@ -41,6 +41,7 @@ __all__ = [
     "StaticMap",
     "LidarPose",
     "so3_exp",
+    "RotationTrack",
     "deskew",
     "window_points",
     "register_scan",
@@ -66,7 +67,7 @@ class RegistrationConfig:
     # failure detection
     min_fitness: float = 0.6  # fraction of scan points with a map correspondence
     max_rmse_m: float = 0.1  # RMS point-to-map distance of the inliers
-    min_information_ratio: float = 1e-2  # smallest / largest eigenvalue, rotation scaled to metres at the scan's RMS range
+    min_information_ratio: float = 1e-3  # smallest / largest eigenvalue, rotation scaled to metres at the scan's RMS range
     max_jump_deg: float = 10.0  # from the initial guess
     max_jump_m: float = 0.5
     # honest covariance: multiplies the a-posteriori covariance (measured on the simulator, see tests)
@@ -97,17 +98,83 @@ def _so3_log(R: np.ndarray) -> np.ndarray:
     return th / (2.0 * np.sin(th)) * v
 
 
-def deskew(points: LidarPoints, t_k: int, omega: np.ndarray, T_lidar_camera: np.ndarray) -> np.ndarray:
+class RotationTrack:
+    """The camera's rotation over time from angular-velocity samples (camera body frame).
+
+    ``times_ns`` (S,) sorted sample times, ``omegas`` (S,3) rad/s; between samples the
+    angular velocity is interpolated linearly (held constant outside), and integrated on
+    a grid of ``step_ns``.  :meth:`relative` gives ``R_camk_camt`` for any times, the
+    rotation with ``X_c(t_k) = R_camk_camt X_c(t)`` for a static point - for a constant
+    omega exactly ``Exp(omega (t - t_k))``, the paper's Eq. 2/5.
+    """
+
+    def __init__(self, times_ns, omegas, step_ns: int = 1_000_000):
+        self.times_ns = np.asarray(times_ns, np.int64).reshape(-1)
+        self.omegas = np.asarray(omegas, np.float64).reshape(-1, 3)
+        if self.times_ns.size == 0 or self.times_ns.size != self.omegas.shape[0]:
+            raise RegistrationError(f"rotation track needs matching times and omegas, got {self.times_ns.size} "
+                                    f"times and {self.omegas.shape[0]} omegas")
+        if np.any(np.diff(self.times_ns) <= 0):
+            raise RegistrationError("rotation track times must be strictly increasing")
+        self.step_ns = int(step_ns)
+        self._grid_t0: int | None = None
+        self._grid_R: np.ndarray | None = None
+
+    @classmethod
+    def constant(cls, t_ns: int, omega) -> "RotationTrack":
+        return cls([int(t_ns)], [np.asarray(omega, np.float64)])
+
+    def omega_at(self, t_ns) -> np.ndarray:
+        t = np.asarray(t_ns, np.float64).reshape(-1)
+        ts = self.times_ns.astype(np.float64)
+        return np.stack([np.interp(t, ts, self.omegas[:, i]) for i in range(3)], axis=1)
+
+    def _ensure_grid(self, t_lo: int, t_hi: int) -> None:
+        if self._grid_t0 is not None and t_lo >= self._grid_t0 and \
+                t_hi <= self._grid_t0 + (self._grid_R.shape[0] - 1) * self.step_ns:
+            return
+        lo = min(t_lo, int(self.times_ns[0])) - self.step_ns
+        hi = max(t_hi, int(self.times_ns[-1])) + self.step_ns
+        n = int((hi - lo) // self.step_ns) + 2
+        tg = lo + self.step_ns * np.arange(n, dtype=np.int64)
+        mid = self.omega_at(tg[:-1] + self.step_ns // 2) * (self.step_ns * 1e-9)  # midpoint rule
+        steps = so3_exp(mid)
+        R = np.empty((n, 3, 3))
+        R[0] = np.eye(3)
+        for i in range(n - 1):  # a loop over grid steps (ms), never over points
+            R[i + 1] = R[i] @ steps[i]
+        self._grid_t0, self._grid_R = lo, R
+
+    def absolute(self, t_ns) -> np.ndarray:
+        """``R_grid0_camt`` (N,3,3): rotation from the grid origin, interpolated by one Exp."""
+        t = np.asarray(t_ns, np.int64).reshape(-1)
+        if self.times_ns.size == 1:  # constant omega: exact closed form
+            return so3_exp(((t - self.times_ns[0]).astype(np.float64) * 1e-9)[:, None] * self.omegas[0][None])
+        self._ensure_grid(int(t.min()), int(t.max()))
+        i = np.clip((t - self._grid_t0) // self.step_ns, 0, self._grid_R.shape[0] - 2)
+        ti = self._grid_t0 + i * self.step_ns
+        frac = so3_exp(self.omega_at(ti + (t - ti) // 2) * ((t - ti).astype(np.float64) * 1e-9)[:, None])
+        return self._grid_R[i] @ frac
+
+    def relative(self, t_k: int, t_ns) -> np.ndarray:
+        """``R_camk_camt`` (N,3,3) for each time in ``t_ns``."""
+        Rk = self.absolute(np.array([t_k]))[0]
+        return Rk.T[None] @ self.absolute(t_ns)
+
+
+def deskew(points: LidarPoints, t_k: int, omega, T_lidar_camera: np.ndarray) -> np.ndarray:
     """Move every point to the window time ``t_k`` (Eq. 5); returns (N,3) float64 in ``lidark``.
 
-    ``p_k = X Exp(omega (t_j - t_k)) X^-1 p_j``, written with the LiDAR-frame angular
-    velocity ``omega_L = R_X omega``:  ``p_k = Exp(omega_L dt_j) (p_j - t_X) + t_X``.
+    ``omega`` is the window's constant angular velocity (3,) (the paper's model) or a
+    :class:`RotationTrack` (angular velocity varying over the window).  With
+    ``R_camk_camj`` the camera rotation from the point's time to ``t_k``:
+    ``p_k = X R_camk_camj X^-1 p_j = R_X R_camk_camj R_X^T (p_j - t_X) + t_X``.
     """
     X = np.asarray(T_lidar_camera, np.float64)
     R_x, t_x = X[:3, :3], X[:3, 3]
-    omega_l = R_x @ np.asarray(omega, np.float64).reshape(3)
-    dt = (points.t - np.int64(t_k)).astype(np.float64) * 1e-9
-    R = so3_exp(dt[:, None] * omega_l[None, :])
+    track = omega if isinstance(omega, RotationTrack) else RotationTrack.constant(t_k, omega)
+    R_c = track.relative(int(t_k), points.t)
+    R = R_x[None] @ R_c @ R_x.T[None]
     q = points.xyz.astype(np.float64) - t_x
     return np.einsum("nij,nj->ni", R, q) + t_x
 

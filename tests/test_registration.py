@@ -118,8 +118,35 @@ def test_registration_flags_too_few_points_and_degenerate_geometry(room_maps):
     m = room_maps["small_gicp"]
     few = register_scan(m, _room(rng, 3, 0.0)[:20], np.eye(4))
     assert not few.ok and "points" in few.reason
-    # a scan of one flat wall constrains only 3 of 6 DoF
-    wall = rng.uniform([-4, -3, -1.5], [4, 3, 1.5], (5000, 3))
-    wall[:, 0] = 4.0
-    deg = register_scan(m, wall, np.eye(4))
+    # a flat wall seen alone constrains only 3 of 6 DoF
+    plane = rng.uniform([-4, -3, -1.5], [4, 3, 1.5], (40_000, 3))
+    plane[:, 0] = 4.0
+    plane_map = StaticMap(plane + rng.normal(0, 0.005, plane.shape), RegistrationConfig(backend="small_gicp"))
+    scan = plane[:5000] + rng.normal(0, 0.005, (5000, 3))
+    deg = register_scan(plane_map, scan, np.eye(4))
     assert not deg.ok and "degenerate" in deg.reason
+    # the same number of points from the room (not degenerate) passes
+    good = register_scan(m, _room(rng, 600, 0.005), np.eye(4))
+    assert good.ok, good.reason
+
+
+def test_rotation_track_integrates_a_varying_angular_velocity():
+    from evlcal.service.registration import RotationTrack
+
+    t0 = 1_700_000_000_000_000_000
+    ts = t0 + np.arange(0, 200_000_001, 20_000_000)
+    om = np.stack([np.linspace(0.5, 2.5, ts.size), np.linspace(-1.0, 1.0, ts.size), np.full(ts.size, 0.3)], 1)
+    track = RotationTrack(ts, om)
+    # reference: gtsam product of 20 000 tiny steps of the same linearly interpolated omega
+    t_k, t_q = int(ts[3]), int(ts[8] + 7_000_000)
+    n = 20_000
+    grid = np.linspace(t_k, t_q, n + 1)
+    R = gtsam.Rot3()
+    for a, b in zip(grid[:-1], grid[1:]):
+        w = np.array([np.interp(0.5 * (a + b), ts, om[:, i]) for i in range(3)])
+        R = R * gtsam.Rot3.Expmap(w * (b - a) * 1e-9)
+    got = track.relative(t_k, np.array([t_q]))[0]
+    assert np.degrees(np.linalg.norm(gtsam.Rot3.Logmap(gtsam.Rot3(got.T @ R.matrix())))) < 1e-3
+    # constant omega reduces to Exp(omega dt) (the paper's model)
+    c = RotationTrack.constant(t_k, [0.3, -2.0, 1.0]).relative(t_k, np.array([t_k + 40_000_000]))[0]
+    np.testing.assert_allclose(c, gtsam.Rot3.Expmap(np.array([0.3, -2.0, 1.0]) * 0.04).matrix(), atol=1e-12)
