@@ -386,3 +386,16 @@ def test_wide_integer_columns_without_camera(tmp_path):
         keep[[10, 20]] = False
         _check_equal(ev, *(c[keep] for c in _truth(x, y, t, p)))
         assert rec.report.dropped == {"events_outside_sensor": 2}
+
+
+def test_negative_relative_times(tmp_path):
+    """A generic layout may hold times before its offset: windows there are exact too."""
+    x, y, t, p = _events(n=4000, dur_us=40_000, seed=13)
+    t = t.astype(np.int64) - 20_000  # half the events before 0 µs
+    path = write_dsec(tmp_path / "neg.h5", x, y, t, p, t_offset=1_000_000, index=False)
+    # rebuilt index covers t >= 0 only; with int64 times the reader must not index it from the end
+    with DsecRecording(path) as rec:
+        tx, ty, tt, tp = _truth(x, y, t, p, t_offset=1_000_000)
+        for t0 in (int(tt[0]), int(tt[100]) + 1, 1_000_000 * 1000 - 5_000_000, int(tt[3000])):
+            m = (tt >= t0) & (tt < t0 + 7_000_000)
+            _check_equal(rec.events(t0, t0 + 7_000_000), tx[m], ty[m], tt[m], tp[m])

@@ -330,7 +330,9 @@ class DsecRecording(Recording):
             return n
         ms = self._ms
         k = u // 1000
-        if k < ms.size:
+        if k < 0:  # negative relative times (only in generic layouts): before the index's first entry
+            lo, hi = 0, (int(ms[0]) if ms.size else n)
+        elif k < ms.size:
             lo = int(ms[k])
             hi = int(ms[k + 1]) if k + 1 < ms.size else n
         else:
