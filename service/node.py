@@ -96,6 +96,7 @@ class _Rig:
         self.cond = threading.Condition()
         self.queue: deque = deque()
         self.queued = 0
+        self.busy = False
         self.lock = threading.Lock()
         self.reset_counters()
         self.thread: threading.Thread | None = None
@@ -296,6 +297,7 @@ class ServiceNode:
                     return
                 stream, data = rig.queue.popleft()
                 rig.queued -= len(data)
+                rig.busy = True
                 rig.cond.notify_all()  # room for a waiting subscriber callback
             try:
                 self._ingest(rig, stream, data)
@@ -304,6 +306,8 @@ class ServiceNode:
             except Exception as exc:  # a bug, not bad input: keep serving
                 log.exception("rig %s: ingest failed", rig.name)
                 rig.reject("internal", f"{type(exc).__name__}: {exc}")
+            finally:
+                rig.busy = False
 
     def _ingest(self, rig: _Rig, stream: str, data: bytes) -> None:
         with rig.lock:
@@ -333,12 +337,13 @@ class ServiceNode:
             rig.buffer.add_scan(pkt.points, pkt.stamp, pkt.header.seq)
 
     def wait_idle(self, rig: str, timeout: float = 10.0) -> bool:
-        """Block until the rig's ingest queue is empty (tests, benchmarks)."""
+        """Block until the rig's ingest queue is empty and nothing is being ingested (what zenoh
+        still carries is not seen here; compare ``status`` counts for that)."""
         r = self.rig(rig)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             with r.cond:
-                if not r.queue and r.queued == 0:
+                if not r.queue and r.queued == 0 and not r.busy:
                     return True
             time.sleep(0.005)
         return False

@@ -173,6 +173,17 @@ def test_service_and_clients_in_separate_processes_through_a_router(tmp_path):
         procs.close()
 
 
+def test_calibrate_via_an_in_process_service_equals_the_offline_engine():
+    from evlcal.clients.remote import calibrate_via_service
+    from zenoh_helpers import digest_engine
+
+    rec = make_recording(seed=22, seconds=0.5, rate=200_000)
+    res, stats = calibrate_via_service(rec, {"seed": 1}, engine=digest_engine, progress=False, timeout=30)
+    offline = digest_engine(rec, res.result["params"], lambda f, m: None)
+    assert res.ok and res.result == offline and res.result["params"]["seed"] == 1
+    assert stats["events"] == rec.event_count == res.result["events"]
+
+
 def test_cli_reports_bad_input_in_one_line(tmp_path):
     r = subprocess.run(EVLCAL + ["replay", str(tmp_path / "missing.h5"), "--rig", "x", "--rate", "fast"],
                        capture_output=True, text=True, timeout=60, env=_env())
