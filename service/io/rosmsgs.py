@@ -273,7 +273,8 @@ class _Cursor:
                 raise ReaderError(f"{what}: message of {len(buf)} bytes is shorter than the CDR header")
             kind = buf[1]
             if kind not in (0, 1):
-                raise ReaderError(f"{what}: CDR encapsulation kind {kind} is not plain CDR (0 = big, 1 = little endian)")
+                raise ReaderError(f"{what}: CDR encapsulation kind {kind} is not plain CDR "
+                                  f"(0 = big, 1 = little endian)")
             self.endian = "<" if kind == 1 else ">"
             self.pos = 4
         else:
@@ -602,7 +603,6 @@ def decode_evt3(payload: np.ndarray, state: Evt3State | None = None, what: str =
     pre.append((_EVT3_ADDR_Y << 12) | st.y)
     if st.base_x >= 0:
         pre.append((_EVT3_VECT_BASE_X << 12) | (st.pol << 11) | (st.base_x & 0x7FF))
-    npre = len(pre)
     w = np.concatenate([np.asarray(pre, np.int64), payload.view("<u2").astype(np.int64)])
     code = w >> 12
     val = w & 0xFFF
@@ -665,7 +665,6 @@ def decode_evt3(payload: np.ndarray, state: Evt3State | None = None, what: str =
     new_state = Evt3State(high=int(high[-1]) if th_vals.size else st.high, low=int(low[-1]), y=int(y_cur[-1]),
                           base_x=end_base, pol=int(base_p[-1]) if last_base[-1] >= 0 else 0,
                           valid=valid_from < n)
-    del npre
     return x, y, t, p, new_state
 
 
@@ -756,7 +755,8 @@ def encode_livox_custom(xyz, reflectivity, t, *, stamp: int, timebase: int, cdr:
     zeros = np.zeros(n, np.uint8)
     _write_struct_array(buf, base, n, _LV_FIELDS, layout, "<",
                         {"offset_time": off.astype(np.uint32), "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
-                         "reflectivity": np.clip(np.rint(np.asarray(reflectivity, np.float64)), 0, 255).astype(np.uint8),
+                         "reflectivity": np.clip(np.rint(np.asarray(reflectivity, np.float64)), 0, 255)
+                         .astype(np.uint8),
                          "tag": zeros if tag is None else np.asarray(tag, np.uint8),
                          "line": zeros if line is None else np.asarray(line, np.uint8)})
     return bytes(buf)
