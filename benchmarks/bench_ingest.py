@@ -99,12 +99,51 @@ def run_once(rig: Rig, ev: EventArray, scans, packet_ms: float) -> dict:
             "realtime_factor": round(data_s / t_done, 2)}
 
 
+def run_latency(rig: Rig, ev: EventArray, scans, seconds: float, packet_ms: float = 1.0, every: int = 20) -> dict:
+    """Real-time streaming (1x) of 1 ms packets; every ``every``-th packet, the time from its put()
+    until the service reports it accepted (``buffer.last_seq``; includes one status round trip)."""
+    win = int(packet_ms * 1e6)
+    t_lo = int(ev.t[0])
+    t_hi = min(int(ev.t[-1]) + 1, t_lo + int(seconds * 1e9))
+    bounds = np.searchsorted(ev.t, np.arange(t_lo, t_hi + win, win))
+    scan_end = [int(s.t.max()) for s in scans]
+    nxt, lat, late = 0, [], 0.0
+    wall0 = time.perf_counter()
+    for i in range(len(bounds) - 1):
+        w_end = t_lo + (i + 1) * win
+        delay = wall0 + (w_end - t_lo) / 1e9 - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        else:
+            late = max(late, -delay)
+        while nxt < len(scans) and scan_end[nxt] < w_end:
+            rig.send_scan(scans[nxt], scan_id=nxt)
+            nxt += 1
+        a, b = int(bounds[i]), int(bounds[i + 1])
+        t_put = time.perf_counter()
+        rig.send_events(ev[a:b])
+        if i % every == 0:
+            seq = rig._seq["events"]
+            while (rig.status()["buffer"]["last_seq"]["events"] or 0) < seq:
+                pass
+            lat.append(time.perf_counter() - t_put)
+    lat_ms = np.array(lat) * 1e3
+    st = rig.status()
+    return {"mode": "latency", "packet_ms": packet_ms, "samples": len(lat),
+            "p50_ms": round(float(np.percentile(lat_ms, 50)), 2), "p90_ms": round(float(np.percentile(lat_ms, 90)), 2),
+            "p99_ms": round(float(np.percentile(lat_ms, 99)), 2), "max_ms": round(float(lat_ms.max()), 2),
+            "max_behind_real_time_ms": round(late * 1e3, 1), "rejected": st["rejected"]}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="data seconds per run (12 M events/s)")
     ap.add_argument("--packet-ms", default="1,10,40", help="data time per event packet, comma-separated")
+    ap.add_argument("--latency-seconds", type=float, default=3.0,
+                    help="real-time run measuring put() -> accepted latency (0: skip)")
     ap.add_argument("--append", action="store_true", help="append the results to benchmarks/RESULTS.md")
     args = ap.parse_args()
+    load = os.getloadavg()[0]
     ev, scans = make_data(args.seconds)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -135,6 +174,15 @@ def main() -> int:
             rig.close()
             print(json.dumps(r), flush=True)
             results.append(r)
+        latency = None
+        if args.latency_seconds > 0:
+            rig = Rig(session, "latency", packet_events=1 << 20)
+            rig.wait_for_service(20)
+            rig.send_camera_info(CAMERA)
+            latency = run_latency(rig, ev, scans, min(args.latency_seconds, args.seconds))
+            rig.reset()
+            rig.close()
+            print(json.dumps(latency), flush=True)
     finally:
         if session is not None:
             session.close()
@@ -149,13 +197,20 @@ def main() -> int:
                  f"Machine: {os.cpu_count()} cores, {platform.platform()}, Python {platform.python_version()}; "
                  f"service in its own process, client in another, zenoh peer over tcp/127.0.0.1; "
                  f"{args.seconds:g} s of data at 12 M events/s + 240 k points/s (24 k-point scans at 10 Hz); "
-                 f"other engineers' jobs share the 2 cores.\n",
+                 f"other engineers' jobs share the 2 cores (1-min load average at the start: {load:.1f}).\n",
                  "| packet (ms of data) | packets | events/s accepted | points/s | x real time | rejected/dropped |",
                  "|---:|---:|---:|---:|---:|---|"]
         for r in results:
             lines.append(f"| {r['packet_ms']:g} | {r['packets']} | {r['events_per_s'] / 1e6:.1f} M | "
                          f"{r['points_per_s'] / 1e3:.0f} k | {r['realtime_factor']} | "
                          f"{r['rejected'] or 'none'} / {r['dropped'] or 'none'} |")
+        if latency:
+            lines.append(f"\nReal time (1x, 1 ms packets of 12 k events, scans at 10 Hz), put() -> accepted by the "
+                         f"service (includes one status query round trip), {latency['samples']} samples: "
+                         f"p50 {latency['p50_ms']} ms, p90 {latency['p90_ms']} ms, p99 {latency['p99_ms']} ms, "
+                         f"max {latency['max_ms']} ms; sender at most {latency['max_behind_real_time_ms']} ms "
+                         f"behind real time; rejected {latency['rejected'] or 'none'}. (The issue's window -> "
+                         f"estimate latency needs the online engine, not built yet.)")
         with open(ROOT / "benchmarks" / "RESULTS.md", "a") as f:
             f.write("\n".join(lines) + "\n")
     return 0

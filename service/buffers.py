@@ -103,6 +103,7 @@ class RigBuffer:
             self.lidar: LidarInfo | None = None
             self.dropped: dict[str, int] = {}
             self.accepted = {"event_packets": 0, "events": 0, "scans": 0, "points": 0}
+            self.last_seq = {"events": None, "lidar": None}
 
     # ---- input -----------------------------------------------------------------------------
     def set_camera(self, camera: CameraModel, lidar: LidarInfo | None = None) -> None:
@@ -127,6 +128,7 @@ class RigBuffer:
                                                  f"before the last accepted event t={st.last_t} ns")
             st.remember(key)
             st.last_t = int(events.t[-1])
+            self.last_seq["events"] = int(seq)
             self._events.append(events)
             self._bytes += events.nbytes
             self._n_events += n
@@ -148,6 +150,7 @@ class RigBuffer:
                                                  f"last accepted scan stamp {st.last_t} ns")
             st.remember(key)
             st.last_t = int(stamp)
+            self.last_seq["lidar"] = int(seq)
             if not len(points):
                 return
             self._scans.append((points, int(stamp), int(points.t.min()), int(points.t.max())))
@@ -220,6 +223,7 @@ class RigBuffer:
                 "bytes": int(self._bytes),
                 "limits": self.limits.to_dict(),
                 "accepted": dict(self.accepted),
+                "last_seq": dict(self.last_seq),
                 "dropped": dict(self.dropped),
                 "camera": self.camera.to_dict() if self.camera else None,
                 "lidar": self.lidar.to_dict() if self.lidar else None,
