@@ -1,0 +1,988 @@
+"""3D edges from the static cloud P_s (paper section III-B, Figs. 4, 6 and 8).
+
+Pipeline of :func:`extract_edges`:
+
+1. **Virtual LiDAR image** (:class:`VirtualImageModel`): a pinhole image for
+   solid-state LiDARs (Livox; optical axis = the mean viewing direction, "up" = LiDAR
+   +z), a spherical azimuth/elevation image for spinning ones or any field of view
+   wider than ``max_pinhole_half_angle_deg``.  The resolution defaults to a value
+   derived from the point density (about ``points_per_pixel`` points per pixel; for a
+   spinning LiDAR one ring per row).
+2. **Depth and reflectivity images**: per pixel, the *foreground cluster* - the points
+   within ``max(depth_tol_m, depth_tol_rel * r_min)`` of the nearest point of the pixel -
+   gives the depth (mean range), the reflectivity (mean) and the 3D centre.  Holes are
+   filled with a median filter on 8-bit images (``cv2.medianBlur`` needs uint8 for
+   k >= 7); only holes are replaced.
+3. **Canny** on the 8-bit log-depth image and on the 8-bit reflectivity image.  Depth
+   edge pixels are kept only where the log depth *jumps* (a step larger than the slope
+   on both sides by ``log(1 + depth_edge_ratio)``), so surfaces seen at grazing angles
+   do not make edges; each is moved to the NEAR (foreground) side of the jump.
+4. **Depth priority**: a reflectivity edge pixel is dropped when a depth edge lies in
+   its 5x5 neighbourhood (the first-echo artefacts of Fig. 6); ``depth_priority=False``
+   turns the rule off.  Edge pixels within 2 pixels of unobserved image regions are
+   dropped (the border of the data is not an edge).
+5. **Lifting**: an edge pixel becomes the centre of its foreground cluster (so at a
+   depth discontinuity only near-side points count).  Pixels without points (filled
+   holes) are not lifted.
+6. **Direction and thinning**: each 3D edge point gets the principal direction (PCA)
+   of the same-type edge points of a 7x7 image window within a 3D radius; points with
+   fewer than ``min_neighbours`` such neighbours are dropped as isolated.  The cloud is
+   thinned on a voxel grid of ``spacing_m`` (one kept point per voxel, the one nearest
+   the voxel's centroid) to an even density.
+
+Frames and units: every 3D quantity is in the LiDAR frame of the static stage
+(metres); ranges in metres; reflectivity 0-255; angles in radians inside the code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import EdgeError
+from .recording import LidarInfo
+
+__all__ = [
+    "DEPTH_EDGE",
+    "REFLECTIVITY_EDGE",
+    "EDGE_TYPE_NAMES",
+    "VirtualImageModel",
+    "choose_image_model",
+    "EdgeCloud",
+    "EdgeResult",
+    "extract_edges",
+    "render_edge_images",
+    "write_edge_ply",
+    "read_edge_ply",
+    "StaticEdges",
+    "static_edges",
+    "save_edge_outputs",
+]
+
+DEPTH_EDGE = 0
+REFLECTIVITY_EDGE = 1
+EDGE_TYPE_NAMES = {DEPTH_EDGE: "depth", REFLECTIVITY_EDGE: "reflectivity"}
+
+# BGR colours of Fig. 8c: purple depth (geometric) edges, blue reflectivity edges
+_PURPLE = (230, 40, 170)
+_BLUE = (255, 120, 0)
+
+
+# ---------------------------------------------------------------- virtual image -----
+
+@dataclass(frozen=True)
+class VirtualImageModel:
+    """Projection of LiDAR-frame points onto the virtual LiDAR image.
+
+    ``kind`` ``"pinhole"``: ``R`` (3,3) maps the LiDAR frame into an OpenCV-style
+    virtual camera (x right, y down, z = optical axis); ``u = f x/z + cx``,
+    ``v = f y/z + cy`` (``f`` in pixels per unit of normalised coordinate).
+
+    ``kind`` ``"spherical"``: ``R`` maps the LiDAR frame into a frame whose x axis
+    points to the image centre column and z up; azimuth ``a = atan2(y, x)``,
+    elevation ``e = atan2(z, hypot(x, y))``; ``u = (az0 - a) / res_az``,
+    ``v = (el0 - e) / res_el`` (so u grows to the right and v downwards).
+
+    Pixel centres are at integer ``(u, v)``; pixel ``(i, j)`` covers
+    ``[i - 0.5, i + 0.5) x [j - 0.5, j + 0.5)``.
+    """
+
+    kind: str
+    width: int
+    height: int
+    R: np.ndarray
+    f: float = 0.0
+    cx: float = 0.0
+    cy: float = 0.0
+    az0: float = 0.0
+    el0: float = 0.0
+    res_az: float = 0.0
+    res_el: float = 0.0
+
+    @property
+    def resolution_rad(self) -> tuple[float, float]:
+        """Angular size of a pixel (horizontal, vertical) at the image centre, radians."""
+        if self.kind == "pinhole":
+            return 1.0 / self.f, 1.0 / self.f
+        return self.res_az, self.res_el
+
+    def project(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(u, v, ok)`` float32 pixel coordinates of (N,3) LiDAR points; ``ok`` marks
+        points that land inside the image (and in front of a pinhole image)."""
+        q = np.asarray(xyz, np.float32) @ self.R.T.astype(np.float32)
+        if self.kind == "pinhole":
+            z = q[:, 2]
+            front = z > 1e-3
+            zs = np.where(front, z, 1.0)
+            u = self.f * q[:, 0] / zs + self.cx
+            v = self.f * q[:, 1] / zs + self.cy
+        else:
+            front = np.ones(q.shape[0], bool)
+            a = np.arctan2(q[:, 1], q[:, 0])
+            e = np.arctan2(q[:, 2], np.hypot(q[:, 0], q[:, 1]))
+            u = (self.az0 - a) / self.res_az
+            v = (self.el0 - e) / self.res_el
+        ok = front & (u > -0.5) & (u < self.width - 0.5) & (v > -0.5) & (v < self.height - 0.5)
+        return u.astype(np.float32), v.astype(np.float32), ok
+
+    def pixel_bearings(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Unit rays (N,3) in the LiDAR frame through pixel coordinates ``(u, v)``."""
+        u = np.asarray(u, float)
+        v = np.asarray(v, float)
+        if self.kind == "pinhole":
+            q = np.stack([(u - self.cx) / self.f, (v - self.cy) / self.f, np.ones_like(u)], -1)
+        else:
+            a = self.az0 - u * self.res_az
+            e = self.el0 - v * self.res_el
+            q = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1)
+        q /= np.linalg.norm(q, axis=-1, keepdims=True)
+        return q @ self.R
+
+    def to_dict(self) -> dict:
+        d = {"kind": self.kind, "width": self.width, "height": self.height, "R": self.R.tolist()}
+        if self.kind == "pinhole":
+            d.update(f=self.f, cx=self.cx, cy=self.cy)
+        else:
+            d.update(az0=self.az0, el0=self.el0, res_az=self.res_az, res_el=self.res_el)
+        d["resolution_deg"] = [float(np.rad2deg(r)) for r in self.resolution_rad]
+        return d
+
+
+def _sample(xyz: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    if xyz.shape[0] <= n:
+        return np.asarray(xyz, np.float64)
+    idx = np.random.default_rng(seed).choice(xyz.shape[0], n, replace=False)
+    return np.asarray(xyz[idx], np.float64)
+
+
+def _pinhole_rotation(axis: np.ndarray) -> np.ndarray:
+    z = axis / np.linalg.norm(axis)
+    up = np.array([0.0, 0.0, 1.0])
+    if abs(z @ up) > 0.95:
+        up = np.array([1.0, 0.0, 0.0])
+    x = np.cross(z, up)            # right
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)             # down
+    return np.stack([x, y, z])
+
+
+def _occupied_area(a: np.ndarray, b: np.ndarray, grid: int = 64) -> float:
+    """Area of the (a, b) plane covered by the sample, from a coarse occupancy grid."""
+    a0, a1 = np.percentile(a, [0.1, 99.9])
+    b0, b1 = np.percentile(b, [0.1, 99.9])
+    if a1 <= a0 or b1 <= b0:
+        return 0.0
+    ia = np.clip(((a - a0) / (a1 - a0) * grid).astype(int), 0, grid - 1)
+    ib = np.clip(((b - b0) / (b1 - b0) * grid).astype(int), 0, grid - 1)
+    occ = np.zeros((grid, grid), bool)
+    occ[ia, ib] = True
+    return float(occ.mean() * (a1 - a0) * (b1 - b0))
+
+
+def _ring_spacing(el: np.ndarray) -> float | None:
+    """Median spacing of LiDAR rings in elevation (radians), or None if no rings."""
+    lo, hi = np.percentile(el, [0.05, 99.95])
+    b = np.deg2rad(0.02)
+    n = int((hi - lo) / b) + 1
+    if n < 10:
+        return None
+    hist = np.bincount(np.clip(((el - lo) / b).astype(int), 0, n - 1), minlength=n)
+    occ = hist > max(2, 0.02 * hist.max())
+    if occ.mean() > 0.4:
+        return None
+    # merge runs separated by at most two empty bins into rings
+    idx = np.flatnonzero(occ)
+    if idx.size < 4:
+        return None
+    breaks = np.flatnonzero(np.diff(idx) > 3)
+    starts = np.concatenate([[0], breaks + 1])
+    stops = np.concatenate([breaks + 1, [idx.size]])
+    centres = np.array([np.average(idx[s:e], weights=hist[idx[s:e]]) for s, e in zip(starts, stops)])
+    if centres.size < 4:
+        return None
+    return float(np.median(np.diff(centres)) * b)
+
+
+def choose_image_model(xyz: np.ndarray, lidar: LidarInfo | None = None, *,
+                       resolution_deg: float | tuple[float, float] | None = None,
+                       points_per_pixel: float = 2.0, max_pixels: int = 4_000_000,
+                       max_pinhole_half_angle_deg: float = 60.0) -> VirtualImageModel:
+    """Pick the virtual image for a static cloud ``xyz`` (N,3, LiDAR frame, metres).
+
+    Pinhole when ``lidar.kind == "solid_state"`` (or ``"unknown"`` with a field of view
+    - from ``lidar.fov_deg`` or the data - within ``max_pinhole_half_angle_deg`` of the
+    mean viewing direction); spherical otherwise.  ``resolution_deg`` (one value, or
+    (horizontal, vertical)) overrides the density-derived default.
+    """
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or xyz.shape[0] < 100:
+        raise EdgeError(f"static cloud must be (N>=100, 3) points, got shape {xyz.shape}")
+    if points_per_pixel <= 0:
+        raise EdgeError(f"points_per_pixel must be positive, got {points_per_pixel}")
+    res_user = None
+    if resolution_deg is not None:
+        rr = np.atleast_1d(np.asarray(resolution_deg, float))
+        if rr.size not in (1, 2) or not np.all(np.isfinite(rr)) or np.any(rr <= 0):
+            raise EdgeError(f"resolution_deg must be one or two positive angles, got {resolution_deg!r}")
+        res_user = np.deg2rad(np.resize(rr, 2))
+    lidar = lidar or LidarInfo()
+    s = _sample(xyz, 200_000)
+    r = np.linalg.norm(s, axis=1)
+    s = s[r > 1e-6]
+    bear = s / np.linalg.norm(s, axis=1, keepdims=True)
+    n_total = xyz.shape[0]
+    axis = bear.mean(0)
+    kind = "spherical"
+    if lidar.kind != "spinning" and np.linalg.norm(axis) > 0.3:
+        axis = axis / np.linalg.norm(axis)
+        half = np.rad2deg(np.arccos(np.clip(np.percentile(bear @ axis, 0.5), -1, 1)))
+        if lidar.fov_deg:
+            half = max(half, 0.5 * max(lidar.fov_deg)) if lidar.kind != "solid_state" else half
+        if lidar.kind == "solid_state" or half <= max_pinhole_half_angle_deg:
+            kind = "pinhole" if half <= max(max_pinhole_half_angle_deg, 75.0) else "spherical"
+    if kind == "pinhole":
+        R = _pinhole_rotation(axis)
+        q = s @ R.T
+        q = q[q[:, 2] > 1e-3]
+        a, b = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
+        if res_user is not None:
+            res = np.tan(res_user)   # angle at the centre -> normalised units
+            res_a = res_b = float(res[0])
+        else:
+            area = _occupied_area(a, b)
+            res_a = res_b = float(np.sqrt(area / n_total * points_per_pixel))
+        a0, a1 = np.percentile(a, [0.05, 99.95])
+        b0, b1 = np.percentile(b, [0.05, 99.95])
+        W, H = int(np.ceil((a1 - a0) / res_a)) + 1, int(np.ceil((b1 - b0) / res_b)) + 1
+        if W * H > max_pixels:
+            k = np.sqrt(W * H / max_pixels)
+            res_a *= k
+            W, H = int(np.ceil((a1 - a0) / res_a)) + 1, int(np.ceil((b1 - b0) / res_a)) + 1
+        f = 1.0 / res_a
+        return VirtualImageModel("pinhole", W, H, R, f=f, cx=-a0 * f, cy=-b0 * f)
+    # spherical: x towards the middle of the azimuth coverage, seam in the largest gap
+    az = np.arctan2(s[:, 1], s[:, 0])
+    el = np.arctan2(s[:, 2], np.hypot(s[:, 0], s[:, 1]))
+    nb = 720
+    occ = np.bincount(((az + np.pi) / (2 * np.pi) * nb).astype(int) % nb, minlength=nb) > 0
+    if occ.all():
+        centre = 0.0
+    else:
+        # longest circular run of empty bins -> seam at its middle, centre opposite
+        e = np.concatenate([~occ, ~occ])
+        d = np.diff(np.concatenate([[0], e.astype(np.int8), [0]]))
+        st, en = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+        ln = np.minimum(en - st, nb)
+        i = int(np.argmax(ln))
+        seam = ((st[i] + en[i]) / 2.0) / nb * 2 * np.pi - np.pi
+        centre = seam + np.pi
+    c, sn = np.cos(centre), np.sin(centre)
+    R = np.array([[c, sn, 0.0], [-sn, c, 0.0], [0.0, 0.0, 1.0]])      # rotate about z by -centre
+    q = s @ R.T
+    az = np.arctan2(q[:, 1], q[:, 0])
+    if res_user is not None:
+        res_az, res_el = float(res_user[0]), float(res_user[1])
+    else:
+        ring = _ring_spacing(el)
+        if ring is not None:
+            res_el = ring
+            n_rings = max(1, int(round(np.ptp(np.percentile(el, [0.05, 99.95])) / ring)) + 1)
+            span = float(np.ptp(az)) * max(occ.mean(), 1e-3) / max(occ.mean(), 1e-3)
+            eff = span / max(n_total / n_rings, 1.0)
+            # spacing between distinct azimuths of one ring (repetitive patterns repeat them)
+            near = np.abs(el - np.median(el)) < ring / 2
+            ua = np.unique(np.round(az[near], 5))
+            gap = float(np.median(np.diff(ua))) if ua.size > 10 else eff
+            res_az = max(gap, eff * points_per_pixel)
+        else:
+            area = _occupied_area(az, el)
+            res_az = res_el = float(np.sqrt(area / n_total * points_per_pixel))
+    az_hi, az_lo = np.percentile(az, [99.99, 0.01])
+    el_hi, el_lo = np.percentile(el, [99.99, 0.01])
+    W = int(np.ceil((az_hi - az_lo) / res_az)) + 1
+    H = int(np.ceil((el_hi - el_lo) / res_el)) + 1
+    if W * H > max_pixels:
+        k = np.sqrt(W * H / max_pixels)
+        res_az, res_el = res_az * k, res_el * k
+        W = int(np.ceil((az_hi - az_lo) / res_az)) + 1
+        H = int(np.ceil((el_hi - el_lo) / res_el)) + 1
+    return VirtualImageModel("spherical", W, H, R, az0=float(az_hi + 0.5 * res_az), el0=float(el_hi + 0.5 * res_el),
+                             res_az=float(res_az), res_el=float(res_el))
+
+
+# ---------------------------------------------------------------- edge cloud --------
+
+@dataclass
+class EdgeCloud:
+    """The edge cloud P_e, in the LiDAR (static) frame.
+
+    ``positions`` (N,3) float64 metres; ``edge_type`` (N,) int8 (:data:`DEPTH_EDGE` or
+    :data:`REFLECTIVITY_EDGE`); ``direction`` (N,3) unit 3D edge direction (sign
+    arbitrary); ``strength`` (N,) float32 - for depth edges the relative depth step
+    (far / near - 1, beyond the surface slope), for reflectivity edges the reflectivity
+    contrast across the edge / 255; ``linearity`` (N,) float32 in [0, 1],
+    ``(l1 - l2) / l1`` of the local PCA (1 = a clean line); ``localisation_m`` (N,)
+    float32, half the width of the interval across the edge in which the true edge
+    lies (half a pixel, or half the sampling gap when the LiDAR samples the edge
+    sparsely, e.g. between the rings of a spinning LiDAR), metres.
+    """
+
+    positions: np.ndarray
+    edge_type: np.ndarray
+    direction: np.ndarray
+    strength: np.ndarray
+    linearity: np.ndarray
+    localisation_m: np.ndarray
+
+    def __post_init__(self):
+        n = self.positions.shape[0]
+        for name in ("edge_type", "direction", "strength", "linearity", "localisation_m"):
+            if getattr(self, name).shape[0] != n:
+                raise EdgeError(f"edge cloud field {name!r} has {getattr(self, name).shape[0]} rows, expected {n}")
+
+    @classmethod
+    def empty(cls) -> "EdgeCloud":
+        return cls(np.empty((0, 3)), np.empty(0, np.int8), np.empty((0, 3)), np.empty(0, np.float32),
+                   np.empty(0, np.float32), np.empty(0, np.float32))
+
+    def __len__(self) -> int:
+        return int(self.positions.shape[0])
+
+    def __getitem__(self, idx) -> "EdgeCloud":
+        return EdgeCloud(self.positions[idx], self.edge_type[idx], self.direction[idx], self.strength[idx],
+                         self.linearity[idx], self.localisation_m[idx])
+
+    def of_type(self, edge_type: int) -> "EdgeCloud":
+        return self[self.edge_type == edge_type]
+
+    def counts(self) -> dict[str, int]:
+        return {name: int(np.sum(self.edge_type == k)) for k, name in EDGE_TYPE_NAMES.items()}
+
+
+@dataclass
+class EdgeResult:
+    """Everything :func:`extract_edges` produced.
+
+    ``edges`` the :class:`EdgeCloud`; ``model`` the virtual image; images (H,W):
+    ``depth`` float32 metres (0 = no data; holes filled), ``reflectivity`` float32 (0 =
+    no data; holes filled), ``observed`` bool (pixel holds points), ``depth_edges`` /
+    ``reflectivity_edges`` bool final edge pixels, ``reflectivity_edges_raw`` before the
+    depth-priority rule; ``params`` the parameters used; ``timings_s`` per step.
+    """
+
+    edges: EdgeCloud
+    model: VirtualImageModel
+    depth: np.ndarray
+    reflectivity: np.ndarray
+    observed: np.ndarray
+    depth_edges: np.ndarray
+    reflectivity_edges: np.ndarray
+    reflectivity_edges_raw: np.ndarray
+    params: dict = field(default_factory=dict)
+    timings_s: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        return {"image": self.model.to_dict(), "edge_points": len(self.edges), "by_type": self.edges.counts(),
+                "edge_pixels": {"depth": int(self.depth_edges.sum()),
+                                "reflectivity": int(self.reflectivity_edges.sum()),
+                                "reflectivity_before_depth_priority": int(self.reflectivity_edges_raw.sum())},
+                "params": self.params, "timings_s": self.timings_s}
+
+
+# ---------------------------------------------------------------- extraction --------
+
+def _fill_holes(img: np.ndarray, kernel: int, iterations: int) -> np.ndarray:
+    """Replace zero pixels of a uint8 image by the median of their neighbourhood."""
+    out = img.copy()
+    for _ in range(iterations):
+        holes = out == 0
+        if not holes.any():
+            break
+        med = cv2.medianBlur(out, kernel)
+        out[holes] = med[holes]
+    return out
+
+
+def _shift(a: np.ndarray, dy: int, dx: int, fill) -> np.ndarray:
+    """``b[v, u] = a[v + dy, u + dx]`` with ``fill`` outside."""
+    H, W = a.shape
+    b = np.full_like(a, fill)
+    ys, yd = (slice(dy, H), slice(0, H - dy)) if dy >= 0 else (slice(0, H + dy), slice(-dy, H))
+    xs, xd = (slice(dx, W), slice(0, W - dx)) if dx >= 0 else (slice(0, W + dx), slice(-dx, W))
+    b[yd, xd] = a[ys, xs]
+    return b
+
+
+_DIRS = ((0, 1), (1, 0), (1, 1), (1, -1))
+
+
+def _depth_jumps(logd: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel, the strongest log-depth jump to a neighbour beyond the local slope.
+
+    Returns ``(jump, dy, dx)``: ``jump`` = max over the 8 neighbours n of
+    ``|L(n) - L(p)| - max(|L(p) - L(p - e)|, |L(n + e) - L(n)|)`` (0 where undefined),
+    and the offset ``(dy, dx)`` of that neighbour.
+    """
+    big = np.float32(1e6)
+    L = np.where(valid, logd, np.nan).astype(np.float32)
+    best = np.zeros(L.shape, np.float32)
+    bdy = np.zeros(L.shape, np.int8)
+    bdx = np.zeros(L.shape, np.int8)
+    for ey, ex in _DIRS:
+        for s in (1, -1):
+            dy, dx = ey * s, ex * s
+            n1 = _shift(L, dy, dx, np.nan)
+            n2 = _shift(L, 2 * dy, 2 * dx, np.nan)
+            p0 = _shift(L, -dy, -dx, np.nan)
+            jump = np.abs(n1 - L)
+            s1 = np.abs(L - p0)
+            s2 = np.abs(n2 - n1)
+            slope = np.fmax(np.nan_to_num(s1, nan=0.0), np.nan_to_num(s2, nan=0.0))
+            # with no neighbour on either side the slope is unknown: use the one known
+            d = np.nan_to_num(jump - slope, nan=-big)
+            better = d > best
+            best = np.where(better, d, best)
+            bdy = np.where(better, dy, bdy).astype(np.int8)
+            bdx = np.where(better, dx, bdx).astype(np.int8)
+    return best, bdy, bdx
+
+
+def _crease_strength(X: np.ndarray, ok: np.ndarray, smooth: int = 2, offset: int = 3
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Angle (radians) between the surface normals on the two sides of every pixel.
+
+    ``X`` (H,W,3) float32 3D positions, ``ok`` (H,W) usable pixels.  Positions are
+    averaged over a (2 smooth + 1)^2 window, normals come from central differences of
+    the smoothed positions, and the angle at p compares the normals at ``p - offset e``
+    and ``p + offset e`` for the four image directions e; returns the largest angle and
+    the index of its direction (into ``_DIRS``).
+    """
+    w = ok.astype(np.float32)
+    ks = (2 * smooth + 1, 2 * smooth + 1)
+    num = cv2.boxFilter(np.ascontiguousarray(X * w[..., None]), -1, ks, normalize=False,
+                        borderType=cv2.BORDER_CONSTANT)
+    den = cv2.boxFilter(w, -1, ks, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    good = den >= 0.5 * ks[0] * ks[1]
+    Xs = num / np.maximum(den, 1e-6)[..., None]
+    tu = _shift3(Xs, 0, 1) - _shift3(Xs, 0, -1)
+    tv = _shift3(Xs, 1, 0) - _shift3(Xs, -1, 0)
+    n = np.cross(tu, tv)
+    nn = np.linalg.norm(n, axis=2)
+    good &= nn > 0
+    good &= _shift(good, 0, 1, False) & _shift(good, 0, -1, False) & _shift(good, 1, 0, False) & _shift(good, -1, 0, False)
+    n = n / np.maximum(nn, 1e-12)[..., None]
+    best = np.zeros(ok.shape, np.float32)
+    arg = np.zeros(ok.shape, np.int8)
+    for i, (ey, ex) in enumerate(_DIRS):
+        a = _shift3(n, -offset * ey, -offset * ex)
+        b = _shift3(n, offset * ey, offset * ex)
+        ga = _shift(good, -offset * ey, -offset * ex, False)
+        gb = _shift(good, offset * ey, offset * ex, False)
+        ang = np.arccos(np.clip(np.einsum("ijk,ijk->ij", a, b), -1.0, 1.0)).astype(np.float32)
+        ang = np.where(ga & gb, ang, 0.0)
+        better = ang > best
+        best = np.where(better, ang, best)
+        arg = np.where(better, i, arg).astype(np.int8)
+    return best, arg
+
+
+def _shift3(a: np.ndarray, dy: int, dx: int) -> np.ndarray:
+    """``_shift`` for (H,W,3) arrays, zero outside."""
+    return np.stack([_shift(a[..., k], dy, dx, 0.0) for k in range(a.shape[2])], -1)
+
+
+def _edge_directions(uv: np.ndarray, pos: np.ndarray, etype: np.ndarray, shape: tuple[int, int],
+                     radius: np.ndarray, half: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Local PCA of same-type edge points in a (2 half + 1)^2 image window within ``radius``.
+
+    Returns (direction (N,3), linearity (N,), neighbour count (N,)).
+    """
+    H, W = shape
+    n = pos.shape[0]
+    idx_img = np.full((H + 2 * half, W + 2 * half), -1, np.int64)
+    idx_img[uv[:, 1] + half, uv[:, 0] + half] = np.arange(n)
+    cnt = np.zeros(n)
+    s1 = np.zeros((n, 3))
+    s2 = np.zeros((n, 6))
+    r2 = radius ** 2
+    for dy in range(-half, half + 1):
+        for dx in range(-half, half + 1):
+            j = idx_img[uv[:, 1] + half + dy, uv[:, 0] + half + dx]
+            ok = j >= 0
+            jj = np.where(ok, j, 0)
+            q = pos[jj] - pos                      # centred on the point itself (numerically safe)
+            ok &= (etype[jj] == etype) & (np.einsum("ij,ij->i", q, q) <= r2)
+            w = ok.astype(float)
+            cnt += w
+            s1 += q * w[:, None]
+            s2 += np.stack([q[:, 0] * q[:, 0], q[:, 0] * q[:, 1], q[:, 0] * q[:, 2],
+                            q[:, 1] * q[:, 1], q[:, 1] * q[:, 2], q[:, 2] * q[:, 2]], 1) * w[:, None]
+    c = np.maximum(cnt, 1.0)
+    m = s1 / c[:, None]
+    C = np.empty((n, 3, 3))
+    C[:, 0, 0] = s2[:, 0] / c - m[:, 0] * m[:, 0]
+    C[:, 0, 1] = C[:, 1, 0] = s2[:, 1] / c - m[:, 0] * m[:, 1]
+    C[:, 0, 2] = C[:, 2, 0] = s2[:, 2] / c - m[:, 0] * m[:, 2]
+    C[:, 1, 1] = s2[:, 3] / c - m[:, 1] * m[:, 1]
+    C[:, 1, 2] = C[:, 2, 1] = s2[:, 4] / c - m[:, 1] * m[:, 2]
+    C[:, 2, 2] = s2[:, 5] / c - m[:, 2] * m[:, 2]
+    evals, evecs = np.linalg.eigh(C)
+    direction = evecs[:, :, 2]
+    l1 = np.maximum(evals[:, 2], 1e-18)
+    linearity = np.clip((evals[:, 2] - evals[:, 1]) / l1, 0.0, 1.0)
+    return direction, linearity, cnt
+
+
+def _thin(pos: np.ndarray, spacing: float) -> np.ndarray:
+    """Indices of one point per voxel of ``spacing`` m: the one nearest the voxel centroid."""
+    if pos.shape[0] == 0:
+        return np.empty(0, np.int64)
+    key = np.floor(pos / spacing).astype(np.int64)
+    key -= key.min(0)
+    dims = key.max(0) + 1
+    lin = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+    uniq, inv, cnt = np.unique(lin, return_inverse=True, return_counts=True)
+    cen = np.stack([np.bincount(inv, weights=pos[:, k]) for k in range(3)], 1) / cnt[:, None]
+    d = np.linalg.norm(pos - cen[inv], axis=1)
+    order = np.lexsort((d, inv))
+    first = np.concatenate([[True], inv[order][1:] != inv[order][:-1]])
+    return np.sort(order[first])
+
+
+def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | None = None, *,
+                  model: VirtualImageModel | None = None,
+                  resolution_deg: float | tuple[float, float] | None = None,
+                  points_per_pixel: float = 2.0, max_pixels: int = 4_000_000,
+                  depth_tol_m: float = 0.08, depth_tol_rel: float = 0.02,
+                  fill_kernel: int = 5, fill_iterations: int = 4,
+                  depth_edge_ratio: float = 0.05, depth_canny: tuple[float, float] | None = None,
+                  reflectivity_canny: tuple[float, float] = (20.0, 40.0),
+                  depth_priority: bool = True, priority_window: int = 5,
+                  border_px: int = 2, min_neighbours: int = 3, gap_factor: float = 2.0,
+                  crease_deg: float | None = None, crease_smooth: int = 2, crease_offset: int = 3,
+                  neighbour_rel: float = 0.15,
+                  spacing_m: float | None = None) -> EdgeResult:
+    """Extract the edge cloud P_e from a static cloud (see the module doc).
+
+    ``xyz`` (N,3) LiDAR-frame metres and ``reflectivity`` (N,) 0-255 - e.g. a
+    :class:`~evlcal.service.static_stage.StaticCloud`'s fields; ``lidar`` picks the image
+    model (or pass ``model``).  ``depth_canny`` (low, high) in 8-bit log-depth Sobel units
+    defaults to the values a relative step of ``depth_edge_ratio`` produces;
+    ``reflectivity_canny`` in 8-bit reflectivity Sobel units.  ``spacing_m`` the
+    thinning voxel (default: the footprint of one pixel at the median edge range).
+    """
+    import time
+
+    tm: dict[str, float] = {}
+    t_start = time.perf_counter()
+    xyz = np.asarray(xyz)
+    refl = np.asarray(reflectivity)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise EdgeError(f"static cloud xyz must have shape (N, 3), got {xyz.shape}")
+    if refl.shape != (xyz.shape[0],):
+        raise EdgeError(f"reflectivity must have shape ({xyz.shape[0]},), got {refl.shape}")
+    if fill_kernel < 3 or fill_kernel % 2 == 0:
+        raise EdgeError(f"fill_kernel must be an odd integer >= 3, got {fill_kernel}")
+    if priority_window < 1 or priority_window % 2 == 0:
+        raise EdgeError(f"priority_window must be an odd integer >= 1, got {priority_window}")
+    if depth_edge_ratio <= 0:
+        raise EdgeError(f"depth_edge_ratio must be positive, got {depth_edge_ratio}")
+    ok = np.isfinite(xyz).all(axis=1) & np.isfinite(refl)
+    if not ok.all():
+        xyz, refl = xyz[ok], refl[ok]
+    if xyz.shape[0] < 100:
+        raise EdgeError(f"static cloud holds {xyz.shape[0]} valid points; at least 100 are needed")
+    xyz = xyz.astype(np.float32, copy=False)
+    refl = refl.astype(np.float32, copy=False)
+    if model is None:
+        model = choose_image_model(xyz, lidar, resolution_deg=resolution_deg, points_per_pixel=points_per_pixel,
+                                   max_pixels=max_pixels)
+    W, H = model.width, model.height
+    tm["model"] = time.perf_counter() - t_start
+
+    # -- per-pixel foreground clusters: points sorted by (pixel, range); the cluster is
+    # the nearest run of ranges without a gap larger than the tolerance (a continuous
+    # surface, even one seen at a grazing angle)
+    t = time.perf_counter()
+    u, v, inside = model.project(xyz)
+    r = np.sqrt(np.einsum("ij,ij->i", xyz, xyz))
+    inside &= r > 1e-3
+    sel = np.flatnonzero(inside)
+    pix = (np.rint(v[sel]).astype(np.int64) * W + np.rint(u[sel]).astype(np.int64))
+    rs = r[sel]
+    npx = W * H
+    key = pix.astype(np.float64) + rs.astype(np.float64) / (float(rs.max()) * 1.001 + 1e-9)
+    order = np.argsort(key, kind="stable")
+    del key
+    pix_o = pix[order]
+    rs_o = rs[order]
+    new_pix = np.empty(pix_o.size, bool)
+    new_pix[0] = True
+    np.not_equal(pix_o[1:], pix_o[:-1], out=new_pix[1:])
+    gap = np.zeros(pix_o.size, bool)
+    gap[1:] = (rs_o[1:] - rs_o[:-1]) > np.maximum(np.float32(depth_tol_m), np.float32(depth_tol_rel) * rs_o[:-1])
+    gap &= ~new_pix
+    cg = np.cumsum(gap, dtype=np.int64)
+    seg_start = np.flatnonzero(new_pix)
+    seg_id = np.cumsum(new_pix, dtype=np.int64) - 1
+    fg_o = cg == cg[seg_start][seg_id]
+    del gap, cg, seg_id, new_pix
+    pf = pix_o[fg_o]
+    sf = sel[order[fg_o]]
+    uf, vf = u[sf], v[sf]
+    cnt = np.bincount(pf, minlength=npx).astype(np.float64)
+    observed_flat = cnt > 0
+    c = np.maximum(cnt, 1.0)
+    depth_flat = (np.bincount(pf, weights=rs_o[fg_o], minlength=npx) / c).astype(np.float32)
+    refl_flat = (np.bincount(pf, weights=refl[sf], minlength=npx) / c).astype(np.float32)
+    cen = np.stack([np.bincount(pf, weights=xyz[sf, k], minlength=npx) for k in range(3)], 1) / c[:, None]
+    # foreground points grouped by pixel (pf is sorted): [fg_start[k], fg_start[k] + cnt[k])
+    fg_start = np.concatenate([[0], np.cumsum(cnt[:-1])]).astype(np.int64)
+    del u, v, r, pix, rs, sel, order, pix_o, rs_o, fg_o
+    observed = observed_flat.reshape(H, W)
+    tm["aggregate"] = time.perf_counter() - t
+
+    # -- 8-bit images, hole filling
+    t = time.perf_counter()
+    logd_obs = np.log(np.maximum(depth_flat[observed_flat], 1e-3))
+    lo, hi = np.percentile(logd_obs, [0.5, 99.5]) if logd_obs.size else (0.0, 1.0)
+    hi = max(hi, lo + 1e-3)
+    scale = 254.0 / (hi - lo)        # 8-bit levels per unit of log depth
+    d8 = np.zeros(npx, np.uint8)
+    d8[observed_flat] = np.clip(np.rint(1 + (logd_obs - lo) * scale), 1, 255).astype(np.uint8)
+    d8 = _fill_holes(d8.reshape(H, W), fill_kernel, fill_iterations)
+    r8 = np.zeros(npx, np.uint8)
+    r8[observed_flat] = np.clip(np.rint(refl_flat[observed_flat]), 1, 255).astype(np.uint8)
+    r8 = _fill_holes(r8.reshape(H, W), fill_kernel, fill_iterations)
+    valid = d8 > 0
+    # float log depth: measured where observed, the filled 8-bit value elsewhere
+    logd = np.where(observed, np.log(np.maximum(depth_flat.reshape(H, W), 1e-3)),
+                    lo + (d8.astype(np.float32) - 1) / scale).astype(np.float32)
+    depth_img = np.where(valid, np.exp(logd), 0).astype(np.float32)
+    refl_img = np.where(r8 > 0, np.where(observed, refl_flat.reshape(H, W), r8), 0).astype(np.float32)
+    tm["images"] = time.perf_counter() - t
+
+    # -- Canny, depth verification, near side
+    t = time.perf_counter()
+    step = float(np.log1p(depth_edge_ratio))
+    if depth_canny is None:
+        lv = step * scale
+        depth_canny = (2.0 * lv, 4.0 * lv)
+    d_canny = cv2.Canny(d8, float(depth_canny[0]), float(depth_canny[1]), L2gradient=True) > 0
+    r_canny = cv2.Canny(r8, float(reflectivity_canny[0]), float(reflectivity_canny[1]), L2gradient=True) > 0
+    jump, jdy, jdx = _depth_jumps(logd, valid)
+    # a Canny depth pixel is real when it, or a neighbour, sits on a jump
+    is_jump = jump > step
+    near_jump = cv2.dilate(is_jump.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    d_raw = d_canny & near_jump
+    # the near (foreground) end of every jump: a jump pixel nearer than its partner
+    py_all = np.clip(np.arange(H)[:, None] + jdy, 0, H - 1)
+    px_all = np.clip(np.arange(W)[None, :] + jdx, 0, W - 1)
+    near_end = is_jump & (logd < logd[py_all, px_all])
+    # move each Canny depth pixel onto the nearest near-end pixel of its 3x3 window
+    # (itself first, then 4-neighbours, then diagonals; ties -> the larger jump)
+    ys, xs = np.nonzero(d_raw)
+    oy = np.array([0, -1, 1, 0, 0, -1, -1, 1, 1])
+    ox = np.array([0, 0, 0, -1, 1, -1, 1, -1, 1])
+    rank = np.array([0, 1, 1, 1, 1, 2, 2, 2, 2], np.float32)
+    nb_y = np.clip(ys[:, None] + oy[None], 0, H - 1)
+    nb_x = np.clip(xs[:, None] + ox[None], 0, W - 1)
+    score = np.where(near_end[nb_y, nb_x], rank[None] - np.minimum(jump[nb_y, nb_x], 0.99), np.inf)
+    k = np.argmin(score, axis=1) if ys.size else np.empty(0, np.int64)
+    ar = np.arange(ys.size)
+    has = np.isfinite(score[ar, k]) if ys.size else np.empty(0, bool)
+    ny, nx = nb_y[ar, k][has], nb_x[ar, k][has]
+    d_edges = np.zeros((H, W), bool)
+    d_edges[ny, nx] = True
+    d_strength = np.zeros((H, W), np.float32)
+    d_strength[ny, nx] = np.expm1(jump[ny, nx])
+    tm["canny"] = time.perf_counter() - t
+
+    # -- creases (geometric edges without a depth jump): the surface normal turns
+    t = time.perf_counter()
+    c_edges = np.zeros((H, W), bool)
+    c_strength = np.zeros((H, W), np.float32)
+    c_map_y = np.zeros((H, W), np.int64)
+    c_map_x = np.zeros((H, W), np.int64)
+    if crease_deg is not None:
+        Xpos = np.where(observed[..., None], cen.reshape(H, W, 3),
+                        model.pixel_bearings(*np.meshgrid(np.arange(W), np.arange(H))).reshape(H, W, 3)
+                        * depth_img[..., None]).astype(np.float32)
+        cstr, carg = _crease_strength(Xpos, valid, crease_smooth, crease_offset)
+        thr = np.float32(np.deg2rad(crease_deg))
+        dirs = np.array(_DIRS)
+        cy, cx = np.nonzero(cstr > thr)
+        ey, ex = dirs[carg[cy, cx], 0], dirs[carg[cy, cx], 1]
+        # non-maximum suppression across the crease
+        f1 = cstr[np.clip(cy + ey, 0, H - 1), np.clip(cx + ex, 0, W - 1)]
+        b1 = cstr[np.clip(cy - ey, 0, H - 1), np.clip(cx - ex, 0, W - 1)]
+        peak = (cstr[cy, cx] >= f1) & (cstr[cy, cx] > b1)
+        cy, cx, ey, ex = cy[peak], cx[peak], ey[peak], ex[peak]
+        # the normals must come from one surface each: away from depth jumps
+        rk = 2 * (crease_smooth + crease_offset) + 1
+        near_jump_c = cv2.dilate(is_jump.astype(np.uint8), np.ones((rk, rk), np.uint8)) > 0
+        keep_c = ~near_jump_c[cy, cx]
+        cy, cx, ey, ex = cy[keep_c], cx[keep_c], ey[keep_c], ex[keep_c]
+        c_edges[cy, cx] = True
+        c_strength[cy, cx] = cstr[cy, cx]
+        c_map_y[cy, cx] = cy + ey
+        c_map_x[cy, cx] = cx + ex
+    tm["creases"] = time.perf_counter() - t
+
+    # -- depth priority and the data border
+    t = time.perf_counter()
+    unobserved = (~valid).astype(np.uint8)
+    bk = 2 * border_px + 1
+    near_border = cv2.dilate(unobserved, np.ones((bk, bk), np.uint8)) > 0 if border_px > 0 else ~valid
+    d_edges &= ~near_border
+    c_edges &= ~near_border & ~d_edges
+    r_raw = r_canny & ~near_border
+    if depth_priority:
+        dmask = (d_edges | d_raw | c_edges).astype(np.uint8)
+        near_depth = cv2.dilate(dmask, np.ones((priority_window, priority_window), np.uint8)) > 0
+        r_edges = r_raw & ~near_depth
+    else:
+        r_edges = r_raw.copy()
+    # reflectivity contrast across the edge (max - min of the 3x3 window) / 255
+    k3 = np.ones((3, 3), np.uint8)
+    r_contrast = (cv2.dilate(r8, k3).astype(np.float32) - cv2.erode(r8, k3).astype(np.float32)) / 255.0
+    tm["priority"] = time.perf_counter() - t
+
+    # -- lift to 3D (observed pixels only: the foreground cluster centre)
+    t = time.perf_counter()
+    lift_d = d_edges & observed
+    lift_c = c_edges & observed & ~lift_d
+    lift_r = r_edges & observed & ~lift_d & ~lift_c
+    ys_d, xs_d = np.nonzero(lift_d)
+    ys_c, xs_c = np.nonzero(lift_c)
+    ys_r, xs_r = np.nonzero(lift_r)
+    # partner pixel across the edge: depth - the far end of the jump; reflectivity - the
+    # neighbour along the gradient with the larger reflectivity difference
+    gx = cv2.Sobel(r8, cv2.CV_32F, 1, 0, ksize=3)[ys_r, xs_r]
+    gy = cv2.Sobel(r8, cv2.CV_32F, 0, 1, ksize=3)[ys_r, xs_r]
+    gn = np.maximum(np.hypot(gx, gy), 1e-6)
+    qx, qy = np.rint(gx / gn).astype(np.int64), np.rint(gy / gn).astype(np.int64)
+    r_here = r8[ys_r, xs_r].astype(np.int32)
+    fwd = np.abs(r8[np.clip(ys_r + qy, 0, H - 1), np.clip(xs_r + qx, 0, W - 1)].astype(np.int32) - r_here)
+    bwd = np.abs(r8[np.clip(ys_r - qy, 0, H - 1), np.clip(xs_r - qx, 0, W - 1)].astype(np.int32) - r_here)
+    sgn = np.where(fwd >= bwd, 1, -1)
+    cpy = c_map_y[ys_c, xs_c] if ys_c.size else np.empty(0, np.int64)
+    cpx = c_map_x[ys_c, xs_c] if ys_c.size else np.empty(0, np.int64)
+    py = np.concatenate([ys_d + jdy[ys_d, xs_d], cpy, ys_r + sgn * qy])
+    px = np.concatenate([xs_d + jdx[ys_d, xs_d], cpx, xs_r + sgn * qx])
+    ys_e, xs_e = np.concatenate([ys_d, ys_c, ys_r]), np.concatenate([xs_d, xs_c, xs_r])
+    uv = np.stack([xs_e, ys_e], 1).astype(np.int64)
+    flat = ys_e * W + xs_e
+    pos = cen[flat].copy()
+    if ys_d.size:
+        # depth edges: the foreground points of the near pixel's half towards the jump
+        # (the surface right at the occluding boundary, also when seen at a grazing angle)
+        ddx = (px[:ys_d.size] - xs_d).astype(np.float32)
+        ddy = (py[:ys_d.size] - ys_d).astype(np.float32)
+        nrm = np.maximum(np.hypot(ddx, ddy), 1e-6)
+        ddx, ddy = ddx / nrm, ddy / nrm
+        fd = flat[:ys_d.size]
+        nk = cnt[fd].astype(np.int64)
+        owner = np.repeat(np.arange(fd.size), nk)
+        ids = np.repeat(fg_start[fd], nk) + (np.arange(int(nk.sum())) - np.repeat(np.cumsum(nk) - nk, nk))
+        sproj = (uf[ids] - xs_d[owner]) * ddx[owner] + (vf[ids] - ys_d[owner]) * ddy[owner]
+        smean = np.bincount(owner, weights=sproj, minlength=fd.size) / np.maximum(nk, 1)
+        outer = sproj >= smean[owner] - 1e-6
+        no = np.maximum(np.bincount(owner[outer], minlength=fd.size), 1)
+        pts = xyz[sf[ids[outer]]]
+        pos[:ys_d.size] = np.stack([np.bincount(owner[outer], weights=pts[:, k], minlength=fd.size)
+                                    for k in range(3)], 1) / no[:, None]
+    rng_e = np.linalg.norm(pos, axis=1)
+    pflat = np.clip(py, 0, H - 1) * W + np.clip(px, 0, W - 1)
+    p_ok = (py >= 0) & (py < H) & (px >= 0) & (px < W) & observed_flat[pflat]
+    b_e = pos / np.maximum(rng_e, 1e-9)[:, None]
+    b_p = cen[pflat] / np.maximum(np.linalg.norm(cen[pflat], axis=1), 1e-9)[:, None]
+    gap = np.where(p_ok, np.arccos(np.clip(np.einsum("ij,ij->i", b_e, b_p), -1.0, 1.0)), 0.0)
+    # sampled sparsely across the edge (e.g. between the rings of a spinning LiDAR): the
+    # edge lies somewhere in the gap, take its middle, at the edge pixel's range
+    fine = float(min(model.resolution_rad))
+    mid = p_ok & (gap > gap_factor * fine)
+    bm = b_e[mid] + b_p[mid]
+    pos[mid] = bm / np.linalg.norm(bm, axis=1, keepdims=True) * rng_e[mid, None]
+    localisation = 0.5 * np.where(mid, gap, fine) * rng_e
+    etype = np.concatenate([np.full(ys_d.size + ys_c.size, DEPTH_EDGE, np.int8),
+                            np.full(ys_r.size, REFLECTIVITY_EDGE, np.int8)])
+    strength = np.concatenate([d_strength[ys_d, xs_d], c_strength[ys_c, xs_c] if ys_c.size else [],
+                               r_contrast[ys_r, xs_r]]).astype(np.float32)
+    pix_rad = float(max(model.resolution_rad))
+    tm["lift"] = time.perf_counter() - t
+
+    # -- direction (local PCA), isolation filter, thinning
+    t = time.perf_counter()
+    half = 3
+    # same-surface neighbours: near in the image and within a range-relative radius (edges that
+    # recede from the sensor have 3D neighbours much farther apart than one pixel footprint)
+    radius = np.maximum((half + 0.5) * pix_rad * rng_e * 1.5, neighbour_rel * rng_e)
+    if pos.shape[0]:
+        direction, linearity, nn = _edge_directions(uv, pos, etype, (H, W), radius, half)
+        keep = nn >= min_neighbours + 1            # the point itself counts
+        pos, etype, direction, strength, linearity, rng_e, localisation = (
+            pos[keep], etype[keep], direction[keep], strength[keep], linearity[keep], rng_e[keep], localisation[keep])
+    else:
+        direction, linearity = np.empty((0, 3)), np.empty(0)
+    if spacing_m is None:
+        spacing_m = float(pix_rad * np.median(rng_e)) if rng_e.size else 0.02
+    if spacing_m <= 0:
+        raise EdgeError(f"spacing_m must be positive, got {spacing_m}")
+    sel = _thin(pos, spacing_m)
+    edges = EdgeCloud(pos[sel].astype(np.float64), etype[sel], direction[sel].astype(np.float64),
+                      strength[sel].astype(np.float32), linearity[sel].astype(np.float32),
+                      localisation[sel].astype(np.float32))
+    tm["pca_thin"] = time.perf_counter() - t
+    tm["total"] = time.perf_counter() - t_start
+    params = dict(resolution_deg=[float(np.rad2deg(x)) for x in model.resolution_rad], image_kind=model.kind,
+                  points_per_pixel=points_per_pixel, depth_tol_m=depth_tol_m, depth_tol_rel=depth_tol_rel,
+                  fill_kernel=fill_kernel, fill_iterations=fill_iterations, depth_edge_ratio=depth_edge_ratio,
+                  depth_canny=[float(x) for x in depth_canny], reflectivity_canny=list(reflectivity_canny),
+                  depth_priority=depth_priority, priority_window=priority_window, border_px=border_px,
+                  min_neighbours=min_neighbours, gap_factor=gap_factor, crease_deg=crease_deg,
+                  crease_smooth=crease_smooth, crease_offset=crease_offset, spacing_m=float(spacing_m),
+                  n_points=int(xyz.shape[0]))
+    return EdgeResult(edges=edges, model=model, depth=depth_img, reflectivity=refl_img, observed=observed,
+                      depth_edges=d_edges | c_edges, reflectivity_edges=r_edges, reflectivity_edges_raw=r_raw,
+                      params=params, timings_s=tm)
+
+
+# ---------------------------------------------------------------- outputs -----------
+
+def render_edge_images(result: EdgeResult, min_size: int = 800) -> dict[str, np.ndarray]:
+    """BGR uint8 images: ``"depth"`` (turbo colour map of log depth, black = no data),
+    ``"reflectivity"`` (grey), ``"edges"`` (purple depth edges, blue reflectivity edges
+    over the dimmed reflectivity image, as in the paper's Fig. 8c).  Images smaller than
+    ``min_size`` pixels are enlarged by an integer factor (nearest neighbour)."""
+    d = result.depth
+    valid = d > 0
+    if valid.any():
+        ld = np.log(np.where(valid, d, 1.0))
+        lo, hi = np.percentile(ld[valid], [1, 99])
+        g = np.clip((ld - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+    else:
+        g = np.zeros(d.shape, np.uint8)
+    depth = cv2.applyColorMap(255 - g, cv2.COLORMAP_TURBO)
+    depth[~valid] = 0
+    r8 = np.clip(result.reflectivity, 0, 255).astype(np.uint8)
+    refl = cv2.cvtColor(r8, cv2.COLOR_GRAY2BGR)
+    edges = cv2.cvtColor((r8 * 0.35).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    edges[result.reflectivity_edges] = _BLUE
+    edges[result.depth_edges] = _PURPLE
+    H, W = d.shape
+    ra, re = result.model.resolution_rad
+    aspect = max(1, int(round(re / ra)))          # square angular pixels on screen
+    f = max(1, int(np.ceil(min_size / max(H * aspect, W))))
+    out = {"depth": depth, "reflectivity": refl, "edges": edges}
+    if f > 1 or aspect > 1:
+        out = {k: cv2.resize(v, (W * f, H * f * aspect), interpolation=cv2.INTER_NEAREST) for k, v in out.items()}
+    return out
+
+
+_PLY_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4"),
+                       ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("edge_type", "u1"),
+                       ("strength", "<f4"), ("linearity", "<f4"), ("localisation", "<f4")])
+
+
+def write_edge_ply(path: str | Path, edges: EdgeCloud) -> Path:
+    """Write the edge cloud as a binary little-endian PLY (LiDAR frame, metres).
+
+    Vertex properties: ``x y z``; the edge direction as ``nx ny nz``; ``red green blue``
+    (purple depth, blue reflectivity edges); ``edge_type`` (0 depth, 1 reflectivity);
+    ``strength``; ``linearity``; ``localisation`` (m).  Readable by open3d (which keeps xyz, normals, colours).
+    """
+    path = Path(path)
+    a = np.empty(len(edges), _PLY_DTYPE)
+    a["x"], a["y"], a["z"] = edges.positions.T.astype(np.float32)
+    a["nx"], a["ny"], a["nz"] = edges.direction.T.astype(np.float32)
+    rgb = np.where(edges.edge_type[:, None] == DEPTH_EDGE, np.array(_PURPLE[::-1]), np.array(_BLUE[::-1]))
+    a["red"], a["green"], a["blue"] = rgb.T.astype(np.uint8)
+    a["edge_type"] = edges.edge_type.astype(np.uint8)
+    a["strength"] = edges.strength
+    a["linearity"] = edges.linearity
+    a["localisation"] = edges.localisation_m
+    header = ["ply", "format binary_little_endian 1.0",
+              "comment evlcal edge cloud P_e, LiDAR frame, metres; nx ny nz = edge direction",
+              f"element vertex {len(edges)}"]
+    types = {"<f4": "float", "u1": "uchar"}
+    header += [f"property {types[_PLY_DTYPE[n].str.replace('|', '')]} {n}" for n in _PLY_DTYPE.names]
+    header.append("end_header")
+    try:
+        with open(path, "wb") as fh:
+            fh.write(("\n".join(header) + "\n").encode("ascii"))
+            fh.write(a.tobytes())
+    except OSError as exc:
+        raise EdgeError(f"cannot write edge cloud to {str(path)!r}: {exc}") from None
+    return path
+
+
+def read_edge_ply(path: str | Path) -> EdgeCloud:
+    """Read a PLY written by :func:`write_edge_ply` back into an :class:`EdgeCloud`."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise EdgeError(f"cannot read edge cloud {str(path)!r}: {exc}") from None
+    end = data.find(b"end_header\n")
+    if not data.startswith(b"ply") or end < 0:
+        raise EdgeError(f"{str(path)!r} is not a PLY file")
+    header = data[:end].decode("ascii", "replace").splitlines()
+    n = next((int(h.split()[2]) for h in header if h.startswith("element vertex")), None)
+    names = [h.split()[2] for h in header if h.startswith("property")]
+    if n is None or names != list(_PLY_DTYPE.names):
+        raise EdgeError(f"{str(path)!r} is not an evlcal edge cloud (properties {names})")
+    a = np.frombuffer(data, _PLY_DTYPE, count=n, offset=end + len(b"end_header\n"))
+    return EdgeCloud(np.stack([a["x"], a["y"], a["z"]], 1).astype(np.float64), a["edge_type"].astype(np.int8),
+                     np.stack([a["nx"], a["ny"], a["nz"]], 1).astype(np.float64), a["strength"].copy(),
+                     a["linearity"].copy(), a["localisation"].copy())
+
+
+# ---------------------------------------------------------------- recording -> P_e --
+
+@dataclass
+class StaticEdges:
+    """The static stage end to end: the interval used, the static cloud P_s and the edges."""
+
+    interval: "StaticInterval"
+    cloud: "StaticCloud"
+    result: EdgeResult
+
+    def summary(self) -> dict:
+        return {"static_interval": self.interval.to_dict(), "static_points": len(self.cloud),
+                "static_scans": self.cloud.n_scans, **self.result.summary()}
+
+
+def static_edges(rec, interval: tuple[int, int] | None = None, *, max_points: int = 10_000_000,
+                 detect: dict | None = None, **edge_kwargs) -> StaticEdges:
+    """Find (or take) the static interval of ``rec``, accumulate P_s, extract P_e.
+
+    ``interval`` (t0_ns, t1_ns) overrides the detection; ``detect`` holds keyword
+    arguments of :func:`~evlcal.service.static_stage.detect_static_intervals`;
+    ``edge_kwargs`` go to :func:`extract_edges`.
+    """
+    from .static_stage import accumulate_static_cloud, find_static_interval
+
+    iv = find_static_interval(rec, interval, **(detect or {}))
+    cloud = accumulate_static_cloud(rec, iv, max_points=max_points)
+    res = extract_edges(cloud.xyz, cloud.reflectivity, cloud.lidar, **edge_kwargs)
+    return StaticEdges(iv, cloud, res)
+
+
+def save_edge_outputs(result: EdgeResult, out_dir: str | Path, prefix: str = "") -> dict[str, Path]:
+    """Write ``edges.ply`` and ``depth.png``, ``reflectivity.png``, ``edges.png`` into ``out_dir``."""
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise EdgeError(f"cannot create output directory {str(out)!r}: {exc}") from None
+    paths = {"ply": write_edge_ply(out / f"{prefix}edges.ply", result.edges)}
+    for name, img in render_edge_images(result).items():
+        p = out / f"{prefix}{name}.png"
+        if not cv2.imwrite(str(p), img):
+            raise EdgeError(f"cannot write image {str(p)!r}")
+        paths[name] = p
+    return paths

@@ -1,0 +1,249 @@
+"""Edge extraction from the static cloud: virtual image, Canny, depth priority, lifting, P_e.
+
+Scored against ground truth: the analytic room of ``edge_scene.py`` (exact segments,
+first-echo effect at the box outline) and the simulator's true 3D edges.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from edge_scene import (BOX_HI, BOX_LO, min_segment_distance, nearest_point_distance, sample_segments,
+                        static_points)
+from evlcal.service.edges import (DEPTH_EDGE, REFLECTIVITY_EDGE, EdgeCloud, choose_image_model, extract_edges,
+                                  read_edge_ply, render_edge_images, write_edge_ply)
+from evlcal.service.errors import EdgeError
+from evlcal.service.recording import LidarInfo
+
+
+@pytest.fixture(scope="module")
+def avia():
+    xyz, refl, info, sc = static_points("avia", 1.0, seed=0)
+    return xyz, refl, info, sc, extract_edges(xyz, refl, info)
+
+
+@pytest.fixture(scope="module")
+def spinning():
+    xyz, refl, info, sc = static_points("spinning32", 1.0, seed=0)
+    return xyz, refl, info, sc, extract_edges(xyz, refl, info)
+
+
+def _tolerance(p, footprint_half_rad):
+    """2 cm or 1.5 beam footprints (full divergence) at the point's range, whichever is larger."""
+    return np.maximum(0.02, 1.5 * 2 * footprint_half_rad * np.linalg.norm(p, axis=1))
+
+
+def _coverage(res, segs, tol_fn, step=0.01):
+    """Fraction of the segments' length, inside the observed image, within tolerance of an edge point."""
+    samp, _ = sample_segments(segs, step)
+    u, v, ok = res.model.project(samp)
+    ui = np.clip(np.rint(u).astype(int), 0, res.model.width - 1)
+    vi = np.clip(np.rint(v).astype(int), 0, res.model.height - 1)
+    ok &= res.depth[vi, ui] > 0
+    samp = samp[ok]
+    return float(np.mean(nearest_point_distance(samp, res.edges.positions) < tol_fn(samp))), len(samp)
+
+
+# ---------------------------------------------------------------- analytic scene ----
+
+def test_solid_state_edges_are_accurate_and_cover_the_true_edges(avia):
+    xyz, refl, info, sc, res = avia
+    assert res.model.kind == "pinhole"
+    e = res.edges
+    dist, _ = min_segment_distance(e.positions, sc.segments)
+    ok = dist < _tolerance(e.positions, sc.footprint_rad)
+    assert ok.mean() >= 0.9, f"precision {ok.mean():.3f}"
+    for kind in ("depth", "reflectivity"):
+        cov, n = _coverage(res, sc.segments[sc.kinds == kind], lambda p: _tolerance(p, sc.footprint_rad))
+        assert n > 300
+        assert cov >= 0.8, f"{kind} coverage {cov:.3f}"
+
+
+def test_depth_edges_lie_on_the_near_side(avia):
+    *_, sc, res = avia
+    d = res.edges.of_type(DEPTH_EDGE)
+    # the box outline is the only depth discontinuity: its points are on the box face (x = 3 m),
+    # none on the wall behind it (x = 5 m)
+    on_box = np.abs(d.positions[:, 0] - BOX_LO[0]) < 0.05
+    assert len(d) > 100
+    assert on_box.mean() >= 0.95
+    inside = ((d.positions[:, 1] > BOX_LO[1] - 0.03) & (d.positions[:, 1] < BOX_HI[1] + 0.03) &
+              (d.positions[:, 2] > BOX_LO[2] - 0.03) & (d.positions[:, 2] < BOX_HI[2] + 0.03))
+    assert inside[on_box].mean() >= 0.97
+
+
+def test_depth_priority_removes_the_first_echo_reflectivity_edges(avia):
+    xyz, refl, info, sc, res_on = avia
+    res_off = extract_edges(xyz, refl, info, depth_priority=False)
+    outline = sc.segments[sc.kinds == "depth"]
+
+    def refl_on_outline(res):
+        r = res.edges.of_type(REFLECTIVITY_EDGE)
+        d, _ = min_segment_distance(r.positions, outline)
+        return int(np.sum(d < 0.04))
+
+    on, off = refl_on_outline(res_on), refl_on_outline(res_off)
+    assert on <= 3, on
+    assert off >= 40, off
+    # the rule leaves the true reflectivity edges alone
+    stripes = sc.segments[sc.kinds == "reflectivity"]
+    tol = lambda p: _tolerance(p, sc.footprint_rad)  # noqa: E731
+    assert _coverage(res_on, stripes, tol)[0] >= _coverage(res_off, stripes, tol)[0] - 0.02
+    assert res_off.reflectivity_edges.sum() > res_on.reflectivity_edges.sum()
+    assert np.array_equal(res_off.reflectivity_edges, res_off.reflectivity_edges_raw)
+
+
+def test_edge_directions_follow_the_true_edges(avia):
+    *_, sc, res = avia
+    e = res.edges
+    dist, near = min_segment_distance(e.positions, sc.segments)
+    seg = sc.segments[near]
+    t = seg[:, 1] - seg[:, 0]
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    np.testing.assert_allclose(np.linalg.norm(e.direction, axis=1), 1.0, atol=1e-6)
+    ang = np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", t, e.direction)), 0, 1)))
+    good = dist < 0.02
+    assert np.median(ang[good]) < 10.0
+    assert np.mean(ang[good] < 25.0) > 0.85
+
+
+def test_edge_cloud_is_thinned_to_an_even_density(avia):
+    *_, sc, res = avia
+    sp = res.params["spacing_m"]
+    e = res.edges.of_type(DEPTH_EDGE)
+    # along the box outline (4.8 m) about one point per spacing, not one per pixel
+    per_m = len(e) / (2 * ((BOX_HI[1] - BOX_LO[1]) + (BOX_HI[2] - BOX_LO[2])))
+    assert 0.4 / sp < per_m < 1.6 / sp
+    # neighbouring points are about one spacing apart (one kept per voxel, not clumps)
+    P = e.positions
+    D = np.linalg.norm(P[:, None] - P[None], axis=2) + np.eye(len(P)) * 1e9
+    nn = D.min(1)
+    assert 0.5 * sp < np.median(nn) < 1.5 * sp
+    assert np.mean(nn < 0.2 * sp) < 0.05
+
+
+def test_spinning_lidar_uses_a_spherical_image_with_one_ring_per_row(spinning):
+    xyz, refl, info, sc, res = spinning
+    m = res.model
+    assert m.kind == "spherical"
+    assert np.rad2deg(m.resolution_rad[1]) == pytest.approx(40.0 / 31, rel=0.03)     # ring spacing
+    assert np.rad2deg(m.resolution_rad[0]) == pytest.approx(360.0 / 1024, rel=0.05)  # column spacing
+    assert m.height == pytest.approx(32, abs=1)
+
+
+def test_spinning_edges_lie_within_their_stated_localisation(spinning):
+    """Between rings an edge can only be placed to half the ring gap: the cloud says so."""
+    *_, sc, res = spinning
+    e = res.edges
+    dist, _ = min_segment_distance(e.positions, sc.segments)
+    assert len(e) > 200
+    assert np.mean(dist < e.localisation_m + 0.02) >= 0.8
+    # edges crossed along the rings (vertical ones) are sharp: the box's sides
+    side = (np.abs(e.positions[:, 0] - BOX_LO[0]) < 0.05) & (e.edge_type == DEPTH_EDGE) & \
+           (np.minimum(np.abs(e.positions[:, 1] - BOX_LO[1]), np.abs(e.positions[:, 1] - BOX_HI[1])) < 0.1) & \
+           (e.positions[:, 2] > BOX_LO[2] + 0.1) & (e.positions[:, 2] < BOX_HI[2] - 0.1)
+    assert side.sum() >= 10
+    assert np.mean(dist[side] < 0.02) >= 0.9
+
+
+# ---------------------------------------------------------------- image model -------
+
+def test_image_model_choice_and_density_derived_resolution(avia):
+    xyz, refl, info, sc, res = avia
+    assert choose_image_model(xyz, LidarInfo(kind="solid_state")).kind == "pinhole"
+    assert choose_image_model(xyz, LidarInfo(kind="spinning")).kind == "spherical"
+    assert choose_image_model(xyz, LidarInfo(kind="unknown")).kind == "pinhole"     # 77 deg field of view
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(50_000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    assert choose_image_model(d * 5.0, LidarInfo(kind="unknown")).kind == "spherical"   # all around
+    # default resolution: about points_per_pixel points per observed pixel
+    for ppp in (2.0, 4.0):
+        m = choose_image_model(xyz, info, points_per_pixel=ppp)
+        u, v, ok = m.project(xyz)
+        pix = np.rint(v[ok]).astype(int) * m.width + np.rint(u[ok]).astype(int)
+        per = len(pix) / len(np.unique(pix))
+        assert 0.6 * ppp < per < 1.6 * ppp, (ppp, per)
+    fine = choose_image_model(xyz, info, resolution_deg=0.1)
+    assert np.rad2deg(fine.resolution_rad[0]) == pytest.approx(0.1, rel=1e-3)
+
+
+@pytest.mark.parametrize("kind", ["solid_state", "spinning"])
+def test_projection_and_pixel_rays_are_inverse(avia, kind):
+    xyz = avia[0]
+    m = choose_image_model(xyz, LidarInfo(kind=kind))
+    sub = xyz[::97].astype(np.float64)
+    u, v, ok = m.project(sub)
+    assert ok.mean() > 0.99
+    b = m.pixel_bearings(u[ok], v[ok])
+    want = sub[ok] / np.linalg.norm(sub[ok], axis=1, keepdims=True)
+    np.testing.assert_allclose(b, want, atol=2e-6)
+
+
+def test_median_fill_with_a_large_kernel_runs_on_uint8(avia):
+    xyz, refl, info, sc, _ = avia
+    res = extract_edges(xyz, refl, info, fill_kernel=7)
+    assert len(res.edges) > 500
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(fill_kernel=4), "fill_kernel.*4"),
+    (dict(priority_window=0), "priority_window.*0"),
+    (dict(depth_edge_ratio=-1.0), "depth_edge_ratio.*-1"),
+    (dict(resolution_deg=-0.2), "resolution_deg.*-0.2"),
+    (dict(spacing_m=-0.01), "spacing_m.*-0.01"),
+])
+def test_bad_parameters_are_clear_errors(avia, kwargs, match):
+    xyz, refl, info, *_ = avia
+    with pytest.raises(EdgeError, match=match):
+        extract_edges(xyz[:20000], refl[:20000], info, **kwargs)
+
+
+def test_bad_clouds_are_clear_errors():
+    with pytest.raises(EdgeError, match=r"\(N, 3\).*\(10, 2\)"):
+        extract_edges(np.zeros((10, 2)), np.zeros(10))
+    with pytest.raises(EdgeError, match="reflectivity.*\\(5,\\)"):
+        extract_edges(np.ones((200, 3)), np.zeros(5))
+    xyz = np.full((300, 3), np.nan)
+    xyz[:50] = 1.0
+    with pytest.raises(EdgeError, match="50 valid points"):
+        extract_edges(xyz, np.zeros(300))
+
+
+# ---------------------------------------------------------------- outputs -----------
+
+def test_ply_round_trip_and_open3d_reads_it(avia, tmp_path):
+    res = avia[4]
+    p = write_edge_ply(tmp_path / "e.ply", res.edges)
+    back = read_edge_ply(p)
+    np.testing.assert_allclose(back.positions, res.edges.positions, atol=1e-6)
+    np.testing.assert_array_equal(back.edge_type, res.edges.edge_type)
+    np.testing.assert_allclose(back.direction, res.edges.direction, atol=1e-6)
+    np.testing.assert_allclose(back.localisation_m, res.edges.localisation_m, rtol=1e-6)
+    import open3d as o3d
+
+    pc = o3d.io.read_point_cloud(str(p))
+    np.testing.assert_allclose(np.asarray(pc.points), res.edges.positions, atol=1e-6)
+    assert pc.has_normals() and pc.has_colors()
+    (tmp_path / "bad.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n")
+    with pytest.raises(EdgeError, match="not an evlcal edge cloud"):
+        read_edge_ply(tmp_path / "bad.ply")
+
+
+def test_rendered_images_show_purple_depth_and_blue_reflectivity_edges(avia):
+    res = avia[4]
+    imgs = render_edge_images(res)
+    assert set(imgs) == {"depth", "reflectivity", "edges"}
+    e = imgs["edges"]
+    assert e.shape[0] >= 800 or e.shape[1] >= 800
+    purple = np.all(e == (230, 40, 170), axis=2)
+    blue = np.all(e == (255, 120, 0), axis=2)
+    f = e.shape[0] // res.depth.shape[0]
+    assert purple.sum() == pytest.approx(res.depth_edges.sum() * f * f, rel=0.01)
+    assert blue.sum() == pytest.approx((res.reflectivity_edges & ~res.depth_edges).sum() * f * f, rel=0.01)
+
+
+def test_edge_cloud_fields_must_agree():
+    with pytest.raises(EdgeError, match="edge_type.*2 rows, expected 3"):
+        EdgeCloud(np.zeros((3, 3)), np.zeros(2, np.int8), np.zeros((3, 3)), np.zeros(3), np.zeros(3), np.zeros(3))
