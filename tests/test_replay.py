@@ -184,6 +184,38 @@ def test_calibrate_via_an_in_process_service_equals_the_offline_engine():
     assert stats["events"] == rec.event_count == res.result["events"]
 
 
+@pytest.mark.e2e  # fast today; runs the real engine once it exists (service/calibrator.py)
+def test_simulated_recording_served_calibration_equals_offline():
+    """A simulator recording through an in-process service: it arrives intact (checksums), and the
+    default engine run by the service gives what the same engine gives offline on the same data -
+    today both end in the same honest 'not built yet' failure; with the engine, the same result."""
+    from evlcal.clients.remote import calibrate_via_service
+    from evlcal.clients.simulate import simulate
+    from evlcal.service.errors import CalibrationError
+    from evlcal.service.node import default_engine
+    from evlcal.service.protocol import CALIBRATE_PARAMETERS, validate_params
+    from zenoh_helpers import digest_engine
+
+    rec = simulate(scene="office", seed=3, static_s=0.3, motion_s=0.3, lidar="avia").recording
+    res, _ = calibrate_via_service(rec, engine=digest_engine, progress=False, timeout=60)
+    assert res.result == digest_engine(rec, res.result["params"], lambda f, m: None)
+    params = validate_params({"seed": 0}, CALIBRATE_PARAMETERS)
+    try:
+        offline, offline_err = default_engine(rec, dict(params), lambda f, m: None), None
+    except CalibrationError as exc:
+        offline, offline_err = None, str(exc)
+    try:
+        served, _ = calibrate_via_service(rec, {"seed": 0}, progress=False, timeout=600)
+        served_doc, served_err = served.result, None
+    except CalibrationError as exc:
+        served_doc, served_err = None, str(exc)
+    if offline_err is not None:
+        assert served_err is not None and served_err.endswith(offline_err), (served_err, offline_err)
+    else:
+        assert served_err is None and "T_lidar_camera" in offline
+        assert served_doc["T_lidar_camera"] == pytest.approx(offline["T_lidar_camera"], abs=1e-9)
+
+
 def test_cli_reports_bad_input_in_one_line(tmp_path):
     r = subprocess.run(EVLCAL + ["replay", str(tmp_path / "missing.h5"), "--rig", "x", "--rate", "fast"],
                        capture_output=True, text=True, timeout=60, env=_env())
