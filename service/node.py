@@ -55,6 +55,7 @@ STREAMS = ("events", "lidar", "camera_info")
 OPS = ("calibrate", "result", "status", "reset", "history")
 _MAX_ERRORS = 20
 _PROGRESS_PERIOD_S = 0.1
+_MAX_CAMERA_INFO = 1024 ** 2  # bytes of a camera_info document
 
 
 def default_engine(recording: Recording, params: dict, progress: Callable[[float, str], None]) -> dict:
@@ -264,9 +265,9 @@ class ServiceNode:
             return
         size = len(sample.payload)
         rig.last_packet = time.time()
-        if stream != "camera_info" and size > self.max_payload + wire.HEADER_SIZE:
-            rig.reject("oversized", f"{stream} packet of {size} bytes exceeds the limit of "
-                                    f"{self.max_payload + wire.HEADER_SIZE} bytes")
+        limit = _MAX_CAMERA_INFO if stream == "camera_info" else self.max_payload + wire.HEADER_SIZE
+        if size > limit:
+            rig.reject("oversized", f"{stream} packet of {size} bytes exceeds the limit of {limit} bytes")
             return
         data = sample.payload.to_bytes()
         overflow = False

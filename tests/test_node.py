@@ -171,7 +171,8 @@ def test_every_bad_input_is_counted_with_reason_and_accepted_data_kept(sessions,
             big = wire.encode_events(make_recording(seed=8, seconds=1.0, rate=200_000).events(), 346, 260)
             assert len(big) > 1024 ** 2 + 64
             rig.send_raw("events", big)  # a real 1.8 MB packet over the 1 MiB limit
-            expected["oversized"] += 1
+            rig.send_raw("camera_info", b" " * (1024 ** 2 + 1))  # camera_info documents are <= 1 MiB
+            expected["oversized"] += 2
             st = wait_until(lambda: (lambda s: s if sum(s["rejected"].values()) >= sum(expected.values())
                                      else None)(rig.status()))
             assert st["rejected"] == expected
