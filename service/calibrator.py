@@ -1,0 +1,505 @@
+"""The calibration engine: runs the stages and owns the outer association loop.
+
+    result = calibrate(recording, CalibrateParams(...), progress=callback)
+    result.to_dict()  # the result document (docs/result-schema.md)
+
+Stages (paper III-B..E, plus the joint graph):
+
+1. static stage: the stationary interval, the static cloud P_s, the edge cloud P_e;
+2. motion stage: event windows, contrast maximisation per window (omega_k, sharp
+   image, edge event pixels), a rotation track from the omegas;
+3. LiDAR localisation: every window's scan deskewed along the rotation track with the
+   current extrinsic and registered to P_s by GICP (pose L_k + information);
+4. rotation first, from the motion: hand-eye rotation between the GICP and the CMax
+   rotations (closed form), then deskew/GICP redone with it;
+5. outer loop: associate edge points to event edges (the gate shrinks over rounds),
+   solve the factor graph (point-to-edge, GICP pose priors, hand-eye, rotation
+   between factors; staged rotation -> translation -> all in the first round), redo
+   deskew/GICP when the extrinsic moved more than a threshold, stop when the
+   extrinsic stops moving;
+6. held-out windows decide: a refinement whose held-out cost is worse than its start
+   is not returned;
+7. covariance: the window-clustered sandwich estimate, never smaller than the graph's
+   marginal, plus a floor for systematic error; observability report.
+
+Frames: ``X = T_lidar_camera``; ``L_k = T_lidar0_lidark``; ``R_k = R_cam0_camk``;
+omega in the camera body frame.  All times int64 ns.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .association import AssociationConfig, associate
+from .errors import CalibrationError, EvlcalError
+from .recording import Recording
+
+__all__ = ["CalibrateParams", "CalibrationResult", "calibrate", "nominal_extrinsic", "RESULT_SCHEMA"]
+
+RESULT_SCHEMA = "evlcal.result/1"
+
+ProgressFn = Callable[[float, str], None]
+
+
+def nominal_extrinsic() -> np.ndarray:
+    """The paper's nominal ``T_lidar_camera``: camera looking along LiDAR +x, zero translation
+    (camera z = LiDAR x, camera x = -LiDAR y, camera y = -LiDAR z)."""
+    X = np.eye(4)
+    X[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    return X
+
+
+@dataclass
+class CalibrateParams:
+    """Parameters of one calibration (all optional).  Units in the names.
+
+    ``init``: 4x4 ``T_lidar_camera`` start (default: :func:`nominal_extrinsic`).
+    ``static_interval_ns`` / ``motion_interval_ns``: overrides of the detection.
+    ``window_spacing_ns``: between event-window centres; ``max_windows``: at most this
+    many windows (evenly thinned).  ``holdout_every``: every n-th window is held out of
+    the fit and scores it (0 = none).  ``gates_px``: association gate per outer round.
+    ``motion_rotation``: use the hand-eye rotation from the motion as the start.
+    ``joint``: the full graph (GICP priors with L_k free, hand-eye and between factors);
+    False = the paper's pipeline (edge factors only, L_k fixed from GICP, no re-deskew).
+    ``starts``: extra starts rotated about the camera axes when the first one matches
+    poorly (the x-rotation / y-translation trade-off of large initial errors).
+    """
+
+    init: list | None = None
+    static_interval_ns: list | None = None
+    motion_interval_ns: list | None = None
+    window_spacing_ns: int = 50_000_000
+    max_windows: int = 60
+    holdout_every: int = 5
+    gates_px: tuple = (12.0, 6.0, 4.0, 3.0, 3.0)
+    max_rounds: int = 8
+    motion_rotation: bool = True
+    joint: bool = True
+    redeskew_deg: float = 0.2
+    redeskew_m: float = 0.02
+    converge_deg: float = 0.002
+    converge_m: float = 0.0002
+    starts: int = 3
+    association_m: int = 10
+    sigma_px: float = 1.0
+    omega_rel_sigma: float = 0.02  # angular-velocity noise, relative (measured on the simulator)
+    omega_abs_sigma: float = 0.02  # rad/s floor
+    systematic_floor_deg: float = 0.02
+    systematic_floor_m: float = 0.002
+    seed: int = 0
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "CalibrateParams":
+        """Build from a JSON-like dict; unknown or ill-typed keys raise CalibrationError naming them."""
+        d = dict(d or {})
+        names = {f for f in cls.__dataclass_fields__}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise CalibrationError(f"unknown calibration parameter(s) {unknown}; known: {sorted(names)}")
+        out = cls()
+        for k, v in d.items():
+            default = getattr(out, k)
+            try:
+                if isinstance(default, bool):
+                    if not isinstance(v, bool):
+                        raise TypeError
+                elif isinstance(default, int) and not isinstance(default, bool):
+                    if isinstance(v, bool) or int(v) != v:
+                        raise TypeError
+                    v = int(v)
+                elif isinstance(default, float):
+                    if isinstance(v, bool):
+                        raise TypeError
+                    v = float(v)
+                elif isinstance(default, tuple):
+                    v = tuple(float(x) for x in v)
+            except (TypeError, ValueError):
+                raise CalibrationError(f"calibration parameter {k!r} = {v!r} has the wrong type "
+                                       f"(expected {type(default).__name__})") from None
+            setattr(out, k, v)
+        return out
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+
+@dataclass
+class CalibrationResult:
+    """The outcome.  ``document`` is the JSON result (schema :data:`RESULT_SCHEMA`); the
+    other fields keep arrays for reports (sharp images, edge cloud, windows)."""
+
+    document: dict
+    T_lidar_camera: np.ndarray
+    covariance: np.ndarray
+    status: str
+    report_data: dict = field(default_factory=dict, repr=False)
+
+    def to_dict(self) -> dict:
+        return self.document
+
+
+# --------------------------------------------------------------------------- helpers
+
+def _rot_deg(R: np.ndarray) -> float:
+    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(c)))
+
+
+def _delta(X_a: np.ndarray, X_b: np.ndarray) -> tuple[float, float]:
+    D = np.linalg.inv(X_a) @ X_b
+    return _rot_deg(D[:3, :3]), float(np.linalg.norm(D[:3, 3]))
+
+
+def _conjugate(X: np.ndarray, R_c: np.ndarray) -> np.ndarray:
+    """LiDAR motion of a rotation about the camera centre: ``X [R_c 0; 0 1] X^-1``."""
+    T = np.eye(4)
+    T[:3, :3] = R_c
+    return X @ T @ np.linalg.inv(X)
+
+
+def _omega_information(motion, cfg: CalibrateParams) -> np.ndarray:
+    """3x3 information of a CMax angular velocity: the shape of the contrast curvature,
+    scaled so its mean standard deviation is ``max(abs, rel |omega|)`` (calibrated on the
+    simulator; the raw curvature has arbitrary units)."""
+    Hn = -np.asarray(motion.curvature, np.float64)
+    Hn = 0.5 * (Hn + Hn.T)
+    ev, V = np.linalg.eigh(Hn)
+    sigma = max(cfg.omega_abs_sigma, cfg.omega_rel_sigma * float(np.linalg.norm(motion.omega)))
+    if not np.all(np.isfinite(ev)) or ev[-1] <= 0:
+        return np.eye(3) / sigma**2
+    ev = np.maximum(ev, 1e-3 * ev[-1])
+    cov_shape = V @ np.diag(1.0 / ev) @ V.T
+    scale = sigma**2 / (np.trace(cov_shape) / 3.0)
+    return np.linalg.inv(cov_shape * scale)
+
+
+class _Progress:
+    def __init__(self, fn: ProgressFn | None):
+        self.fn = fn
+
+    def __call__(self, fraction: float, message: str) -> None:
+        if self.fn is not None:
+            self.fn(float(min(1.0, max(0.0, fraction))), message)
+
+
+# --------------------------------------------------------------------------- stages
+
+@dataclass
+class _WindowState:
+    k: int
+    t_k: int
+    motion: object
+    edge_px: np.ndarray
+    R_cam: np.ndarray  # R_cam0_camk (integrated CMax rotation)
+    pose: object = None  # registration.LidarPose
+    L: np.ndarray | None = None  # current estimate of T_lidar0_lidark
+    holdout: bool = False
+
+
+def _motion_stage(rec: Recording, cfg: CalibrateParams, t_static_end: int, progress: _Progress):
+    from .cmax import ContrastMaximizer
+    from .event_window import plan_windows
+    from .registration import RotationTrack
+
+    if cfg.motion_interval_ns is not None:
+        m0, m1 = (int(v) for v in cfg.motion_interval_ns)
+    else:
+        # the rig moves after the static stage: from its end to the end of the recording
+        # (windows where the camera is still fail contrast maximisation and are dropped)
+        m0, m1 = int(t_static_end), int(rec.time_range()[1]) + 1
+    plan = plan_windows(rec, m0, m1, spacing_ns=cfg.window_spacing_ns)
+    wins = list(plan.windows)
+    if len(wins) > cfg.max_windows:
+        pick = np.unique(np.linspace(0, len(wins) - 1, cfg.max_windows).round().astype(int))
+        wins = [wins[i] for i in pick]
+    cm = ContrastMaximizer(rec.camera)
+    motions = []
+    omega = None
+    for i, w in enumerate(wins):
+        ev = rec.events(w.t0, w.t1)
+        res = cm.solve(ev, w.t_k, omega, t0=w.t0, t1=w.t1, with_edges=True)
+        if res.converged and np.all(np.isfinite(res.omega)):
+            omega = res.omega
+            motions.append(res)
+        else:
+            omega = None  # re-initialise the next window
+        progress(0.15 + 0.35 * (i + 1) / len(wins), f"contrast maximisation {i + 1}/{len(wins)}")
+    if len(motions) < 4:
+        raise CalibrationError(f"contrast maximisation converged in only {len(motions)} of {len(wins)} motion "
+                               f"windows over [{m0}, {m1}) ns; the motion stage is unusable")
+    times = np.array([m.t_k for m in motions], np.int64)
+    track = RotationTrack(times, np.array([m.omega for m in motions]))
+    # camera rotation relative to the static stage (the camera is still before m0)
+    R_abs = track.relative(int(m0), times)
+    return plan, motions, track, R_abs, (m0, m1)
+
+
+def _localise(rec, smap, states, track, X, half_ns, redo_all=True):
+    """GICP for every window, in time order.  The initial guess chains from the previous
+    window's registered pose and the camera rotation between the two (conjugated by X),
+    so CMax drift does not accumulate; without a good previous pose, from the integrated
+    rotation since the static stage.  ``redo_all=False`` starts from the current estimates."""
+    from .registration import localise_window
+
+    prev = None
+    for s in states:
+        if not redo_all and s.L is not None and s.pose is not None and s.pose.ok:
+            init = s.L
+        elif prev is not None:
+            R_rel = track.relative(prev.t_k, np.array([s.t_k]))[0]
+            init = prev.L @ _conjugate(X, R_rel)
+        else:
+            init = _conjugate(X, s.R_cam)
+        s.pose = localise_window(rec, smap, s.t_k, half_ns, track, X, init)
+        s.L = s.pose.T_lidar0_lidark.copy()
+        prev = s if s.pose.ok else prev
+
+
+def _associate_all(states, edges, occluders, K, cam, X, gate, m, use_holdout):
+    out = {}
+    cfg = AssociationConfig(m=m, gate_px=gate)
+    for s in states:
+        if s.holdout != use_holdout or s.L is None or (s.pose is not None and not s.pose.ok):
+            continue
+        a = associate(edges.positions, edges.direction, s.edge_px, K, cam.width, cam.height, s.L, X, cfg,
+                      occluders_lidar0=occluders)
+        out[s.k] = a
+    return out
+
+
+def _holdout_cost(states, edges, occluders, K, cam, X, gate, m) -> tuple[float, float, int]:
+    """Held-out score at X: mean of min(|d|, gate) over in-view edge points, unmatched
+    points counting as the gate (so losing matches cannot look like a better fit);
+    and the plain PPRE of the matched ones."""
+    assoc = _associate_all(states, edges, occluders, K, cam, X, gate, m, use_holdout=True)
+    tot, n, res = 0.0, 0, []
+    for a in assoc.values():
+        in_view = a.counts.get("in_view", 0) - a.counts.get("hidden", 0)
+        r = np.minimum(np.abs(a.residual), gate)
+        tot += float(r.sum()) + gate * max(0, in_view - len(a))
+        n += max(in_view, len(a))
+        res.append(np.abs(a.residual))
+    if n == 0:
+        return float("nan"), float("nan"), 0
+    allr = np.concatenate(res) if res else np.empty(0)
+    return tot / n, float(allr.mean()) if allr.size else float("nan"), int(allr.size)
+
+
+def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool):
+    from evlcal.factors.graph import CalibrationGraph, GraphOptions, Window
+
+    g = CalibrationGraph(K, GraphOptions(sigma_px=cfg.sigma_px))
+    n_rows = 0
+    for s in states:
+        a = assoc.get(s.k)
+        if a is None or len(a) < 10:
+            continue
+        edges_pts = s._edge_positions[a.index]
+        kw = {}
+        if cfg.joint:
+            kw = dict(lidar_information=s.pose.information, omega=s.motion.omega,
+                      omega_information=_omega_information(s.motion, cfg), camera_rotation=s.R_cam)
+        g.add_window(Window(index=s.k, t_ns=s.t_k, points=edges_pts, centroids=a.c, normals=a.n,
+                            lidar_pose=s.L, **kw))
+        n_rows += len(a)
+    if n_rows < 30:
+        raise CalibrationError(f"only {n_rows} point-to-edge correspondences in total; the scene shows too few "
+                               "edges for a calibration (or the start is far off)")
+    sol = g.solve_staged(X) if staged else g.solve(X)
+    return sol, n_rows
+
+
+def calibrate(recording: Recording, params: CalibrateParams | dict | None = None,
+              progress: ProgressFn | None = None) -> CalibrationResult:
+    """Calibrate ``T_lidar_camera`` from one recording (see the module doc)."""
+    from evlcal.factors.errors import FactorInputError
+
+    try:
+        return _calibrate(recording, params, progress)
+    except FactorInputError as exc:
+        raise CalibrationError(f"factor graph input: {exc}") from None
+
+
+def _calibrate(recording: Recording, params, progress_fn) -> CalibrationResult:
+    from evlcal.factors.graph import clustered_covariance, observability_report, x_information
+
+    from .edges import static_edges
+    from .registration import RegistrationConfig, StaticMap
+
+    t_start = time.perf_counter()
+    cfg = params if isinstance(params, CalibrateParams) else CalibrateParams.from_dict(params)
+    progress = _Progress(progress_fn)
+    cam = recording.camera
+    if cam is None:
+        raise CalibrationError(f"recording {recording.source!r} has no camera intrinsics; give --camera FILE.yaml")
+    if not recording.lidar.deskewable:
+        raise CalibrationError(f"recording {recording.source!r} has no per-point LiDAR time; its scans cannot be "
+                               "deskewed, so the motion stage cannot be used")
+    K = cam.K
+    X0 = nominal_extrinsic() if cfg.init is None else np.asarray(cfg.init, np.float64).reshape(4, 4)
+    timings = {}
+    diag: dict = {}
+
+    # 1. static stage ---------------------------------------------------------------
+    progress(0.0, "static stage: interval, static cloud, edges")
+    t = time.perf_counter()
+    se = static_edges(recording, tuple(cfg.static_interval_ns) if cfg.static_interval_ns else None)
+    edges = se.result.edges
+    if len(edges) < 50:
+        raise CalibrationError(f"only {len(edges)} edge points in the static cloud; the scene has too few edges")
+    timings["static_stage_s"] = time.perf_counter() - t
+    diag["static_stage"] = se.summary()
+    diag["static_stage"].pop("params", None)
+    reg_cfg = RegistrationConfig()
+    smap = StaticMap(se.cloud.xyz, reg_cfg)
+    rng = np.random.default_rng(cfg.seed)
+    occ = se.cloud.xyz[rng.permutation(len(se.cloud))[:200_000]].astype(np.float64)
+    progress(0.15, f"static stage: {len(se.cloud)} points, {len(edges)} edge points")
+
+    # 2. motion stage ---------------------------------------------------------------
+    t = time.perf_counter()
+    plan, motions, track, R_abs, (m0, m1) = _motion_stage(recording, cfg, se.interval.t1_ns, progress)
+    timings["motion_stage_s"] = time.perf_counter() - t
+    diag["motion_stage"] = {"plan": plan.to_dict(), "windows_converged": len(motions),
+                            "windows_planned": len(plan.windows)}
+    states = []
+    for i, (mo, R) in enumerate(zip(motions, R_abs)):
+        st = _WindowState(i, int(mo.t_k), mo, mo.edges.uv if mo.edges is not None else np.empty((0, 2)), R)
+        st.holdout = cfg.holdout_every > 0 and (i % cfg.holdout_every) == cfg.holdout_every // 2
+        st._edge_positions = edges.positions
+        states.append(st)
+
+    # 3. LiDAR localisation ---------------------------------------------------------
+    half_ns = 50_000_000
+    t = time.perf_counter()
+    _localise(recording, smap, states, track, X0, half_ns)
+    progress(0.6, "LiDAR scans deskewed and registered")
+
+    # 4. rotation from the motion ---------------------------------------------------
+    X = X0.copy()
+    if cfg.motion_rotation:
+        from evlcal.factors.rotation import hand_eye_rotation
+
+        ok = [s for s in states if s.pose.ok and _rot_deg(s.R_cam) > 2.0]
+        if len(ok) >= 3:
+            try:
+                R_X = hand_eye_rotation(np.array([s.L[:3, :3] for s in ok]), np.array([s.R_cam for s in ok]))
+                X[:3, :3] = R_X
+                # deskew/GICP again with the new rotation
+                _localise(recording, smap, states, track, X, half_ns, redo_all=True)
+                diag["motion_rotation"] = {"pairs": len(ok), "moved_deg": _delta(X0, X)[0]}
+            except EvlcalError as exc:
+                diag["motion_rotation"] = {"skipped": str(exc)}
+            except ValueError as exc:  # FactorInputError: too little rotation
+                diag["motion_rotation"] = {"skipped": str(exc)}
+        else:
+            diag["motion_rotation"] = {"skipped": f"only {len(ok)} windows rotated > 2 deg with a good scan"}
+    timings["localisation_s"] = time.perf_counter() - t
+    n_ok = sum(1 for s in states if s.pose.ok)
+    diag["localisation"] = {"windows_ok": n_ok, "windows": len(states),
+                            "failures": [s.pose.reason for s in states if not s.pose.ok][:10]}
+    if n_ok < 3:
+        reasons = sorted({s.pose.reason for s in states if not s.pose.ok})
+        raise CalibrationError(f"GICP localised only {n_ok} of {len(states)} windows against the static cloud "
+                               f"({'; '.join(reasons[:3])})")
+
+    # 5. outer loop -----------------------------------------------------------------
+    t = time.perf_counter()
+    X_start = X.copy()
+    gate_final = float(cfg.gates_px[-1])
+    hold_start = _holdout_cost(states, edges, occ, K, cam, X_start, gate_final, cfg.association_m)
+    X_deskew = X.copy()
+    rounds = []
+    sol = None
+    for r in range(cfg.max_rounds):
+        gate = float(cfg.gates_px[min(r, len(cfg.gates_px) - 1)])
+        assoc = _associate_all(states, edges, occ, K, cam, X, gate, cfg.association_m, use_holdout=False)
+        sol, n_rows = _solve_round(states, assoc, K, X, cfg, staged=(r == 0))
+        X_new = sol.T_lidar_camera
+        d_deg, d_m = _delta(X, X_new)
+        rounds.append({"round": r, "gate_px": gate, "correspondences": n_rows, "moved_deg": d_deg, "moved_m": d_m,
+                       "ppre_px": float(sol.reprojection.ppre_px)})
+        X = X_new
+        if cfg.joint:
+            for s in states:
+                if s.k in sol.lidar_poses:
+                    s.L = np.asarray(sol.lidar_poses[s.k], np.float64)
+            dd, dm = _delta(X_deskew, X)
+            if dd > cfg.redeskew_deg or dm > cfg.redeskew_m:
+                _localise(recording, smap, states, track, X, half_ns, redo_all=False)
+                X_deskew = X.copy()
+                rounds[-1]["redeskew"] = True
+        progress(0.65 + 0.3 * (r + 1) / cfg.max_rounds, f"round {r + 1}: gate {gate:.1f} px, {n_rows} matches")
+        if r >= len(cfg.gates_px) - 1 and d_deg < cfg.converge_deg and d_m < cfg.converge_m:
+            break
+    timings["estimation_s"] = time.perf_counter() - t
+    hold_end = _holdout_cost(states, edges, occ, K, cam, X, gate_final, cfg.association_m)
+    rejected = bool(np.isfinite(hold_start[0]) and np.isfinite(hold_end[0]) and hold_end[0] > hold_start[0])
+
+    # 6. covariance and observability ---------------------------------------------------
+    cov_marg = np.asarray(sol.covariance, np.float64)
+    try:
+        cov_cl = clustered_covariance(sol)
+    except Exception as exc:  # noqa: BLE001 - report, fall back to the marginal
+        cov_cl = cov_marg
+        diag["covariance_note"] = f"clustered covariance unavailable ({exc}); marginal used"
+    # never below the marginal (per direction), plus a floor for systematic error
+    ev_m, V_m = np.linalg.eigh(cov_marg)
+    cov = cov_cl.copy()
+    proj = V_m.T @ cov @ V_m
+    if np.any(np.diag(proj) < ev_m):
+        cov = cov + V_m @ np.diag(np.maximum(ev_m - np.diag(proj), 0.0)) @ V_m.T
+    floor = np.concatenate([np.full(3, np.radians(cfg.systematic_floor_deg) ** 2), np.full(3, cfg.systematic_floor_m ** 2)])
+    cov = 0.5 * (cov + cov.T) + np.diag(floor)
+    info = np.linalg.inv(cov)
+    depths = []
+    obs = observability_report(info, cov, sol.observability.length_scale_m) if hasattr(sol.observability, "length_scale_m") \
+        else sol.observability
+    status = "ill_conditioned" if obs.ill_conditioned else "ok"
+    X_out = X
+    if rejected:
+        X_out = X_start
+        status = "failed"
+    sd = np.sqrt(np.diag(cov))
+    import gtsam
+
+    q = gtsam.Rot3(X_out[:3, :3]).toQuaternion()
+    hold_res = hold_end if not rejected else hold_start
+    doc = {
+        "schema": RESULT_SCHEMA,
+        "T_lidar_camera": X_out.tolist(),
+        "quaternion_wxyz": [q.w(), q.x(), q.y(), q.z()],
+        "translation_m": [float(v) for v in X_out[:3, 3]],
+        "covariance": cov.tolist(),
+        "covariance_tangent": "[rotation(3) rad, translation(3) m], right perturbation X*Exp(d) (camera frame)",
+        "std_rotation_deg": [float(v) for v in np.degrees(sd[:3])],
+        "std_translation_m": [float(v) for v in sd[3:]],
+        "status": status,
+        "ppre_px": float(sol.reprojection.ppre_px),
+        "ppre_holdout_px": hold_res[1] if np.isfinite(hold_res[1]) else None,
+        "windows_used": int(sum(1 for s in states if not s.holdout and s.pose.ok)),
+        "windows_holdout": int(sum(1 for s in states if s.holdout)),
+        "edge_points": int(len(edges)),
+        "elapsed_s": time.perf_counter() - t_start,
+        "init": X0.tolist(),
+        "observability": obs.to_dict(),
+        "diagnostics": {
+            **diag,
+            "rounds": rounds,
+            "holdout": {"cost_start": hold_start[0], "cost_end": hold_end[0], "ppre_start_px": hold_start[1],
+                        "ppre_end_px": hold_end[1], "refinement_rejected": rejected},
+            "covariance": {"marginal_std": np.sqrt(np.diag(cov_marg)).tolist(),
+                           "clustered_std": np.sqrt(np.clip(np.diag(cov_cl), 0, None)).tolist(),
+                           "floor_deg_m": [cfg.systematic_floor_deg, cfg.systematic_floor_m]},
+            "timings_s": timings,
+            "params": cfg.to_dict(),
+        },
+    }
+    progress(1.0, f"done: {status}")
+    del depths, info
+    return CalibrationResult(doc, X_out, cov, status, {"states": states, "edges": edges, "static": se,
+                                                       "solution": sol, "X_start": X_start})
