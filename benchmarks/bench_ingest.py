@@ -99,6 +99,17 @@ def run_once(rig: Rig, ev: EventArray, scans, packet_ms: float) -> dict:
             "realtime_factor": round(data_s / t_done, 2)}
 
 
+def busy_engine(recording, params, progress):
+    """Worst-case engine for --busy: pure Python (holds the GIL) for ``max_iterations`` seconds."""
+    t_end = time.monotonic() + float(params.get("max_iterations") or 30)
+    acc = 0
+    while time.monotonic() < t_end:
+        for i in range(10_000):
+            acc += i * i
+        progress(0.5, "busy")
+    return {"acc": acc}
+
+
 def run_latency(rig: Rig, ev: EventArray, scans, seconds: float, packet_ms: float = 1.0, every: int = 20) -> dict:
     """Real-time streaming (1x) of 1 ms packets; every ``every``-th packet, the time from its put()
     until the service reports it accepted (``buffer.last_seq``; includes one status round trip)."""
@@ -141,6 +152,8 @@ def main() -> int:
     ap.add_argument("--packet-ms", default="1,10,40", help="data time per event packet, comma-separated")
     ap.add_argument("--latency-seconds", type=float, default=3.0,
                     help="real-time run measuring put() -> accepted latency (0: skip)")
+    ap.add_argument("--busy", action="store_true",
+                    help="keep a pure-Python (GIL-holding) calibration job running in the service meanwhile")
     ap.add_argument("--append", action="store_true", help="append the results to benchmarks/RESULTS.md")
     args = ap.parse_args()
     load = os.getloadavg()[0]
@@ -152,8 +165,11 @@ def main() -> int:
     cfg.write_text(f'{{ mode: "peer", listen: {{ endpoints: ["{endpoint}"] }}, '
                    f'scouting: {{ multicast: {{ enabled: false }} }} }}\n')
     err = open(tmp / "serve.stderr", "wb")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT / "benchmarks"), os.environ.get("PYTHONPATH", "")]))
     svc = subprocess.Popen([sys.executable, "-m", "evlcal.clients.cli", "serve", "--config", str(cfg),
-                            "--store", str(tmp / "s.sqlite"), "--buffer-mb", "4096"], stderr=err, cwd=tmp)
+                            "--store", str(tmp / "s.sqlite"), "--buffer-mb", "4096"]
+                           + (["--engine", "bench_ingest:busy_engine"] if args.busy else []),
+                           stderr=err, cwd=tmp, env=env)
     import zenoh
 
     session = None
@@ -165,6 +181,10 @@ def main() -> int:
                 raise SystemExit(f"service did not start: {(tmp / 'serve.stderr').read_text()}")
             time.sleep(0.05)
         session = zenoh.open(loopback_config(connect=[endpoint]))
+        if args.busy:
+            busy = Rig(session, "busy")
+            busy.wait_for_service(20)
+            busy.start_calibration(max_iterations=600)
         for k, pm in enumerate(float(x) for x in args.packet_ms.split(",")):
             rig = Rig(session, f"bench{k}", packet_events=1 << 20)
             rig.wait_for_service(20)
@@ -193,11 +213,13 @@ def main() -> int:
             svc.kill()
     if args.append:
         stamp = subprocess.run(["date", "-u", "+%Y-%m-%d %H:%M UTC"], capture_output=True, text=True).stdout.strip()
-        lines = [f"\n## bench_ingest.py — {stamp}\n",
+        lines = [f"\n## bench_ingest.py{' --busy' if args.busy else ''} — {stamp}\n",
                  f"Machine: {os.cpu_count()} cores, {platform.platform()}, Python {platform.python_version()}; "
                  f"service in its own process, client in another, zenoh peer over tcp/127.0.0.1; "
                  f"{args.seconds:g} s of data at 12 M events/s + 240 k points/s (24 k-point scans at 10 Hz); "
-                 f"other engineers' jobs share the 2 cores (1-min load average at the start: {load:.1f}).\n",
+                 f"other engineers' jobs share the 2 cores (1-min load average at the start: {load:.1f})"
+                 + ("; meanwhile the service runs a pure-Python (GIL-holding) calibration job" if args.busy else "")
+                 + ".\n",
                  "| packet (ms of data) | packets | events/s accepted | points/s | x real time | rejected/dropped |",
                  "|---:|---:|---:|---:|---:|---|"]
         for r in results:

@@ -155,6 +155,7 @@ class ServiceNode:
         self._jobs_cond = threading.Condition()
         self._running_jobs: dict[str, str] = {}  # job id -> rig
         self._stop = threading.Event()
+        self._closed = False
         self._job_threads = [threading.Thread(target=self._job_loop, name=f"evlcal-job-{i}", daemon=True)
                              for i in range(max(1, int(job_workers)))]
         self.unknown_rig_packets = 0
@@ -178,7 +179,10 @@ class ServiceNode:
         return self
 
     def close(self) -> None:
-        """Undeclare subscribers and queryables, stop threads, mark running jobs failed."""
+        """Undeclare subscribers and queryables, stop threads, mark running jobs failed (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
         self._stop.set()
         for rig in list(self._rigs.values()):  # wake callbacks waiting for queue room first
             with rig.cond:

@@ -30,6 +30,9 @@ def run(args) -> int:
     from evlcal.service.buffers import BufferLimits
     from evlcal.service.node import run_service
 
+    # calibration jobs run in threads of this process: a short GIL switch interval keeps the
+    # ingest threads and queryables responsive while a job computes (measured: bench_ingest --busy)
+    sys.setswitchinterval(args.switch_interval_ms / 1000.0)
     limits = BufferLimits(max_seconds=args.buffer_seconds, max_bytes=int(args.buffer_mb * 1024 ** 2))
     cfg = config_from_args(args)
     stop = threading.Event()
@@ -67,6 +70,8 @@ def register(sub) -> None:
                    help="how long a full ingest queue holds the sender back before dropping a packet")
     p.add_argument("--max-packet-mb", type=float, default=64.0, help="largest accepted packet payload in MiB")
     p.add_argument("--jobs", type=int, default=1, help="calibrations run at once")
+    p.add_argument("--switch-interval-ms", type=float, default=1.0,
+                   help="Python GIL switch interval of the service process (default 1 ms; Python's is 5)")
     p.add_argument("--engine", metavar="MODULE:FUNCTION",
                    help="calibration engine (default: evlcal.service.calibrator.calibrate)")
     p.set_defaults(func=run)
