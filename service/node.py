@@ -41,8 +41,8 @@ from .buffers import BufferLimits, Rejected, RigBuffer
 from .errors import CalibrationError, EvlcalError, ServiceError
 from .io import wire
 from .protocol import (CALIBRATE_PARAMETERS, FINISHED_STATES, HISTORY_PARAMETERS, NO_PARAMETERS,
-                       RESULT_PARAMETERS, check_rig_id, dumps, error_doc, job_doc, parse_camera_info,
-                       parse_query, result_doc, schema)
+                       RESULT_PARAMETERS, check_rig_id, dumps, error_doc, job_doc, merge_parameters,
+                       parse_camera_info, parse_query, result_doc, schema)
 from .recording import Recording
 from .store import Store
 
@@ -432,8 +432,20 @@ class ServiceNode:
                 raise ServiceError(f"rig {rig.name!r} has no finished job yet")
         return result_doc(job)
 
+    def calibrate_parameters(self) -> dict:
+        """The calibrate parameters: the common ones plus the engine's own ``PARAMETERS`` (an
+        attribute of the engine callable, or of ``evlcal.service.calibrator`` for the default)."""
+        extra = getattr(self.engine, "PARAMETERS", None)
+        if extra is None and self.engine is default_engine:
+            try:
+                from . import calibrator
+            except ImportError:
+                calibrator = None
+            extra = getattr(calibrator, "PARAMETERS", None)
+        return merge_parameters(CALIBRATE_PARAMETERS, extra)
+
     def _q_calibrate(self, rig: _Rig, payload, params: str) -> dict:
-        p = parse_query(payload, params, CALIBRATE_PARAMETERS)
+        p = parse_query(payload, params, self.calibrate_parameters())
         for j in self.store.active(rig.name):
             raise ServiceError(f"rig {rig.name!r} already has job {j['job_id']!r} {j['state']}; "
                                f"wait for it (query {self.key(rig.name, 'result')}?job={j['job_id']})")

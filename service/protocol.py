@@ -19,7 +19,7 @@ from .recording import LidarInfo
 
 __all__ = [
     "SCHEMA_VERSION", "schema", "Param", "CALIBRATE_PARAMETERS", "RESULT_PARAMETERS", "HISTORY_PARAMETERS",
-    "NO_PARAMETERS", "JOB_STATES", "FINISHED_STATES", "validate_params", "parse_query", "error_doc",
+    "NO_PARAMETERS", "merge_parameters", "JOB_STATES", "FINISHED_STATES", "validate_params", "parse_query", "error_doc",
     "job_doc", "result_doc", "dumps", "loads", "parse_camera_info", "camera_info_doc", "RIG_ID_RE",
     "check_rig_id", "check_schema",
 ]
@@ -115,6 +115,24 @@ HISTORY_PARAMETERS: dict[str, Param] = {
 NO_PARAMETERS: dict[str, Param] = {}
 
 _TYPE_NAMES = {int: "an integer", float: "a number", bool: "a boolean", str: "a string", list: "a list"}
+
+
+def merge_parameters(base: dict[str, Param], extra) -> dict[str, Param]:
+    """``base`` plus an engine's own parameters: a dict of name -> :class:`Param` or
+    ``(type, default, help)`` tuples (so an engine module need not import this one)."""
+    out = dict(base)
+    if not extra:
+        return out
+    if not isinstance(extra, dict):
+        raise ServiceError(f"engine PARAMETERS must be a dict, got {type(extra).__name__}")
+    for name, spec in extra.items():
+        if isinstance(spec, tuple):
+            spec = Param(*spec)
+        if not isinstance(spec, Param) or spec.type not in _TYPE_NAMES:
+            raise ServiceError(f"engine parameter {name!r}: {spec!r} is not (type, default, help) with type in "
+                               f"int, float, bool, str, list")
+        out[name] = spec
+    return out
 
 
 def _coerce(name: str, value: Any, spec: Param, from_text: bool) -> Any:

@@ -338,11 +338,17 @@ def test_engine_failures_end_jobs_as_failed(sessions, ns, monkeypatch):
             rig.calibrate(progress=False)
         assert rig.result().state == "failed"
     fake = types.ModuleType("evlcal.service.calibrator")
-    fake.calibrate = lambda recording, params, progress: {"source": recording.source, "n": recording.event_count}
+    fake.calibrate = lambda recording, params, progress: {"source": recording.source, "n": recording.event_count,
+                                                          "sigma": params["sigma_px"]}
+    fake.PARAMETERS = {"sigma_px": (float, 1.5, "pixel noise")}  # an engine's own parameter
     monkeypatch.setitem(sys.modules, "evlcal.service.calibrator", fake)
+    monkeypatch.setattr(sys.modules["evlcal.service"], "calibrator", fake, raising=False)
     with ServiceNode(srv, namespace=ns):
         rig.wait_for_service()
-        assert rig.calibrate(progress=False).result == {"source": "zenoh:r", "n": 0}
+        assert rig.calibrate(progress=False).result == {"source": "zenoh:r", "n": 0, "sigma": 1.5}
+        assert rig.calibrate(progress=False, sigma_px=2).result["sigma"] == 2.0
+        with pytest.raises(ServiceError, match="parameter 'sigma_px' must be a number, got 'big'"):
+            rig.start_calibration(sigma_px="big")
 
 
 def test_estimates_reach_watchers_and_the_watch_command(sessions, endpoint, ns, tmp_path, capsys):
