@@ -356,8 +356,10 @@ def _calibrate(recording: Recording, params, progress_fn) -> CalibrationResult:
     diag["static_stage"].pop("params", None)
     reg_cfg = RegistrationConfig()
     smap = StaticMap(se.cloud.xyz, reg_cfg)
-    rng = np.random.default_rng(cfg.seed)
-    occ = se.cloud.xyz[rng.permutation(len(se.cloud))[:200_000]].astype(np.float64)
+    # occluders for the z-buffer: the voxel-downsampled static cloud of the registration map
+    from .registration import map_points
+
+    occ = map_points(smap)
     progress(0.15, f"static stage: {len(se.cloud)} points, {len(edges)} edge points")
 
     # 2. motion stage ---------------------------------------------------------------

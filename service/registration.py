@@ -46,6 +46,7 @@ __all__ = [
     "window_points",
     "register_scan",
     "localise_window",
+    "map_points",
 ]
 
 
@@ -279,6 +280,11 @@ def _map_arrays(map_: StaticMap) -> tuple[np.ndarray, np.ndarray]:
 
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(map_.config.num_neighbors))
     return np.asarray(pc.points), np.asarray(pc.normals)
+
+
+def map_points(map_: StaticMap) -> np.ndarray:
+    """The map's voxel-downsampled points (M,3) float64, ``lidar0`` frame."""
+    return np.ascontiguousarray(_map_arrays(map_)[0], np.float64)
 
 
 def _nearest(map_: StaticMap, xyz_in_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
