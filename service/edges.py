@@ -489,6 +489,56 @@ def _crease_strength(X: np.ndarray, ok: np.ndarray, smooth: int = 2, offset: int
     return best, arg
 
 
+def _refine_on_planes(pos: np.ndarray, uv: np.ndarray, cen: np.ndarray, weight: np.ndarray,
+                      depth: np.ndarray, half: int, rel_tol: float, min_tol: float,
+                      max_flatness: float = 0.05, min_cos: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Move each edge point along its LiDAR ray onto the plane of its surface.
+
+    The plane is fitted (weighted PCA) to the foreground centres of the (2 half + 1)^2
+    pixel window whose depth is within ``max(min_tol, rel_tol * r)`` of the edge pixel's;
+    it is used when the window is planar (smallest eigenvalue < ``max_flatness`` of the
+    sum) and the ray is not grazing (|cos| >= ``min_cos``).  This averages the range
+    noise of ~(2 half + 1)^2 pixels instead of the few points of one pixel.  Returns the
+    new positions and a mask of the points moved.
+    """
+    H, W = depth.shape
+    n = pos.shape[0]
+    d0 = depth[uv[:, 1], uv[:, 0]]
+    tol = np.maximum(min_tol, rel_tol * d0)
+    sw = np.zeros(n)
+    s1 = np.zeros((n, 3))
+    s2 = np.zeros((n, 3, 3))
+    ref = pos.copy()
+    for dy in range(-half, half + 1):
+        for dx in range(-half, half + 1):
+            yy, xx = uv[:, 1] + dy, uv[:, 0] + dx
+            inb = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
+            yy, xx = np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)
+            f = yy * W + xx
+            w = np.where(inb & (np.abs(depth[yy, xx] - d0) <= tol), weight[f], 0.0)
+            q = cen[f] - ref
+            sw += w
+            s1 += q * w[:, None]
+            s2 += np.einsum("ni,nj->nij", q, q) * w[:, None, None]
+    ok = sw > 0
+    m = s1 / np.maximum(sw, 1e-12)[:, None]
+    C = s2 / np.maximum(sw, 1e-12)[:, None, None] - np.einsum("ni,nj->nij", m, m)
+    evals, evecs = np.linalg.eigh(C)
+    normal = evecs[:, :, 0]
+    flat = evals[:, 0] <= max_flatness * np.maximum(evals.sum(1), 1e-18)
+    ok &= flat & (evals[:, 1] > 0)
+    r = np.linalg.norm(pos, axis=1)
+    b = pos / np.maximum(r, 1e-12)[:, None]
+    cosang = np.einsum("ij,ij->i", normal, b)
+    ok &= np.abs(cosang) >= min_cos
+    plane_pt = ref + m
+    t = np.einsum("ij,ij->i", normal, plane_pt) / np.where(ok, cosang, 1.0)
+    ok &= (t > 0) & (np.abs(t - r) <= np.maximum(min_tol, rel_tol * r))
+    out = pos.copy()
+    out[ok] = b[ok] * t[ok, None]
+    return out, ok
+
+
 def _shift3(a: np.ndarray, dy: int, dx: int) -> np.ndarray:
     """``_shift`` for (H,W,3) arrays, zero outside."""
     return np.stack([_shift(a[..., k], dy, dx, 0.0) for k in range(a.shape[2])], -1)
@@ -563,7 +613,8 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   depth_priority: bool = True, priority_window: int = 5,
                   border_px: int = 2, min_neighbours: int = 3, gap_factor: float = 2.0,
                   crease_deg: float | None = None, crease_smooth: int = 2, crease_offset: int = 3,
-                  neighbour_rel: float = 0.15,
+                  neighbour_rel: float = 0.15, cluster_steps: int = 3, plane_half: int = 2,
+                  plane_flatness: float = 0.01,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
 
@@ -603,45 +654,36 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     W, H = model.width, model.height
     tm["model"] = time.perf_counter() - t_start
 
-    # -- per-pixel foreground clusters: points sorted by (pixel, range); the cluster is
-    # the nearest run of ranges without a gap larger than the tolerance (a continuous
-    # surface, even one seen at a grazing angle)
+    # -- per-pixel foreground clusters: from the nearest point of each pixel, grow the
+    # range interval while points continue it without a gap larger than the tolerance
+    # (a continuous surface, also one seen at a grazing angle); no sorting needed
     t = time.perf_counter()
     u, v, inside = model.project(xyz)
     r = np.sqrt(np.einsum("ij,ij->i", xyz, xyz))
     inside &= r > 1e-3
     sel = np.flatnonzero(inside)
-    pix = (np.rint(v[sel]).astype(np.int64) * W + np.rint(u[sel]).astype(np.int64))
+    pix = (np.rint(v[sel]).astype(np.int32) * np.int32(W) + np.rint(u[sel]).astype(np.int32))
     rs = r[sel]
     npx = W * H
-    key = pix.astype(np.float64) + rs.astype(np.float64) / (float(rs.max()) * 1.001 + 1e-9)
-    order = np.argsort(key, kind="stable")
-    del key
-    pix_o = pix[order]
-    rs_o = rs[order]
-    new_pix = np.empty(pix_o.size, bool)
-    new_pix[0] = True
-    np.not_equal(pix_o[1:], pix_o[:-1], out=new_pix[1:])
-    gap = np.zeros(pix_o.size, bool)
-    gap[1:] = (rs_o[1:] - rs_o[:-1]) > np.maximum(np.float32(depth_tol_m), np.float32(depth_tol_rel) * rs_o[:-1])
-    gap &= ~new_pix
-    cg = np.cumsum(gap, dtype=np.int64)
-    seg_start = np.flatnonzero(new_pix)
-    seg_id = np.cumsum(new_pix, dtype=np.int64) - 1
-    fg_o = cg == cg[seg_start][seg_id]
-    del gap, cg, seg_id, new_pix
-    pf = pix_o[fg_o]
-    sf = sel[order[fg_o]]
-    uf, vf = u[sf], v[sf]
+    tol_m, tol_rel = np.float32(depth_tol_m), np.float32(depth_tol_rel)
+    reach = np.full(npx, np.inf, np.float32)
+    np.minimum.at(reach, pix, rs)
+    fg = None
+    for _ in range(cluster_steps):
+        lim = reach + np.maximum(tol_m, tol_rel * reach)
+        fg = rs <= lim[pix]
+        reach = np.full(npx, -np.inf, np.float32)
+        np.maximum.at(reach, pix[fg], rs[fg])
+    pf = pix[fg]
+    sf = sel[fg]
     cnt = np.bincount(pf, minlength=npx).astype(np.float64)
     observed_flat = cnt > 0
     c = np.maximum(cnt, 1.0)
-    depth_flat = (np.bincount(pf, weights=rs_o[fg_o], minlength=npx) / c).astype(np.float32)
+    depth_flat = (np.bincount(pf, weights=rs[fg], minlength=npx) / c).astype(np.float32)
     refl_flat = (np.bincount(pf, weights=refl[sf], minlength=npx) / c).astype(np.float32)
     cen = np.stack([np.bincount(pf, weights=xyz[sf, k], minlength=npx) for k in range(3)], 1) / c[:, None]
-    # foreground points grouped by pixel (pf is sorted): [fg_start[k], fg_start[k] + cnt[k])
-    fg_start = np.concatenate([[0], np.cumsum(cnt[:-1])]).astype(np.int64)
-    del u, v, r, pix, rs, sel, order, pix_o, rs_o, fg_o
+    uf, vf = u[sf], v[sf]
+    del u, v, r, pix, rs, sel, fg, reach
     observed = observed_flat.reshape(H, W)
     tm["aggregate"] = time.perf_counter() - t
 
@@ -785,9 +827,11 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         nrm = np.maximum(np.hypot(ddx, ddy), 1e-6)
         ddx, ddy = ddx / nrm, ddy / nrm
         fd = flat[:ys_d.size]
-        nk = cnt[fd].astype(np.int64)
-        owner = np.repeat(np.arange(fd.size), nk)
-        ids = np.repeat(fg_start[fd], nk) + (np.arange(int(nk.sum())) - np.repeat(np.cumsum(nk) - nk, nk))
+        slot = np.full(npx, -1, np.int64)
+        slot[fd] = np.arange(fd.size)
+        ids = np.flatnonzero(slot[pf] >= 0)          # foreground points of the edge pixels
+        owner = slot[pf[ids]]
+        nk = np.bincount(owner, minlength=fd.size)
         sproj = (uf[ids] - xs_d[owner]) * ddx[owner] + (vf[ids] - ys_d[owner]) * ddy[owner]
         smean = np.bincount(owner, weights=sproj, minlength=fd.size) / np.maximum(nk, 1)
         outer = sproj >= smean[owner] - 1e-6
@@ -795,6 +839,9 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         pts = xyz[sf[ids[outer]]]
         pos[:ys_d.size] = np.stack([np.bincount(owner[outer], weights=pts[:, k], minlength=fd.size)
                                     for k in range(3)], 1) / no[:, None]
+    if plane_half > 0 and pos.shape[0]:
+        pos, _ = _refine_on_planes(pos, uv, cen, cnt, depth_flat.reshape(H, W), plane_half,
+                                   depth_tol_rel * 2.5, depth_tol_m, max_flatness=plane_flatness)
     rng_e = np.linalg.norm(pos, axis=1)
     pflat = np.clip(py, 0, H - 1) * W + np.clip(px, 0, W - 1)
     p_ok = (py >= 0) & (py < H) & (px >= 0) & (px < W) & observed_flat[pflat]

@@ -247,3 +247,121 @@ def test_rendered_images_show_purple_depth_and_blue_reflectivity_edges(avia):
 def test_edge_cloud_fields_must_agree():
     with pytest.raises(EdgeError, match="edge_type.*2 rows, expected 3"):
         EdgeCloud(np.zeros((3, 3)), np.zeros(2, np.int8), np.zeros((3, 3)), np.zeros(3), np.zeros(3), np.zeros(3))
+
+
+# ---------------------------------------------------------------- command -----------
+
+def test_edges_command_writes_the_cloud_and_images(tmp_path, capsys):
+    import json
+
+    import cv2
+
+    from edge_scene import make_scene
+    from evlcal.clients.cli import main
+    from evlcal.service.io import write_native
+
+    sc = make_scene("avia", static_s=1.0, motion_s=0.4, seed=7)
+    path = tmp_path / "rig.h5"
+    write_native(path, sc.recording)
+    out = tmp_path / "out"
+    assert main(["edges", str(path), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "static interval (detected)" in text and "edge cloud:" in text
+    for name in ("edges.ply", "depth.png", "reflectivity.png", "edges.png", "summary.json"):
+        assert (out / name).is_file(), name
+    summary = json.loads((out / "summary.json").read_text())
+    iv = summary["static_interval"]
+    t0, t1 = sc.static_interval_ns
+    assert t0 <= iv["t0_ns"] < iv["t1_ns"] <= t1
+    e = read_edge_ply(out / "edges.ply")
+    assert len(e) == summary["edge_points"] > 500
+    dist, _ = min_segment_distance(e.positions, sc.segments)
+    assert np.mean(dist < _tolerance(e.positions, sc.footprint_rad)) >= 0.9
+    img = cv2.imread(str(out / "edges.png"))
+    assert np.any(np.all(img == (230, 40, 170), axis=2)) and np.any(np.all(img == (255, 120, 0), axis=2))
+    # a user interval (seconds from the start) is used as given
+    out2 = tmp_path / "out2"
+    assert main(["edges", str(path), "--out", str(out2), "--interval", "0.2", "0.7", "--json"]) == 0
+    s2 = json.loads(capsys.readouterr().out)
+    assert s2["static_interval"]["source"] == "user"
+    assert s2["static_interval"]["t0_s_from_start"] == pytest.approx(0.2, abs=1e-6)
+    assert s2["static_interval"]["t1_s_from_start"] == pytest.approx(0.7, abs=1e-6)
+
+
+def test_edges_command_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
+    from evlcal.clients.cli import main
+
+    assert main(["edges", str(tmp_path / "missing.h5"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("evlcal edges: error:")
+
+
+# ---------------------------------------------------------------- simulator ---------
+
+_SIM_CACHE: dict = {}
+
+
+def _sim_static(scene: str, lidar: str):
+    """Static stage only (1 s) of a simulated rig; cached for the module."""
+    key = (scene, lidar)
+    if key not in _SIM_CACHE:
+        from evlcal.clients.simulate import LIDAR_PROFILES, simulate
+        from evlcal.service.static_stage import accumulate_static_cloud
+
+        sim = simulate(scene=scene, seed=0, static_s=1.0, motion_s=0.0, lidar=lidar)
+        cloud = accumulate_static_cloud(sim.recording, sim.truth.static_interval_ns)
+        div = np.deg2rad(LIDAR_PROFILES[lidar].divergence_deg)
+        _SIM_CACHE[key] = (sim, cloud, div)
+    return _SIM_CACHE[key]
+
+
+def _sim_scores(sim, res, div):
+    """(precision, coverage) against the simulator's true LiDAR-visible edges."""
+    truth = sim.truth
+    types = np.array(truth.edge_types)
+    lid = np.isin(types, ["depth", "reflectivity"])        # "albedo" edges are invisible to a LiDAR
+    tol = lambda p: np.maximum(0.02, 1.5 * div * np.linalg.norm(p, axis=1))  # noqa: E731
+    dist, _ = min_segment_distance(res.edges.positions, truth.edges[lid])
+    precision = float(np.mean(dist < tol(res.edges.positions)))
+    coverage, n = _coverage(res, truth.edges[lid & truth.edge_visible], tol)
+    assert n > 1000
+    return precision, coverage
+
+
+# Regression floors measured on 2026-12-13 (seed 0, 1 s static stage).  The issue's
+# targets are 90 % precision / 70 % coverage; they are NOT yet met (see the static-stage
+# report): avia reaches ~0.80 / ~0.59-0.67, spinning32 ~0.45 / ~0.12 (its 1.46 deg ring
+# spacing places edges between rings only to +-0.7 deg, 2-7 cm at 2-6 m).
+_FLOORS = {"avia": (0.75, 0.55), "spinning32": (0.40, 0.09)}
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("scene", ["office", "lab"])
+@pytest.mark.parametrize("lidar", ["avia", "spinning32"])
+def test_simulator_edges_against_true_edges(scene, lidar):
+    sim, cloud, div = _sim_static(scene, lidar)
+    res = extract_edges(cloud.xyz, cloud.reflectivity, cloud.lidar)
+    assert res.model.kind == ("pinhole" if lidar == "avia" else "spherical")
+    precision, coverage = _sim_scores(sim, res, div)
+    p_min, c_min = _FLOORS[lidar]
+    assert precision >= p_min, f"{scene}/{lidar} precision {precision:.3f}"
+    assert coverage >= c_min, f"{scene}/{lidar} coverage {coverage:.3f}"
+
+
+@pytest.mark.e2e
+def test_simulator_depth_priority_removes_first_echo_edges():
+    """Reflectivity edges on the simulator's first-echo returns that are not true
+    reflectivity edges: (almost) none with the rule, many without it."""
+    sim, cloud, div = _sim_static("office", "avia")
+    truth = sim.truth
+    first_echo = sim.recording.all_points.xyz[truth.lidar_first_echo_idx]
+    refl_true = truth.edges[np.array(truth.edge_types) == "reflectivity"]
+    counts = {}
+    for rule in (True, False):
+        res = extract_edges(cloud.xyz, cloud.reflectivity, cloud.lidar, depth_priority=rule)
+        r = res.edges.of_type(REFLECTIVITY_EDGE)
+        on_echo = nearest_point_distance(r.positions, first_echo) < 0.03
+        d, _ = min_segment_distance(r.positions, refl_true)
+        counts[rule] = int(np.sum(on_echo & (d > np.maximum(0.02, 1.5 * div * np.linalg.norm(r.positions, axis=1)))))
+    assert counts[True] <= 5, counts
+    assert counts[False] >= 30, counts
