@@ -61,8 +61,10 @@ class EventSensor:
         self.bg_cdf = np.cumsum(rate) / rate.sum() if rate.sum() > 0 else None
         self.ref: np.ndarray | None = None
         self.last_t = np.full(n, -(10 ** 18), np.int64)
+        self.C_min_pix = np.minimum(self.C_on, self.C_off)
         self.renders = 0
         self.max_crossings: list[float] = []
+        self.crossings_p999: list[float] = []
 
     @property
     def noise_rate_hz(self) -> float:
@@ -83,35 +85,36 @@ class EventSensor:
         """Events between renders at ``t0`` and ``t1`` (int ns), sorted, noise included."""
         ref = self.ref
         dt = float(t1 - t0)
-        dL = L1 - L0
         d = L1 - ref
-        n_on = np.where(d > 0, np.floor(d / self.C_on), 0).astype(np.int64)
-        n_off = np.where(d < 0, np.floor(-d / self.C_off), 0).astype(np.int64)
-        with np.errstate(invalid="ignore"):
-            self.max_crossings.append(float(np.max(np.abs(dL) / np.minimum(self.C_on, self.C_off))))
+        if self.renders % 8 == 0:  # sampled statistics of the ESIM step-size criterion
+            x = np.abs(L1 - L0) / self.C_min_pix
+            self.crossings_p999.append(float(np.partition(x, x.size - 1 - x.size // 1000)[x.size - 1 - x.size // 1000]))
+            self.max_crossings.append(float(x.max()))
         parts = []
-        for n, C, sign in ((n_on, self.C_on, 1), (n_off, self.C_off, -1)):
-            pix = np.flatnonzero(n)
+        for sign, C in ((1, self.C_on), (-1, self.C_off)):
+            pix = np.flatnonzero(d >= C) if sign > 0 else np.flatnonzero(d <= -C)
             if not pix.size:
                 continue
-            cnt = n[pix]
+            cnt = np.floor(np.abs(d[pix]) / C[pix]).astype(np.int64)
             rep = np.repeat(pix, cnt)
             # k = 1..cnt within each pixel
             starts = np.cumsum(cnt) - cnt
             k = np.arange(rep.size) - np.repeat(starts, cnt) + 1
+            l0 = L0[pix]
+            slope = L1[pix] - l0
             level = ref[rep] + sign * k * C[rep]
-            slope = dL[rep]
             with np.errstate(divide="ignore", invalid="ignore"):
-                frac = np.where(np.abs(slope) > 1e-12, (level - L0[rep]) / slope, 1.0)
-            tt = t0 + np.clip(frac, 0.0, 1.0) * dt
+                inv = np.where(np.abs(slope) > 1e-12, 1.0 / slope, 0.0)
+            frac = np.where(np.repeat(inv, cnt) != 0, (level - np.repeat(l0, cnt)) * np.repeat(inv, cnt), 1.0)
+            tt = np.clip(frac, 0.0, 1.0) * dt  # ns after t0 (float64 cannot hold absolute ns exactly)
             ref[pix] += sign * cnt * C[pix]
-            keep = self._refractory(pix, cnt, starts, rep, k, tt, C[pix] / np.abs(dL[pix]) * dt)
+            keep = self._refractory(t0, pix, cnt, starts, rep, k, tt, C[pix] * np.abs(inv) * dt)
             parts.append((rep[keep], tt[keep], np.full(int(keep.sum()), sign, np.int8)))
         events = self._assemble(parts, t0, t1)
         self.renders += 1
         return events
 
-    def _refractory(self, pix, cnt, starts, rep, k, tt, spacing) -> np.ndarray:
+    def _refractory(self, t0: int, pix, cnt, starts, rep, k, tt, spacing) -> np.ndarray:
         """Keep-mask of the crossings of one polarity against the refractory period.
 
         Crossings of a pixel inside one render step are evenly spaced (``spacing`` ns,
@@ -121,9 +124,9 @@ class EventSensor:
         """
         tau = self.p.refractory_s * 1e9
         if tau <= 0:
-            self.last_t[pix] = np.maximum(self.last_t[pix], tt[starts + cnt - 1].astype(np.int64))
+            self.last_t[pix] = np.maximum(self.last_t[pix], t0 + tt[starts + cnt - 1].astype(np.int64))
             return np.ones(rep.size, bool)
-        ok = tt >= self.last_t[rep] + tau
+        ok = tt >= (self.last_t[rep] - t0).astype(np.float64) + tau
         big = np.int64(1) << 40
         j0 = np.minimum.reduceat(np.where(ok, k, big), starts)
         m = np.maximum(np.ceil(tau / np.maximum(spacing, 1e-3)), 1).astype(np.int64)
@@ -131,11 +134,11 @@ class EventSensor:
         keep = ok & ((k - j0[np.repeat(np.arange(pix.size), cnt)]) % np.repeat(m, cnt) == 0)
         last = np.maximum.reduceat(np.where(keep, tt, -1e30), starts)
         has = last > -1e29
-        self.last_t[pix[has]] = last[has].astype(np.int64)
+        self.last_t[pix[has]] = t0 + last[has].astype(np.int64)
         return keep
 
     def noise(self, t0: int, t1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Background and hot-pixel noise in ``[t0, t1)``: (pixel, t ns float, polarity)."""
+        """Background and hot-pixel noise in ``[t0, t1)``: (pixel, ns after t0 (float), polarity)."""
         dt = (t1 - t0) * 1e-9
         rng = self.rng
         out_p, out_t, out_s = [], [], []
@@ -144,14 +147,14 @@ class EventSensor:
             if nb:
                 pix = np.minimum(np.searchsorted(self.bg_cdf, rng.uniform(size=nb)), self.bg_cdf.size - 1)
                 out_p.append(pix)
-                out_t.append(t0 + rng.uniform(size=nb) * (t1 - t0))
+                out_t.append(rng.uniform(size=nb) * (t1 - t0))
                 out_s.append(np.where(rng.uniform(size=nb) < self.p.bg_on_fraction, 1, -1).astype(np.int8))
         if self.hot.size:
             nh = rng.poisson(self.p.hot_rate_hz * dt, self.hot.size)
             if nh.sum():
                 pix = np.repeat(self.hot, nh)
                 out_p.append(pix)
-                out_t.append(t0 + rng.uniform(size=pix.size) * (t1 - t0))
+                out_t.append(rng.uniform(size=pix.size) * (t1 - t0))
                 out_s.append(np.where(rng.uniform(size=pix.size) < 0.5, 1, -1).astype(np.int8))
         if not out_p:
             return np.empty(0, np.int64), np.empty(0), np.empty(0, np.int8)
@@ -169,8 +172,8 @@ class EventSensor:
         tt = np.concatenate([tt, nt])
         pol = np.concatenate([pol, npol])
         res = self.p.timestamp_resolution_ns
-        ti = (np.floor(tt / res) * res).astype(np.int64) if res > 1 else tt.astype(np.int64)
-        ti = np.clip(ti, t0, max(t0, t1 - 1))
+        rel = (np.floor(tt / res) * res).astype(np.int64) if res > 1 else tt.astype(np.int64)
+        ti = np.clip(t0 + rel, t0, t1)
         order = np.argsort(ti, kind="stable")
         pix, ti, pol = pix[order], ti[order], pol[order]
         return EventArray((pix % self.W).astype(np.uint16), (pix // self.W).astype(np.uint16), ti, pol)
@@ -179,7 +182,11 @@ class EventSensor:
         return self._assemble([], t0, t1)
 
     def stats(self) -> dict:
+        """Sampled per-render threshold crossings |L1 - L0| / C (99.9th percentile over pixels, and max)."""
         mc = np.asarray(self.max_crossings) if self.max_crossings else np.zeros(1)
-        return {"renders": int(self.renders), "max_crossings_per_render_p50": float(np.median(mc)),
-                "max_crossings_per_render_p99": float(np.percentile(mc, 99)),
-                "max_crossings_per_render_max": float(mc.max())}
+        pc = np.asarray(self.crossings_p999) if self.crossings_p999 else np.zeros(1)
+        return {"renders": int(self.renders),
+                "crossings_per_render_p999_median": float(np.median(pc)),
+                "crossings_per_render_p999_p99": float(np.percentile(pc, 99)),
+                "crossings_per_render_max_median": float(np.median(mc)),
+                "crossings_per_render_max": float(mc.max())}

@@ -138,11 +138,35 @@ def simulate_scan(params: LidarParams, scene: Scene, textures, traj, t_ns: np.nd
     e2 = np.cross(d_l, e1)
     sub = d_l[:, None, :] + off[None, :, 0, None] * e1[:, None, :] + off[None, :, 1, None] * e2[:, None, :]
     sub /= np.linalg.norm(sub, axis=2, keepdims=True)
-    sub_w = np.einsum("nij,nkj->nki", R, sub).reshape(-1, 3)
-    orig = np.repeat(origin, K, axis=0)
-    t_hit, q_hit, s_hit, r_hit = scene.cast(orig, sub_w)
-    t_hit = t_hit.reshape(n, K)
-    q_hit = q_hit.reshape(n, K)
+    sub_w = np.einsum("nij,nkj->nki", R, sub)  # (n, K, 3) world directions
+    d_w = sub_w[:, 0]
+    quads = scene.cull(origin, d_w, slack_rad=np.deg2rad(params.divergence_deg))
+    # central beams against all candidate quads; footprints that may straddle a border get a full cast
+    margin = np.tan(np.deg2rad(params.divergence_deg) / 2) * 1.5 + 1e-4
+    tc, kc, _, _, amb = scene.cast(origin, d_w, quads=quads, margin_per_m=margin)
+    t_hit = np.full((n, K), np.inf)
+    q_hit = np.full((n, K), -1, np.int32)
+    s_hit = np.zeros((n, K))
+    r_hit = np.zeros((n, K))
+    easy = ~amb & (kc >= 0)
+    if easy.any():
+        k = kc[easy]
+        N_, U_, V_, O_ = scene.N[k], scene.U[k], scene.V[k], scene.O[k]
+        co = origin[easy] - O_
+        dd = sub_w[easy]
+        dn = np.einsum("mkj,mj->mk", dd, N_)
+        tt = -np.einsum("mj,mj->m", co, N_)[:, None] / dn
+        t_hit[easy] = tt
+        q_hit[easy] = k[:, None]
+        s_hit[easy] = np.einsum("mj,mj->m", co, U_)[:, None] + tt * np.einsum("mkj,mj->mk", dd, U_)
+        r_hit[easy] = np.einsum("mj,mj->m", co, V_)[:, None] + tt * np.einsum("mkj,mj->mk", dd, V_)
+    hard = np.flatnonzero(~easy)
+    if hard.size:
+        th, qh, sh, rh = scene.cast(np.repeat(origin[hard], K, axis=0), sub_w[hard].reshape(-1, 3), quads=quads)
+        t_hit[hard], q_hit[hard] = th.reshape(-1, K), qh.reshape(-1, K)
+        s_hit[hard], r_hit[hard] = sh.reshape(-1, K), rh.reshape(-1, K)
+    s_hit, r_hit = s_hit.ravel(), r_hit.ravel()
+    sub_w = sub_w.reshape(-1, 3)
     # reflectivity per sub-ray: nir * cos(incidence)
     nir = np.zeros(n * K)
     qf = q_hit.ravel()

@@ -51,19 +51,27 @@ class CameraRenderer:
     """Renders the scene (world frame) seen by ``camera`` at any pose."""
 
     def __init__(self, camera: CameraModel, scene: Scene, textures: list[QuadTexture], *,
-                 blur_px: float = 0.6, vignetting: float = 0.25):
+                 blur_px: float = 0.6, vignetting: float = 0.25, margin_px: int = 12):
         self.camera = camera
         self.scene = scene
         self.textures = textures
         self.blur_px = float(blur_px)
+        self.M = M = int(margin_px)
         H, W = camera.height, camera.width
-        xn = camera.normalized_lut().reshape(H, W, 2)
-        self.B = np.concatenate([xn, np.ones((H, W, 1))], axis=2).astype(np.float32)
+        # keyframes are rendered on the sensor grid extended by M pixels on every side
+        ys, xs = np.mgrid[-M:H + M, -M:W + M]
+        xn = camera.pixels_to_normalized(np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64))
+        xn = xn.reshape(H + 2 * M, W + 2 * M, 2)
+        self.B = np.concatenate([xn, np.ones(xn.shape[:2] + (1,))], axis=2).astype(np.float32)
         self.bnorm = np.linalg.norm(self.B, axis=2).astype(np.float32)
         self.col_lo, self.col_hi = xn[:, :, 0].min(axis=0), xn[:, :, 0].max(axis=0)
         self.row_lo, self.row_hi = xn[:, :, 1].min(axis=1), xn[:, :, 1].max(axis=1)
-        r2 = (xn[:, :, 0] ** 2 + xn[:, :, 1] ** 2)
+        self.b_sensor = np.ascontiguousarray(self.B[M:M + H, M:M + W].reshape(-1, 3))
+        r2 = np.sum(self.b_sensor[:, :2].astype(np.float64) ** 2, axis=1).reshape(H, W)
         self.vignette = (1.0 - vignetting * r2 / r2.max()).astype(np.float32)
+        self._bx = np.ascontiguousarray(self.b_sensor[:, 0].reshape(H, W))
+        self._by = np.ascontiguousarray(self.b_sensor[:, 1].reshape(H, W))
+        self._lam_buf = np.empty((H, W), np.float32)
         self.f = 0.5 * (camera.fx + camera.fy)
         self.nlev = [len(t.radiance) for t in textures]
 
@@ -76,7 +84,7 @@ class CameraRenderer:
 
     def raster(self, T_world_camera: np.ndarray):
         """Nearest hit per pixel: (z, quad id (-1 none), s, r, cos incidence)."""
-        H, W = self.camera.height, self.camera.width
+        H, W = self.B.shape[:2]
         R = T_world_camera[:3, :3].astype(np.float64)
         c = T_world_camera[:3, 3].astype(np.float64)
         Dw = self.B @ R.T.astype(np.float32)  # (H, W, 3) world ray directions (z-depth parametrised)
@@ -122,8 +130,8 @@ class CameraRenderer:
             cosi[i0:i1, j0:j1][ok] = -dn[ok] / self.bnorm[i0:i1, j0:j1][ok]
         return z, qid, S, Rr, cosi
 
-    def render(self, T_world_camera: np.ndarray):
-        """Linear image (H, W) float32 and z-depth (H, W) at this camera pose."""
+    def render_key(self, T_world_camera: np.ndarray):
+        """Keyframe on the extended grid: linear image (He, We) float32 after the point-spread, z-depth."""
         z, qid, S, Rr, cosi = self.raster(T_world_camera)
         H, W = z.shape
         img = np.zeros(H * W, np.float32)
@@ -151,7 +159,56 @@ class CameraRenderer:
                     v0 = v0 + frac[sel] * (v1 - v0)
                 vals[sel] = v0
             img[idx] = vals
-        img = img.reshape(H, W) * self.vignette
+        img = img.reshape(H, W)
         if self.blur_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.blur_px, borderType=cv2.BORDER_REPLICATE)
         return img, z
+
+    def from_key(self, key_img: np.ndarray, key_z: np.ndarray, T_key: np.ndarray, T_t: np.ndarray) -> np.ndarray:
+        """Sensor image (H, W) at pose ``T_t`` warped from a keyframe rendered at ``T_key``.
+
+        Exact for the rotation; the small translation between the two poses is applied
+        with the keyframe depth at the same pixel (parallax of a few hundredths of a pixel).
+        Vignetting (fixed to the sensor) is applied here.
+        """
+        cam, M = self.camera, self.M
+        H, W = cam.height, cam.width
+        Rk, Rt = T_key[:3, :3], T_t[:3, :3]
+        Q = (Rk.T @ Rt).astype(np.float32)
+        dc = (Rk.T @ (T_t[:3, 3] - T_key[:3, 3])).astype(np.float32)
+        lam = self._lam_buf
+        np.copyto(lam, key_z[M:M + H, M:M + W])
+        lam[~np.isfinite(lam)] = np.float32(1e3)
+        inv = np.float32(1.0) / lam
+        bx, by = self._bx, self._by
+        px = Q[0, 0] * bx + Q[0, 1] * by + Q[0, 2] + dc[0] * inv
+        py = Q[1, 0] * bx + Q[1, 1] * by + Q[1, 2] + dc[1] * inv
+        pz = Q[2, 0] * bx + Q[2, 1] * by + Q[2, 2] + dc[2] * inv
+        iz = np.float32(1.0) / pz
+        x = px * iz
+        y = py * iz
+        mx, my = self._distort_to_pixels(x, y)
+        img = cv2.remap(key_img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return img * self.vignette
+
+    def _distort_to_pixels(self, x: np.ndarray, y: np.ndarray):
+        """Undistorted normalized (float32 arrays) -> raw pixel coordinates of the extended keyframe."""
+        cam, M = self.camera, self.M
+        if cam.distortion == "plumb_bob":
+            k1, k2, p1, p2, k3 = (np.float32(c) for c in cam.coeffs)
+            r2 = x * x + y * y
+            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            xy = x * y
+            xd = x * radial + 2 * p1 * xy + p2 * (r2 + 2 * x * x)
+            yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * xy
+        else:
+            uv = cam.normalized_to_pixels(np.stack([x.ravel(), y.ravel()], 1))
+            return ((uv[:, 0] + M).astype(np.float32).reshape(x.shape),
+                    (uv[:, 1] + M).astype(np.float32).reshape(x.shape))
+        return (np.float32(cam.fx) * xd + np.float32(cam.cx + M), np.float32(cam.fy) * yd + np.float32(cam.cy + M))
+
+    def render(self, T_world_camera: np.ndarray):
+        """Sensor image (H, W) float32 (linear, vignetted) and z-depth (H, W) at this camera pose."""
+        img, z = self.render_key(T_world_camera)
+        M, H, W = self.M, self.camera.height, self.camera.width
+        return img[M:M + H, M:M + W] * self.vignette, z[M:M + H, M:M + W]

@@ -206,15 +206,43 @@ class Scene:
             self.edges.append(GeoEdge(p0, p1, base + ia, base + ib, ia in contact_faces or ib in contact_faces))
         self._pack()
 
-    def cast(self, origins: np.ndarray, dirs: np.ndarray, chunk: int = 32768):
-        """Cast rays; returns (t, quad index, s, r), t = inf / index -1 where nothing is hit.
+    def cast(self, origins: np.ndarray, dirs: np.ndarray, chunk: int = 16384, quads=None, margin_per_m: float = 0.0):
+        """Cast rays; returns (t, quad index, s, r[, ambiguous]); t = inf / index -1 where nothing is hit.
 
-        ``origins`` (3,) or (M,3), ``dirs`` (M,3) (any length; t is in units of |dir|).
+        ``origins`` (3,) or (M,3), ``dirs`` (M,3) unit (t is then the range in metres).
+        ``quads`` restricts the test to these quad indices (see :meth:`cull`).  With
+        ``margin_per_m > 0`` a fifth array flags rays passing within ``t * margin_per_m``
+        of the border of the hit quad or of a nearer quad (a beam footprint may straddle).
         """
-        return cast_rays(self, origins, dirs, chunk)
+        return cast_rays(self, origins, dirs, chunk, quads, margin_per_m)
+
+    def cull(self, origins: np.ndarray, dirs: np.ndarray, slack_rad: float = 0.02) -> np.ndarray:
+        """Indices of quads that rays from ``origins`` (3,)/(M,3) along unit ``dirs`` can hit:
+        front-facing for some origin and inside the rays' bounding cone (conservative)."""
+        o = np.asarray(origins, np.float64).reshape(-1, 3)
+        lo, hi = o.min(axis=0), o.max(axis=0)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        front = np.max(np.einsum("ckj,kj->ck", corners[:, None, :] - self.O[None], self.N), axis=0) > -1e-9
+        d = np.asarray(dirs, np.float64)
+        m = d.mean(axis=0)
+        nm = np.linalg.norm(m)
+        keep = front
+        if nm > 0.3:
+            m /= nm
+            half = float(np.arccos(np.clip(np.min(d @ m), -1.0, 1.0))) + slack_rad
+            centre = 0.5 * (lo + hi)
+            orad = 0.5 * float(np.linalg.norm(hi - lo))
+            qc = self.O + 0.5 * (self.A[:, None] * self.U + self.B[:, None] * self.V)
+            qr = 0.5 * np.hypot(self.A, self.B) + orad
+            v = qc - centre
+            dist = np.linalg.norm(v, axis=1)
+            ang = np.arccos(np.clip((v @ m) / np.maximum(dist, 1e-9), -1.0, 1.0))
+            spread = np.where(dist > qr, np.arcsin(np.clip(qr / np.maximum(dist, 1e-9), 0.0, 1.0)), np.pi)
+            keep = keep & (ang - spread <= half)
+        return np.flatnonzero(keep)
 
 
-def cast_rays(scene: Scene, origins, dirs, chunk: int = 32768):
+def cast_rays(scene: Scene, origins, dirs, chunk: int = 16384, quads=None, margin_per_m: float = 0.0):
     dirs = np.asarray(dirs, np.float64)
     M = dirs.shape[0]
     origins = np.asarray(origins, np.float64)
@@ -223,34 +251,51 @@ def cast_rays(scene: Scene, origins, dirs, chunk: int = 32768):
     k_out = np.full(M, -1, np.int32)
     s_out = np.zeros(M)
     r_out = np.zeros(M)
-    NUV = np.concatenate([scene.N, scene.U, scene.V], axis=0).T  # (3, 3K)
-    K = len(scene.quads)
-    nO = np.einsum("kj,kj->k", scene.N, scene.O)
-    uO = np.einsum("kj,kj->k", scene.U, scene.O)
-    vO = np.einsum("kj,kj->k", scene.V, scene.O)
+    amb_out = np.zeros(M, bool)
+    sel = np.arange(len(scene.quads)) if quads is None else np.asarray(quads, np.int64)
+    if sel.size == 0 or M == 0:
+        return (t_out, k_out, s_out, r_out, amb_out) if margin_per_m > 0 else (t_out, k_out, s_out, r_out)
+    Nq, Uq, Vq, Oq = scene.N[sel], scene.U[sel], scene.V[sel], scene.O[sel]
+    Aq, Bq = scene.A[sel], scene.B[sel]
+    NUV = np.concatenate([Nq, Uq, Vq], axis=0).T  # (3, 3K)
+    K = sel.size
+    nO = np.einsum("kj,kj->k", Nq, Oq)
+    uO = np.einsum("kj,kj->k", Uq, Oq)
+    vO = np.einsum("kj,kj->k", Vq, Oq)
     for i0 in range(0, M, chunk):
         d = dirs[i0:i0 + chunk]
         c = origins if single else origins[i0:i0 + chunk]
         proj = d @ NUV
         dn, du, dv = proj[:, :K], proj[:, K:2 * K], proj[:, 2 * K:]
+        cp = c @ NUV
         if single:
-            cn, cu, cv = c @ scene.N.T, c @ scene.U.T, c @ scene.V.T
+            cn, cu, cv = cp[None, :K], cp[None, K:2 * K], cp[None, 2 * K:]
         else:
-            cp = c @ NUV
             cn, cu, cv = cp[:, :K], cp[:, K:2 * K], cp[:, 2 * K:]
-        num = nO - cn
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = num / dn
+            t = (nO - cn) / dn
         s = (cu - uO) + t * du
         r = (cv - vO) + t * dv
-        ok = (dn < -1e-12) & (t > 1e-6) & (s >= 0) & (s <= scene.A) & (r >= 0) & (r <= scene.B)
-        t = np.where(ok, t, np.inf)
-        k = np.argmin(t, axis=1)
+        front = (dn < -1e-12) & (t > 1e-6)
+        ok = front & (s >= 0) & (s <= Aq) & (r >= 0) & (r <= Bq)
+        tt = np.where(ok, t, np.inf)
+        k = np.argmin(tt, axis=1)
         rows = np.arange(len(k))
-        tk = t[rows, k]
+        tk = tt[rows, k]
         hit = np.isfinite(tk)
         t_out[i0:i0 + chunk] = tk
-        k_out[i0:i0 + chunk] = np.where(hit, k, -1)
+        k_out[i0:i0 + chunk] = np.where(hit, sel[k], -1)
         s_out[i0:i0 + chunk] = s[rows, k]
         r_out[i0:i0 + chunk] = r[rows, k]
+        if margin_per_m > 0:
+            m = np.abs(t) * margin_per_m
+            near = front & (s >= -m) & (s <= Aq + m) & (r >= -m) & (r <= Bq + m)
+            mk = m[rows, k]
+            sk, rk = s[rows, k], r[rows, k]
+            deep = hit & (sk >= mk) & (sk <= Aq[k] - mk) & (rk >= mk) & (rk <= Bq[k] - mk)
+            tk_cmp = np.where(hit, tk, np.inf)
+            in_front = near & (t < tk_cmp[:, None] - 1e-9)
+            amb_out[i0:i0 + chunk] = ~deep | in_front.any(axis=1)
+    if margin_per_m > 0:
+        return t_out, k_out, s_out, r_out, amb_out
     return t_out, k_out, s_out, r_out

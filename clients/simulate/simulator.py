@@ -88,7 +88,8 @@ def simulate(scene: str = "office", seed: int = 0, static_s: float = 1.0, motion
              lidar: str = "avia", *, peak_omega: float = 3.0, px_per_render: float = 0.5,
              event_params: EventParams | dict | None = None, lidar_params: dict | None = None,
              T_lidar_camera: np.ndarray | None = None, camera: CameraModel | None = None,
-             t_start_ns: int | None = None, truth_rate_hz: float = 1000.0, verbose: bool = False) -> Simulation:
+             t_start_ns: int | None = None, truth_rate_hz: float = 1000.0, key_interval_s: float = 0.01,
+             verbose: bool = False) -> Simulation:
     """Simulate a DAVIS346 + LiDAR rig recording with exact ground truth (see module doc)."""
     for name, v in (("static_s", static_s), ("motion_s", motion_s)):
         if not np.isfinite(v) or v < 0 or v > 600:
@@ -106,6 +107,7 @@ def simulate(scene: str = "office", seed: int = 0, static_s: float = 1.0, motion
         except TypeError as exc:
             raise SimulationError(f"event_params: {exc}") from None
     ep = event_params or EventParams()
+    key_interval_ns = int(key_interval_s * 1e9)
     clock = time.perf_counter()
     ss = np.random.SeedSequence(int(seed))
     r_scene, r_extr, r_traj, r_ev, r_lidar, r_tex, r_cam = (np.random.default_rng(s) for s in ss.spawn(7))
@@ -138,17 +140,26 @@ def simulate(scene: str = "office", seed: int = 0, static_s: float = 1.0, motion
     t = t_motion
     z_near = float(np.percentile(z[np.isfinite(z)], 2)) if np.isfinite(z).any() else 1.0
     dts = []
+    T_key = traj.T_world_camera(np.array([t]))[0]
+    key_img, key_z = renderer.render_key(T_key)
+    t_key, keys = t, 1
     while t < t_end:
         speed = _pixel_speed(traj, t, cam, grid, z_near)
         dt = px_per_render / max(speed, 1e-6)
         dt_ns = int(np.clip(dt * 1e9, 10_000, 5_000_000) // 1000) * 1000
         t_next = min(t + dt_ns, t_end)
-        img, z = renderer.render(traj.T_world_camera(np.array([t_next]))[0])
+        T_next = traj.T_world_camera(np.array([t_next]))[0]
+        # a new keyframe when the image has moved ~ margin - 3 px since the last one (or 10 ms passed)
+        if (t_next - t_key) * 1e-9 * speed > renderer.M - 3 or t_next - t_key > key_interval_ns:
+            T_key, t_key = T_next, t_next
+            key_img, key_z = renderer.render_key(T_key)
+            keys += 1
+            fin = np.isfinite(key_z)
+            if fin.any():
+                z_near = float(np.percentile(key_z[fin], 2))
+        img = renderer.from_key(key_img, key_z, T_key, T_next)
         L = sensor.log_intensity(img)
         chunks.append(sensor.step(L_prev, L, t, t_next))
-        fin = np.isfinite(z)
-        if fin.any():
-            z_near = float(np.percentile(z[fin], 2))
         dts.append(t_next - t)
         L_prev, t = L, t_next
     events = EventArray.concatenate(chunks)
@@ -183,7 +194,7 @@ def simulate(scene: str = "office", seed: int = 0, static_s: float = 1.0, motion
              "lidar": lp.to_dict(), "optics_blur_px": renderer.blur_px}
     stats = dict(sensor.stats())
     dts_a = np.asarray(dts, float) if dts else np.zeros(1)
-    stats.update({"render_dt_us_median": float(np.median(dts_a) / 1e3), "render_dt_us_min": float(dts_a.min() / 1e3),
+    stats.update({"keyframes": int(keys), "render_dt_us_median": float(np.median(dts_a) / 1e3), "render_dt_us_min": float(dts_a.min() / 1e3),
                   "events": int(len(events)), "points": int(len(points)),
                   "first_echo_points": int(np.count_nonzero(fl & 1)), "mixed_points": int(np.count_nonzero(fl & 2)),
                   "seconds_setup": t_setup, "seconds_events": t_events, "seconds_lidar": t_lidar,

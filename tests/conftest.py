@@ -1,0 +1,48 @@
+"""Shared, session-scoped simulated recordings (cheap: simulated once, cached on disk).
+
+Fixtures (each a :class:`evlcal.clients.simulate.Simulation` with ``.recording`` and ``.truth``):
+
+* ``sim_office`` - office scene, seed 0, 1.0 s static + 1.5 s motion, Livox Avia-like LiDAR;
+* ``sim_spinning`` - office scene, seed 0, 0.5 s static + 0.5 s motion, spinning 32-beam LiDAR;
+* ``sim_office_file`` - ``(path, truth_path)`` of ``sim_office`` written as native HDF5.
+
+The disk cache lives in pytest's cache directory (``.pytest_cache/d/evlcal-sim``) and is keyed
+by the arguments and the simulator's source, so a changed simulator simulates anew.  Do not
+mutate the recordings: every test of the session shares them.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+OFFICE = dict(scene="office", seed=0, static_s=1.0, motion_s=1.5, lidar="avia")
+SPINNING = dict(scene="office", seed=0, static_s=0.5, motion_s=0.5, lidar="spinning32")
+
+
+def _cache_dir(request):
+    return request.config.cache.mkdir("evlcal-sim")
+
+
+@pytest.fixture(scope="session")
+def sim_office(request):
+    from evlcal.clients.simulate.cache import cached_simulation
+
+    return cached_simulation(_cache_dir(request), **OFFICE)
+
+
+@pytest.fixture(scope="session")
+def sim_spinning(request):
+    from evlcal.clients.simulate.cache import cached_simulation
+
+    return cached_simulation(_cache_dir(request), **SPINNING)
+
+
+@pytest.fixture(scope="session")
+def sim_office_file(sim_office, tmp_path_factory):
+    from evlcal.service.io import write_native
+
+    d = tmp_path_factory.mktemp("sim_office")
+    path = d / "office.h5"
+    write_native(path, sim_office.recording)
+    truth_path = sim_office.truth.save(d / "office.h5.truth.json")
+    return path, truth_path
