@@ -29,7 +29,7 @@ omega in the camera body frame.  All times int64 ns.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -63,6 +63,8 @@ class CalibrateParams:
     many windows (evenly thinned).  ``holdout_every``: every n-th window is held out of
     the fit and scores it (0 = none).  ``gates_px``: association gate per outer round.
     ``motion_rotation``: use the hand-eye rotation from the motion as the start.
+    ``motion_translation``: also try the rotation pivot seen in the GICP poses as the
+    translation start (the camera centre for rotation centred on the camera).
     ``joint``: the full graph (GICP priors with L_k free, hand-eye and between factors);
     False = the paper's pipeline (edge factors only, L_k fixed from GICP, no re-deskew).
     ``starts``: extra starts rotated about the camera axes when the first one matches
@@ -78,6 +80,7 @@ class CalibrateParams:
     gates_px: tuple = (12.0, 6.0, 4.0, 3.0, 3.0)
     max_rounds: int = 8
     motion_rotation: bool = True
+    motion_translation: bool = True
     joint: bool = True
     redeskew_deg: float = 0.2
     redeskew_m: float = 0.02
@@ -198,6 +201,7 @@ class _WindowState:
     pose: object = None  # registration.LidarPose
     L: np.ndarray | None = None  # current estimate of T_lidar0_lidark
     holdout: bool = False
+    edge_positions: np.ndarray | None = field(default=None, repr=False)  # the edge cloud (shared)
 
 
 def _motion_stage(rec: Recording, cfg: CalibrateParams, t_static_end: int, progress: _Progress):
@@ -298,7 +302,7 @@ def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool):
         a = assoc.get(s.k)
         if a is None or len(a) < 10:
             continue
-        edges_pts = s._edge_positions[a.index]
+        edges_pts = s.edge_positions[a.index]
         kw = {}
         if cfg.joint:
             kw = dict(lidar_information=s.pose.information, omega=s.motion.omega,
@@ -311,6 +315,61 @@ def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool):
                                "edges for a calibration (or the start is far off)")
     sol = g.solve_staged(X) if staged else g.solve(X)
     return sol, n_rows
+
+
+def _pivot_from_motion(states) -> np.ndarray | None:
+    """LiDAR-frame position of the rotation pivot from the GICP poses alone.
+
+    When the rig rotates about a point ``c`` (LiDAR frame), ``L_k`` maps it to itself:
+    ``R_Lk c + t_Lk = c``, i.e. ``(I - R_Lk) c = t_Lk``, linear least squares over the
+    windows.  For hand-held rotation centred on the event camera (the paper's protocol)
+    ``c`` is the camera centre ``t_X`` within the pivot offset - a start for the
+    translation that no edge association needs.  None when the rotations do not
+    determine it (fewer than two axes, or < 5 deg in all)."""
+    rows, rhs = [], []
+    for s in states:
+        if s.pose is None or not s.pose.ok:
+            continue
+        R, t = s.L[:3, :3], s.L[:3, 3]
+        rows.append(np.eye(3) - R)
+        rhs.append(t)
+    if len(rows) < 3:
+        return None
+    A, b = np.concatenate(rows), np.concatenate(rhs)
+    sv = np.linalg.svd(A, compute_uv=False)
+    if sv[-1] < np.radians(5.0):
+        return None
+    return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns, progress, i_start, n_starts):
+    """The outer loop from one start: associate (gate shrinking), solve, re-deskew, until X settles."""
+    X_deskew = X.copy()
+    rounds = []
+    sol = None
+    for r in range(cfg.max_rounds):
+        gate = float(cfg.gates_px[min(r, len(cfg.gates_px) - 1)])
+        assoc = _associate_all(states, edges, occ, K, cam, X, gate, cfg.association_m, use_holdout=False)
+        sol, n_rows = _solve_round(states, assoc, K, X, cfg, staged=(r == 0))
+        X_new = sol.T_lidar_camera
+        d_deg, d_m = _delta(X, X_new)
+        rounds.append({"round": r, "gate_px": gate, "correspondences": n_rows, "moved_deg": d_deg, "moved_m": d_m,
+                       "ppre_px": float(sol.reprojection.ppre_px)})
+        X = X_new
+        if cfg.joint:
+            for s in states:
+                if s.k in sol.lidar_poses:
+                    s.L = np.asarray(sol.lidar_poses[s.k], np.float64)
+            dd, dm = _delta(X_deskew, X)
+            if dd > cfg.redeskew_deg or dm > cfg.redeskew_m:
+                _localise(recording, smap, states, track, X, half_ns, redo_all=False)
+                X_deskew = X.copy()
+                rounds[-1]["redeskew"] = True
+        progress(0.65 + 0.3 * (i_start + (r + 1) / cfg.max_rounds) / n_starts,
+                 f"start {i_start + 1}/{n_starts} round {r + 1}: gate {gate:.1f} px, {n_rows} matches")
+        if r >= len(cfg.gates_px) - 1 and d_deg < cfg.converge_deg and d_m < cfg.converge_m:
+            break
+    return X, sol, rounds
 
 
 def calibrate(recording: Recording, params: CalibrateParams | dict | None = None,
@@ -372,7 +431,7 @@ def _calibrate(recording: Recording, params, progress_fn) -> CalibrationResult:
     for i, (mo, R) in enumerate(zip(motions, R_abs)):
         st = _WindowState(i, int(mo.t_k), mo, mo.edges.uv if mo.edges is not None else np.empty((0, 2)), R)
         st.holdout = cfg.holdout_every > 0 and (i % cfg.holdout_every) == cfg.holdout_every // 2
-        st._edge_positions = edges.positions
+        st.edge_positions = edges.positions
         states.append(st)
 
     # 3. LiDAR localisation ---------------------------------------------------------
@@ -409,37 +468,32 @@ def _calibrate(recording: Recording, params, progress_fn) -> CalibrationResult:
         raise CalibrationError(f"GICP localised only {n_ok} of {len(states)} windows against the static cloud "
                                f"({'; '.join(reasons[:3])})")
 
-    # 5. outer loop -----------------------------------------------------------------
+    # 5. outer loop, from one or more starts ------------------------------------------
     t = time.perf_counter()
     X_start = X.copy()
     gate_final = float(cfg.gates_px[-1])
     hold_start = _holdout_cost(states, edges, occ, K, cam, X_start, gate_final, cfg.association_m)
-    X_deskew = X.copy()
-    rounds = []
-    sol = None
-    for r in range(cfg.max_rounds):
-        gate = float(cfg.gates_px[min(r, len(cfg.gates_px) - 1)])
-        assoc = _associate_all(states, edges, occ, K, cam, X, gate, cfg.association_m, use_holdout=False)
-        sol, n_rows = _solve_round(states, assoc, K, X, cfg, staged=(r == 0))
-        X_new = sol.T_lidar_camera
-        d_deg, d_m = _delta(X, X_new)
-        rounds.append({"round": r, "gate_px": gate, "correspondences": n_rows, "moved_deg": d_deg, "moved_m": d_m,
-                       "ppre_px": float(sol.reprojection.ppre_px)})
-        X = X_new
-        if cfg.joint:
-            for s in states:
-                if s.k in sol.lidar_poses:
-                    s.L = np.asarray(sol.lidar_poses[s.k], np.float64)
-            dd, dm = _delta(X_deskew, X)
-            if dd > cfg.redeskew_deg or dm > cfg.redeskew_m:
-                _localise(recording, smap, states, track, X, half_ns, redo_all=False)
-                X_deskew = X.copy()
-                rounds[-1]["redeskew"] = True
-        progress(0.65 + 0.3 * (r + 1) / cfg.max_rounds, f"round {r + 1}: gate {gate:.1f} px, {n_rows} matches")
-        if r >= len(cfg.gates_px) - 1 and d_deg < cfg.converge_deg and d_m < cfg.converge_m:
-            break
+    starts = [("start", X_start)]
+    if cfg.motion_translation:
+        c = _pivot_from_motion(states)
+        if c is not None and np.linalg.norm(c - X_start[:3, 3]) > 0.02:
+            Xm = X_start.copy()
+            Xm[:3, 3] = c
+            starts.append(("motion_translation", Xm))
+            diag["motion_translation"] = {"pivot_lidar_m": c.tolist(),
+                                          "moved_m": float(np.linalg.norm(c - X_start[:3, 3]))}
+    tried = []
+    for name, X_init in starts[: max(1, cfg.starts)]:
+        st = [replace(s_) for s_ in states]
+        X_fin, sol_i, rounds_i = _refine(recording, smap, st, track, edges, occ, K, cam, X_init, cfg, half_ns,
+                                         progress, len(tried), min(len(starts), max(1, cfg.starts)))
+        cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m)
+        tried.append({"start": name, "X": X_fin, "sol": sol_i, "rounds": rounds_i, "states": st, "holdout": cost})
+    diag["starts"] = [{"start": c_["start"], "holdout_cost": c_["holdout"][0], "ppre_px": float(c_["sol"].reprojection.ppre_px),
+                       "T_lidar_camera": c_["X"].tolist()} for c_ in tried]
+    best = min(tried, key=lambda c_: c_["holdout"][0] if np.isfinite(c_["holdout"][0]) else np.inf)
+    X, sol, rounds, states, hold_end = best["X"], best["sol"], best["rounds"], best["states"], best["holdout"]
     timings["estimation_s"] = time.perf_counter() - t
-    hold_end = _holdout_cost(states, edges, occ, K, cam, X, gate_final, cfg.association_m)
     rejected = bool(np.isfinite(hold_start[0]) and np.isfinite(hold_end[0]) and hold_end[0] > hold_start[0])
 
     # 6. covariance and observability ---------------------------------------------------
