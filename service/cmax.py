@@ -73,6 +73,7 @@ __all__ = [
     "warp_normalized",
     "rotation_coefficients",
     "estimate_motion",
+    "neighbour_acceleration",
 ]
 
 
@@ -524,7 +525,8 @@ class WindowMotion:
     frame (convention in the module doc); ``objective`` ``Var(I)`` at the optimum on all used
     events; ``curvature`` (3,3) its Hessian w.r.t. omega ((rad/s)^-2 units of the objective);
     ``n_events`` events used; ``converged`` honest flag; ``evaluations`` objective evaluations
-    (all levels); ``message`` what happened.  ``sharp_image`` (canvas-sized float32, smoothed)
+    (all levels); ``message`` what happened; ``accel`` (3,) rad/s^2 the angular acceleration
+    the warp assumed (None: constant angular velocity).  ``sharp_image`` (canvas-sized float32, smoothed)
     and ``edges`` only when asked for; ``blurred_image`` the same at omega = 0.
     """
 
@@ -538,6 +540,7 @@ class WindowMotion:
     converged: bool
     evaluations: int = 0
     message: str = ""
+    accel: np.ndarray | None = None
     sharp_image: np.ndarray | None = field(default=None, repr=False)
     blurred_image: np.ndarray | None = field(default=None, repr=False)
     edges: EdgePixels | None = field(default=None, repr=False)
@@ -547,7 +550,8 @@ class WindowMotion:
                 "omega": [float(v) for v in self.omega], "objective": float(self.objective),
                 "curvature": [[float(v) for v in row] for row in np.asarray(self.curvature)],
                 "n_events": int(self.n_events), "converged": bool(self.converged),
-                "evaluations": int(self.evaluations), "message": self.message}
+                "evaluations": int(self.evaluations), "message": self.message,
+                "accel": None if self.accel is None else [float(v) for v in self.accel]}
 
 
 # ---------------------------------------------------------------------------------------
@@ -559,12 +563,21 @@ class ContrastMaximizer:
 
     ``solve(events, t_k, omega0=None)`` -> :class:`WindowMotion`.  ``omega0`` warm-starts
     (the previous window's result); without it the coarse grid + pyramid runs.
+    ``pixel_mask`` (height, width) bool: events at True pixels (hot pixels) are ignored.
     """
 
-    def __init__(self, camera: CameraModel, config: CmaxConfig | None = None):
+    def __init__(self, camera: CameraModel, config: CmaxConfig | None = None, pixel_mask: np.ndarray | None = None):
         if camera is None:
             raise MotionError("contrast maximisation needs a camera model (recording has none; pass --camera)")
         self.camera = camera
+        self._drop = None
+        if pixel_mask is not None:
+            m = np.asarray(pixel_mask, bool)
+            if m.shape != (camera.height, camera.width):
+                raise MotionError(f"pixel_mask has shape {m.shape}, expected {(camera.height, camera.width)} "
+                                  f"(height, width of the camera)")
+            if m.any():
+                self._drop = m.ravel()
         self.config = config or CmaxConfig()
         self.canvas = Canvas.for_camera(camera, self.config.margin_px)
         lut = camera.normalized_lut()
@@ -573,25 +586,43 @@ class ContrastMaximizer:
         self._f = 0.5 * (camera.fx + camera.fy)
 
     # -- preparing events -------------------------------------------------------------------
-    def prepare(self, events: EventArray, t_k: int, *, stride: int = 1, dtype=np.float32):
-        """Undistorted normalized coordinates, tau (s) and votes of the usable events."""
+    def prepare(self, events: EventArray, t_k: int, *, stride: int = 1, dtype=np.float32, accel=None):
+        """Undistorted normalized coordinates, tau (s) and votes of the usable events.
+
+        ``accel`` (3,) rad/s^2, a known angular acceleration in the camera frame: the bearings
+        are first rotated by ``Exp(accel tau^2 / 2)``, so that the warp with ``omega`` becomes
+        ``Exp(omega tau) Exp(accel tau^2 / 2) ~ Exp(omega tau + accel tau^2 / 2)`` (the rotation
+        of a linearly varying angular velocity, to first order in ``|omega| |accel| tau^3``).
+        """
+        events = self._usable(events)
         cam = self.camera
-        ok = events.in_sensor(cam.width, cam.height)
-        if not ok.all():
-            events = events[ok]
         if stride > 1:
             events = events[::stride]
         idx = events.y.astype(np.intp) * cam.width + events.x
         xn = self._lutx[idx]
         yn = self._luty[idx]
-        tau = ((events.t - np.int64(t_k)).astype(np.float64) * 1e-9).astype(dtype)
+        tau64 = (events.t - np.int64(t_k)).astype(np.float64) * 1e-9
+        if accel is not None and np.any(np.asarray(accel) != 0):
+            t2 = tau64 * tau64
+            X, Y, Z = _rotate(xn.astype(np.float64), yn.astype(np.float64), t2, t2 * t2,
+                              0.5 * np.asarray(accel, np.float64))[:3]
+            xn, yn = (X / Z).astype(np.float32), (Y / Z).astype(np.float32)
         weight = events.p.astype(dtype) if self.config.polarity else None
-        return xn, yn, tau, weight
+        return xn, yn, tau64.astype(dtype), weight
+
+    def _usable(self, events: EventArray) -> EventArray:
+        """Events inside the sensor and not at a masked (hot) pixel."""
+        cam = self.camera
+        ok = events.in_sensor(cam.width, cam.height)
+        if self._drop is not None:
+            idx = np.where(ok, events.y.astype(np.intp) * cam.width + events.x, 0)
+            ok &= ~self._drop[idx]
+        return events if ok.all() else events[ok]
 
     def objective(self, events: EventArray, t_k: int, *, scale: int = 1, stride: int = 1,
-                  dtype=np.float32) -> WindowObjective:
+                  dtype=np.float32, accel=None) -> WindowObjective:
         """The :class:`WindowObjective` of these events (all usable ones, or every ``stride``-th)."""
-        xn, yn, tau, weight = self.prepare(events, t_k, stride=stride, dtype=dtype)
+        xn, yn, tau, weight = self.prepare(events, t_k, stride=stride, dtype=dtype, accel=accel)
         return WindowObjective(self.camera, self.canvas, xn, yn, tau, weight, scale=scale,
                                sigma_px=self.config.sigma_px, dtype=dtype)
 
@@ -651,12 +682,12 @@ class ContrastMaximizer:
                 break
         return z * unit, -F, converged, -g / unit
 
-    def _initial_guess(self, events: EventArray, t_k: int, stride: int) -> tuple[np.ndarray, int]:
+    def _initial_guess(self, events: EventArray, t_k: int, stride: int, accel=None) -> tuple[np.ndarray, int]:
         """Coarse grid on the coarsest level, then BFGS down the pyramid (without level 1)."""
         cfg = self.config
         scales = sorted({int(s) for s in cfg.coarse_scales}, reverse=True)
         evals = 0
-        obj = self.objective(events, t_k, scale=scales[0], stride=stride)
+        obj = self.objective(events, t_k, scale=scales[0], stride=stride, accel=accel)
         unit = self._unit(obj)
         spacing = 1.5 * unit                      # 1.5 coarse pixels at rms tau
         nxy = int(min(6, math.ceil(cfg.omega_max / spacing)))
@@ -673,7 +704,7 @@ class ContrastMaximizer:
                 best, best_f = w, f
         evals += obj.evaluations
         for s in scales[1:]:
-            o = self.objective(events, t_k, scale=s, stride=stride)
+            o = self.objective(events, t_k, scale=s, stride=stride, accel=accel)
             best = self._bfgs(o, best)[0]
             evals += o.evaluations
         return best, evals
@@ -692,15 +723,19 @@ class ContrastMaximizer:
 
     # -- one window ------------------------------------------------------------------------
     def solve(self, events: EventArray, t_k: int, omega0=None, *, t0: int | None = None,
-              t1: int | None = None, with_images: bool = False, with_edges: bool = False) -> WindowMotion:
+              t1: int | None = None, with_images: bool = False, with_edges: bool = False,
+              accel=None) -> WindowMotion:
         """Angular velocity of the window ``events`` (centre ``t_k`` ns).
 
-        ``omega0`` (3,) rad/s warm start, or None for the coarse initialisation.
+        ``omega0`` (3,) rad/s warm start, or None for the coarse initialisation; ``accel``
+        (3,) rad/s^2 a known angular acceleration (see :meth:`prepare`), or None (constant
+        angular velocity, the paper's model).
         """
         cfg = self.config
         t0 = int(events.t[0]) if t0 is None and len(events) else (int(t_k) if t0 is None else int(t0))
         t1 = int(events.t[-1]) + 1 if t1 is None and len(events) else (int(t_k) if t1 is None else int(t1))
-        n_in = int(np.count_nonzero(events.in_sensor(self.camera.width, self.camera.height)))
+        events = self._usable(events)
+        n_in = len(events)
         if n_in < 200:
             return WindowMotion(int(t_k), t0, t1, np.full(3, np.nan), float("nan"), np.full((3, 3), np.nan),
                                 n_in, False, 0, f"too few events ({n_in}) in the window")
@@ -709,16 +744,16 @@ class ContrastMaximizer:
         evals = 0
         message = []
         if omega0 is None or not np.all(np.isfinite(omega0)):
-            w, e = self._initial_guess(events, t_k, sub_stride)
+            w, e = self._initial_guess(events, t_k, sub_stride, accel)
             evals += e
             message.append("initialised by coarse grid + pyramid")
         else:
             w = np.asarray(omega0, np.float64)
             message.append("warm start")
-        sub = self.objective(events, t_k, stride=sub_stride, scale=cfg.subsample_scale)
+        sub = self.objective(events, t_k, stride=sub_stride, scale=cfg.subsample_scale, accel=accel)
         w, _, conv_sub, _ = self._bfgs(sub, w, xtol=cfg.sub_xtol_px)
         evals += sub.evaluations
-        full = self.objective(events, t_k, stride=full_stride)
+        full = self.objective(events, t_k, stride=full_stride, accel=accel)
         f, g = full.value_and_grad(w)
         H = self.curvature(full, w, g)
         unit = self._unit(full)
@@ -748,7 +783,8 @@ class ContrastMaximizer:
             message.append(f"curvature not negative definite (eigenvalues {eig.tolist()})")
         elif gnorm_px >= 0.25:
             message.append(f"Newton step still {gnorm_px:.2f} px")
-        res = WindowMotion(int(t_k), t0, t1, w, f, H, full.n, converged, evals, "; ".join(message))
+        res = WindowMotion(int(t_k), t0, t1, w, f, H, full.n, converged, evals, "; ".join(message),
+                           accel=None if accel is None else np.asarray(accel, np.float64))
         if with_images or with_edges:
             sharp = full.image(w)
             if with_images:
@@ -758,11 +794,12 @@ class ContrastMaximizer:
                 res.edges = self.edge_pixels(sharp)
         return res
 
-    def images(self, events: EventArray, t_k: int, omega) -> tuple[np.ndarray, np.ndarray]:
+    def images(self, events: EventArray, t_k: int, omega, accel=None) -> tuple[np.ndarray, np.ndarray]:
         """(blurred image at omega = 0, sharp image at ``omega``): smoothed, canvas-sized float32."""
-        n_in = int(np.count_nonzero(events.in_sensor(self.camera.width, self.camera.height)))
-        obj = self.objective(events, t_k, stride=max(1, math.ceil(n_in / self.config.max_events)))
-        return obj.image(np.zeros(3)), obj.image(np.asarray(omega, np.float64))
+        n_in = len(self._usable(events))
+        stride = max(1, math.ceil(n_in / self.config.max_events))
+        blurred = self.objective(events, t_k, stride=stride).image(np.zeros(3))
+        return blurred, self.objective(events, t_k, stride=stride, accel=accel).image(np.asarray(omega, np.float64))
 
     # -- edges -----------------------------------------------------------------------------
     def edge_pixels(self, sharp: np.ndarray) -> EdgePixels:
@@ -790,22 +827,35 @@ class ContrastMaximizer:
 # ---------------------------------------------------------------------------------------
 
 def estimate_motion(recording, windows, config: CmaxConfig | None = None, *, with_images: bool = False,
-                    with_edges: bool = False, camera: CameraModel | None = None, progress=None) -> list[WindowMotion]:
+                    with_edges: bool = False, camera: CameraModel | None = None, progress=None,
+                    acceleration: bool = True, max_accel_gap_ns: int = 250_000_000,
+                    pixel_mask: np.ndarray | None = None) -> list[WindowMotion]:
     """Contrast maximisation over ``windows`` (objects with ``t_k, t0, t1`` ns, e.g. from
     :func:`evlcal.service.event_window.plan_windows`), in order.
 
-    Each window is warm-started from the last converged one; the first window, and any
-    window after a failure, starts from the coarse grid + pyramid.  A warm-started window
-    that fails is retried once from the coarse initialisation and the better result kept.
-    ``progress(i, n)`` is called after each window when given.
+    First pass (the paper's constant angular velocity): each window is warm-started from the
+    last converged one; the first window, and any window after a failure, starts from the
+    coarse grid + pyramid.  A warm-started window that fails is retried once from the
+    coarse initialisation and the better result kept.
+
+    Second pass (``acceleration=True``): hand-held motion reverses within tens of ms, so a
+    constant omega over a 30-40 ms window is biased where it changes fastest.  The angular
+    acceleration of each window is taken from the first-pass omegas of its converged
+    neighbours (central difference, neighbours at most ``max_accel_gap_ns`` apart), and the
+    window is solved again with that acceleration in the warp (:meth:`ContrastMaximizer.prepare`),
+    warm-started from its first-pass omega; the second result replaces the first when it
+    converges.  ``pixel_mask`` (height, width) bool marks pixels to ignore (hot pixels, see
+    :func:`evlcal.service.event_window.hot_pixels`).  ``progress(i, n)`` is called after
+    each window solve when given.
     """
     camera = camera or recording.camera
     if camera is None:
         raise MotionError(f"recording {getattr(recording, 'source', '?')!r} has no camera model (pass --camera)")
-    solver = ContrastMaximizer(camera, config)
+    solver = ContrastMaximizer(camera, config, pixel_mask)
     out: list[WindowMotion] = []
     prev = None
     windows = list(windows)
+    total = len(windows) * (2 if acceleration else 1)
     for i, win in enumerate(windows):
         ev = recording.events(win.t0, win.t1)
         kw = dict(t0=win.t0, t1=win.t1, with_images=with_images, with_edges=with_edges)
@@ -819,5 +869,41 @@ def estimate_motion(recording, windows, config: CmaxConfig | None = None, *, wit
         out.append(res)
         prev = res.omega if res.converged else None
         if progress is not None:
-            progress(i + 1, len(windows))
+            progress(i + 1, total)
+    if not acceleration:
+        return out
+    accels = neighbour_acceleration(out, max_accel_gap_ns)
+    final = []
+    for i, (win, first, acc) in enumerate(zip(windows, out, accels)):
+        if acc is not None and first.converged:
+            ev = recording.events(win.t0, win.t1)
+            res = solver.solve(ev, win.t_k, first.omega, t0=win.t0, t1=win.t1, with_images=with_images,
+                               with_edges=with_edges, accel=acc)
+            res.evaluations += first.evaluations
+            if res.converged:
+                res.message = "second pass with neighbour acceleration; " + res.message
+                first = res
+        final.append(first)
+        if progress is not None:
+            progress(len(windows) + i + 1, total)
+    return final
+
+
+def neighbour_acceleration(results: list[WindowMotion], max_gap_ns: int = 250_000_000) -> list[np.ndarray | None]:
+    """Angular acceleration (3,) rad/s^2 per window from the omegas of its converged
+    neighbours (central difference; one-sided at a gap), or None when it has none within
+    ``max_gap_ns``."""
+    ok = [r.converged and np.all(np.isfinite(r.omega)) for r in results]
+    out: list[np.ndarray | None] = []
+    for i, r in enumerate(results):
+        lo = i - 1 if i > 0 and ok[i - 1] else (i if ok[i] else None)
+        hi = i + 1 if i + 1 < len(results) and ok[i + 1] else (i if ok[i] else None)
+        if lo is None or hi is None or lo == hi:
+            out.append(None)
+            continue
+        dt = (results[hi].t_k - results[lo].t_k) * 1e-9
+        if dt <= 0 or dt * 1e9 > max_gap_ns:
+            out.append(None)
+            continue
+        out.append((results[hi].omega - results[lo].omega) / dt)
     return out

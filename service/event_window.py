@@ -9,17 +9,23 @@ contrast maximisation assumes a constant angular velocity inside it.  Two polici
   its duration is capped at ``max_duration_ns``.
 
 The default ``"auto"`` chooses from the median event rate ``r`` (events/s) over the
-motion interval, with ``target_count`` (30 000) events per window:
+motion interval, with ``target_count`` (100 000) events per window:
 
-* ``target_count / r`` between ``min_duration_ns`` (5 ms) and ``max_duration_ns`` (50 ms):
+* ``target_count / r`` between ``min_duration_ns`` (5 ms) and ``max_duration_ns`` (40 ms):
   ``"count"`` with ``target_count``.  The event rate of a rotating camera grows with its
   angular speed, so a fixed count is roughly a fixed image displacement per window: the
   windows shorten when the motion is fast (keeping the constant-velocity assumption valid)
   and the sharpness objective sees the same amount of data in every window;
-* fewer events than that (the count would need > 50 ms): ``"duration"`` of
+* fewer events than that (the count would need > 40 ms): ``"duration"`` of
   ``max_duration_ns`` - longer windows would break the constant-velocity assumption;
 * more (the count would fit in < 5 ms): ``"duration"`` of ``min_duration_ns``; the
   contrast maximiser subsamples the surplus.
+
+Why 100 000 and 40 ms: on the simulator (DAVIS346, f ~ 230 px, hand-held rotation up to
+3 rad/s, ~3 M events/s) the angular-velocity error is set by the image displacement within a
+window: 30 000-event (~10 ms) windows gave a 3.5 % median error, 100 000-event (~32 ms) ones
+1.3 %; beyond ~40 ms the angular acceleration of hand-held motion (up to ~30 rad/s^2 where
+the motion reverses) makes a constant velocity a poor model and the error grows again.
 
 Window centres are spaced ``spacing_ns`` apart (default 50 ms, 20 windows/s), the first
 half a nominal window after the start of the interval; windows may overlap when the
@@ -36,7 +42,7 @@ import numpy as np
 from .errors import MotionError
 from .recording import EventArray, Recording
 
-__all__ = ["EventWindow", "WindowPlan", "plan_windows", "window_events", "motion_interval"]
+__all__ = ["EventWindow", "WindowPlan", "plan_windows", "window_events", "motion_interval", "hot_pixels"]
 
 MS = 1_000_000
 
@@ -103,8 +109,8 @@ def _positive(name: str, value, minimum=1):
 
 def plan_windows(recording: Recording, t_start: int | None = None, t_end: int | None = None, *,
                  mode: str = "auto", duration_ns: int | None = None, count: int | None = None,
-                 spacing_ns: int | None = None, target_count: int = 30_000,
-                 min_duration_ns: int = 5 * MS, max_duration_ns: int = 50 * MS,
+                 spacing_ns: int | None = None, target_count: int = 100_000,
+                 min_duration_ns: int = 5 * MS, max_duration_ns: int = 40 * MS,
                  bin_ns: int = MS // 2) -> WindowPlan:
     """Windows over ``[t_start, t_end)`` (default: :func:`motion_interval`), see module doc.
 
@@ -218,3 +224,35 @@ def motion_interval(recording: Recording, bin_ns: int = 10 * MS, rel_threshold: 
     j = int(np.argmax(runs[:, 1] - runs[:, 0]))
     a, b = runs[j]
     return int(starts[a]), int(starts[b - 1] + bin_ns)
+
+
+def hot_pixels(recording: Recording, t0: int | None = None, t1: int | None = None, *, factor: float = 10.0,
+               min_count: int = 20, max_events: int = 4_000_000) -> np.ndarray:
+    """(height, width) bool mask of hot pixels: pixels whose event count over ``[t0, t1)``
+    exceeds ``factor`` times the mean count of the pixels that fired at all, and
+    ``min_count``.  Best run over the static stage (default: from the start of the recording
+    to the start of :func:`motion_interval`, when that lasts at least 0.2 s; otherwise the
+    motion interval), where a still camera sees only noise and hot pixels stand out by
+    orders of magnitude.  At most ``max_events`` events are read (the first ones)."""
+    cam = recording.camera
+    if cam is None:
+        raise MotionError(f"recording {recording.source!r} has no camera model: cannot map hot pixels")
+    if t0 is None or t1 is None:
+        lo, _ = recording.time_range()
+        m0, m1 = motion_interval(recording)
+        if m0 - lo >= 200 * MS:
+            a, b = lo, m0
+        else:
+            a, b = m0, m1
+        t0 = a if t0 is None else int(t0)
+        t1 = b if t1 is None else int(t1)
+    ev = recording.events(t0, t1)
+    if len(ev) > max_events:
+        ev = ev[:max_events]
+    ok = ev.in_sensor(cam.width, cam.height)
+    counts = np.bincount(ev.y[ok].astype(np.intp) * cam.width + ev.x[ok], minlength=cam.width * cam.height)
+    active = counts[counts > 0]
+    if not active.size:
+        return np.zeros((cam.height, cam.width), bool)
+    thr = max(float(min_count), factor * float(active.mean()))
+    return (counts > thr).reshape(cam.height, cam.width)

@@ -37,7 +37,7 @@ def preview_image(result) -> np.ndarray:
 
 
 def write_previews(recording, results, directory: str | Path, config=None, *, camera=None,
-                   max_images: int = 40) -> list[Path]:
+                   max_images: int = 40, pixel_mask=None) -> list[Path]:
     """Write ``window_<k>_<t_k>.png`` for up to ``max_images`` windows spread over ``results``
     (images recomputed from the recording's events, so results need not hold them)."""
     from .cmax import ContrastMaximizer
@@ -50,13 +50,13 @@ def write_previews(recording, results, directory: str | Path, config=None, *, ca
     usable = [r for r in results if np.all(np.isfinite(r.omega))]
     if not usable:
         return []
-    solver = ContrastMaximizer(camera or recording.camera, config)
+    solver = ContrastMaximizer(camera or recording.camera, config, pixel_mask)
     pick = np.unique(np.linspace(0, len(usable) - 1, min(max_images, len(usable))).round().astype(int))
     paths = []
     for k in pick:
         r = usable[k]
         if r.sharp_image is None or r.blurred_image is None:
-            r.blurred_image, r.sharp_image = solver.images(recording.events(r.t0, r.t1), r.t_k, r.omega)
+            r.blurred_image, r.sharp_image = solver.images(recording.events(r.t0, r.t1), r.t_k, r.omega, r.accel)
         p = d / f"window_{k:04d}_{r.t_k}.png"
         if not cv2.imwrite(str(p), preview_image(r)):
             raise MotionError(f"could not write preview {p}")

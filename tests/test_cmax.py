@@ -14,7 +14,7 @@ from evlcal.clients.cli import main
 from evlcal.service.cmax import (CmaxConfig, ContrastMaximizer, WindowObjective, estimate_motion,
                                  rotation_coefficients, warp_normalized)
 from evlcal.service.errors import MotionError
-from evlcal.service.event_window import EventWindow, motion_interval, plan_windows, window_events
+from evlcal.service.event_window import hot_pixels, motion_interval, plan_windows, window_events
 from evlcal.service.io import write_native
 from evlcal.service.recording import EventArray, MemoryRecording
 
@@ -207,7 +207,7 @@ def test_motion_interval_found_from_the_event_rate(cam):
 
 def test_window_policies(cam):
     sim, rec = _recording(cam, 1.5e6)
-    plan = plan_windows(rec, T_K, 1_400_000_000)                           # auto -> count
+    plan = plan_windows(rec, T_K, 1_400_000_000, target_count=30_000)      # auto -> count (20 ms)
     assert plan.mode == "count" and plan.count == 30_000
     counts = [len(window_events(rec, w)) for w in plan]
     assert np.all(np.abs(np.array(counts) - 30_000) < 1500)
@@ -217,10 +217,10 @@ def test_window_policies(cam):
     assert all(w.duration_ns == 10 * MS for w in dur)
     assert len(dur) == 20
     sparse = SyntheticRotation(cam, (1, 0, 0), t_ref=T_K, seed=2).recording(T_K, 1_300_000_000, rate=2e5)
-    sp = plan_windows(sparse, T_K, 1_300_000_000)                          # 30 k would need 150 ms
-    assert sp.mode == "duration" and sp.duration_ns == 50 * MS
+    sp = plan_windows(sparse, T_K, 1_300_000_000)                          # 100 k would need 500 ms
+    assert sp.mode == "duration" and sp.duration_ns == 40 * MS
     dense = SyntheticRotation(cam, (1, 0, 0), t_ref=T_K, seed=2).recording(T_K, 1_100_000_000, rate=8e6)
-    de = plan_windows(dense, T_K, 1_100_000_000)
+    de = plan_windows(dense, T_K, 1_100_000_000, target_count=30_000)     # 30 k fit in 3.75 ms
     assert de.mode == "duration" and de.duration_ns == 5 * MS
     with pytest.raises(MotionError, match="mode"):
         plan_windows(rec, T_K, 1_400_000_000, mode="fancy")
@@ -237,7 +237,37 @@ def test_estimate_motion_tracks_a_changing_angular_velocity(cam):
     errs = np.array([_rel_err(r.omega, sim.omega_at(r.t_k), floor=1.0) for r in res])
     assert len(res) >= 7 and all(r.converged for r in res)
     assert np.median(errs) < 0.02 and np.percentile(errs, 95) < 0.06
-    assert "coarse" in res[0].message and "warm" in res[1].message
+    # the second pass used the angular acceleration from the neighbours: here axis * 3 rad/s^2
+    acc_true = sim.axis * sim.accel
+    for r in res[1:-1]:
+        assert "second pass" in r.message
+        assert np.linalg.norm(r.accel - acc_true) < 0.15 * np.linalg.norm(acc_true)
+    first = estimate_motion(rec, plan, acceleration=False)
+    assert "coarse" in first[0].message and "warm" in first[1].message and first[1].accel is None
+    errs1 = np.array([_rel_err(r.omega, sim.omega_at(r.t_k), floor=1.0) for r in first])
+    assert np.median(errs1) < 0.02
+
+
+def test_hot_pixels_found_in_the_static_stage_and_ignored(cam):
+    sim, rec = _recording(cam, 1.0e6, t1=1_300_000_000)
+    rng = np.random.default_rng(13)
+    hot = np.stack([rng.integers(0, cam.width, 6), rng.integers(0, cam.height, 6)], axis=1)
+    t_hot = np.arange(600_000_000, 1_300_000_000, 3_333_333)                  # 300 Hz each
+    n = len(t_hot)
+    extra = EventArray(np.repeat(hot[:, 0], n), np.repeat(hot[:, 1], n), np.tile(t_hot, len(hot)),
+                       np.ones(n * len(hot)))
+    rec2 = MemoryRecording(EventArray.concatenate([rec.all_events, extra]), camera=cam)
+    mask = hot_pixels(rec2)
+    ys, xs = np.nonzero(mask)
+    assert sorted(zip(xs.tolist(), ys.tolist())) == sorted(map(tuple, hot.tolist()))
+    assert not hot_pixels(rec).any()
+    win = plan_windows(rec2, mode="duration", duration_ns=40 * MS).windows[2]
+    ev = window_events(rec2, win)
+    res_all = ContrastMaximizer(cam).solve(ev, win.t_k)
+    res_mask = ContrastMaximizer(cam, pixel_mask=mask).solve(ev, win.t_k)
+    assert res_all.n_events - res_mask.n_events == np.count_nonzero(mask[ev.y, ev.x])
+    with pytest.raises(MotionError, match="pixel_mask"):
+        ContrastMaximizer(cam, pixel_mask=np.zeros((10, 10), bool))
 
 
 # ---- the command -----------------------------------------------------------------------------

@@ -3,8 +3,10 @@
 Writes a JSON object ``{"schema": "evlcal.motion/1", "source", "camera", "windowing",
 "cmax", "windows": [...]}``; each window is a dict with ``t_k``, ``t0``, ``t1`` (ns),
 ``omega`` (rad/s, camera frame, ``R_wc(t+dt) = R_wc(t) Exp(omega dt)``), ``objective``,
-``curvature`` (3x3), ``n_events``, ``converged``, ``evaluations``, ``message``.  Later
-stages add their own keys (e.g. LiDAR poses) to the same per-window dicts.
+``curvature`` (3x3), ``n_events``, ``converged``, ``evaluations``, ``message``, ``accel``
+(rad/s^2 assumed in the warp, or null).  Later stages add their own keys (e.g. LiDAR
+poses) to the same per-window dicts.  Hot pixels (found in the static stage) are ignored
+unless ``--keep-hot-pixels``.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ MS = 1_000_000
 def run(args) -> int:
     from evlcal.service.cmax import CmaxConfig, estimate_motion
     from evlcal.service.errors import MotionError
-    from evlcal.service.event_window import plan_windows
+    from evlcal.service.event_window import hot_pixels, plan_windows
 
     rec = open_from_args(args)
     if rec.camera is None:
@@ -36,14 +38,17 @@ def run(args) -> int:
         raise MotionError(f"{args.recording}: no event window fits in [{plan.t_start}, {plan.t_end}) ns")
     cfg = CmaxConfig(polarity=args.polarity, sigma_px=args.sigma)
     preview = Path(args.preview) if args.preview else None
-    results = estimate_motion(rec, plan, cfg)
+    mask = None if args.keep_hot_pixels else hot_pixels(rec)
+    results = estimate_motion(rec, plan, cfg, pixel_mask=mask, acceleration=not args.constant_velocity)
     doc = {
         "schema": SCHEMA,
         "source": str(args.recording),
         "camera": rec.camera.to_dict(),
         "convention": "omega: camera angular velocity in the camera frame, R_wc(t+dt) = R_wc(t) Exp(omega dt)",
         "windowing": plan.to_dict(),
-        "cmax": {"sigma_px": cfg.sigma_px, "polarity": cfg.polarity},
+        "cmax": {"sigma_px": cfg.sigma_px, "polarity": cfg.polarity,
+                 "acceleration_pass": not args.constant_velocity,
+                 "hot_pixels": [] if mask is None else [[int(x), int(y)] for y, x in zip(*mask.nonzero())]},
         "windows": [r.to_dict() for r in results],
     }
     out = Path(args.out)
@@ -52,7 +57,7 @@ def run(args) -> int:
     if preview is not None:
         from evlcal.service.motion_preview import write_previews
 
-        write_previews(rec, results, preview, cfg)
+        write_previews(rec, results, preview, cfg, pixel_mask=mask)
     n_ok = sum(r.converged for r in results)
     print(f"{len(results)} windows ({plan.reason}); {n_ok} converged; written to {out}")
     return 0
@@ -72,4 +77,7 @@ def register(sub) -> None:
     p.add_argument("--spacing-ms", type=float, help="spacing between window centres (ms, default 50)")
     p.add_argument("--sigma", type=float, default=1.0, help="Gaussian smoothing of the event image (px)")
     p.add_argument("--polarity", action="store_true", help="polarity-weighted image (Eq. 1) instead of counts")
+    p.add_argument("--constant-velocity", action="store_true",
+                   help="skip the second pass with the angular acceleration from neighbouring windows")
+    p.add_argument("--keep-hot-pixels", action="store_true", help="do not mask hot pixels")
     p.set_defaults(func=run)
