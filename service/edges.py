@@ -8,27 +8,37 @@ Pipeline of :func:`extract_edges`:
    wider than ``max_pinhole_half_angle_deg``.  The resolution defaults to a value
    derived from the point density (about ``points_per_pixel`` points per pixel; for a
    spinning LiDAR one ring per row).
-2. **Depth and reflectivity images**: per pixel, the *foreground cluster* - the points
-   within ``max(depth_tol_m, depth_tol_rel * r_min)`` of the nearest point of the pixel -
-   gives the depth (mean range), the reflectivity (mean) and the 3D centre.  Holes are
-   filled with a median filter on 8-bit images (``cv2.medianBlur`` needs uint8 for
-   k >= 7); only holes are replaced.
+2. **Depth and reflectivity images**: per pixel, the *foreground cluster* - from the
+   nearest point, the run of ranges without a gap larger than
+   ``max(depth_tol_m, depth_tol_rel * r)`` (grown ``cluster_steps`` times, so a surface
+   seen at a grazing angle stays one cluster) - gives the depth (mean range), the
+   reflectivity (mean) and the 3D centre.  Holes are filled with a median filter on
+   8-bit images (``cv2.medianBlur`` needs uint8 for k >= 7); only holes are replaced.
 3. **Canny** on the 8-bit log-depth image and on the 8-bit reflectivity image.  Depth
    edge pixels are kept only where the log depth *jumps* (a step larger than the slope
    on both sides by ``log(1 + depth_edge_ratio)``), so surfaces seen at grazing angles
-   do not make edges; each is moved to the NEAR (foreground) side of the jump.
+   do not make edges; each is moved to the NEAR (foreground) end of its jump.  An
+   optional crease detector (``crease_deg``, off by default: on the simulator it cost
+   more precision than it gained coverage) marks where the surface normal turns.
 4. **Depth priority**: a reflectivity edge pixel is dropped when a depth edge lies in
    its 5x5 neighbourhood (the first-echo artefacts of Fig. 6); ``depth_priority=False``
-   turns the rule off.  Edge pixels within 2 pixels of unobserved image regions are
+   turns the rule off.  Edge pixels within ``border_px`` of unobserved image regions are
    dropped (the border of the data is not an edge).
-5. **Lifting**: an edge pixel becomes the centre of its foreground cluster (so at a
-   depth discontinuity only near-side points count).  Pixels without points (filled
-   holes) are not lifted.
+5. **Lifting**: a reflectivity edge pixel becomes the centre of its foreground cluster;
+   a depth edge pixel the centre of its foreground points in the half-pixel band next to
+   the jump (the near side only: the far side is not where the image edge is).  Points
+   are moved along their ray onto the plane fitted to the (2 ``plane_half`` + 1)^2
+   window when it is planar (averages the range noise).  Where the LiDAR samples the
+   edge sparsely (the partner pixel across the edge is more than ``gap_factor`` fine
+   pixels away in angle, e.g. between the rings of a spinning LiDAR) the point goes to
+   the middle of the gap; ``localisation_m`` says how well each point is placed.
+   Pixels without points (filled holes) are not lifted.
 6. **Direction and thinning**: each 3D edge point gets the principal direction (PCA)
-   of the same-type edge points of a 7x7 image window within a 3D radius; points with
-   fewer than ``min_neighbours`` such neighbours are dropped as isolated.  The cloud is
-   thinned on a voxel grid of ``spacing_m`` (one kept point per voxel, the one nearest
-   the voxel's centroid) to an even density.
+   of the same-type edge points of a 7x7 image window within a 3D radius (range
+   relative, ``neighbour_rel``); points with fewer than ``min_neighbours`` such
+   neighbours are dropped as isolated.  The cloud is thinned on a voxel grid of
+   ``spacing_m`` (one kept point per voxel, the one nearest the voxel's centroid) to an
+   even density.
 
 Frames and units: every 3D quantity is in the LiDAR frame of the static stage
 (metres); ranges in metres; reflectivity 0-255; angles in radians inside the code.
@@ -208,7 +218,7 @@ def _ring_spacing(el: np.ndarray) -> float | None:
 
 def choose_image_model(xyz: np.ndarray, lidar: LidarInfo | None = None, *,
                        resolution_deg: float | tuple[float, float] | None = None,
-                       points_per_pixel: float = 2.0, max_pixels: int = 4_000_000,
+                       points_per_pixel: float = 3.0, max_pixels: int = 4_000_000,
                        max_pinhole_half_angle_deg: float = 60.0) -> VirtualImageModel:
     """Pick the virtual image for a static cloud ``xyz`` (N,3, LiDAR frame, metres).
 
@@ -290,7 +300,7 @@ def choose_image_model(xyz: np.ndarray, lidar: LidarInfo | None = None, *,
         if ring is not None:
             res_el = ring
             n_rings = max(1, int(round(np.ptp(np.percentile(el, [0.05, 99.95])) / ring)) + 1)
-            span = float(np.ptp(az)) * max(occ.mean(), 1e-3) / max(occ.mean(), 1e-3)
+            span = float(np.ptp(az))
             eff = span / max(n_total / n_rings, 1.0)
             # spacing between distinct azimuths of one ring (repetitive patterns repeat them)
             near = np.abs(el - np.median(el)) < ring / 2
@@ -605,7 +615,7 @@ def _thin(pos: np.ndarray, spacing: float) -> np.ndarray:
 def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | None = None, *,
                   model: VirtualImageModel | None = None,
                   resolution_deg: float | tuple[float, float] | None = None,
-                  points_per_pixel: float = 2.0, max_pixels: int = 4_000_000,
+                  points_per_pixel: float = 3.0, max_pixels: int = 4_000_000,
                   depth_tol_m: float = 0.08, depth_tol_rel: float = 0.02,
                   fill_kernel: int = 5, fill_iterations: int = 4,
                   depth_edge_ratio: float = 0.05, depth_canny: tuple[float, float] | None = None,
@@ -614,7 +624,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   border_px: int = 2, min_neighbours: int = 3, gap_factor: float = 2.0,
                   crease_deg: float | None = None, crease_smooth: int = 2, crease_offset: int = 3,
                   neighbour_rel: float = 0.15, cluster_steps: int = 3, plane_half: int = 2,
-                  plane_flatness: float = 0.01,
+                  plane_flatness: float = 0.01, boundary_band_px: float = 0.5,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
 
@@ -833,8 +843,9 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         owner = slot[pf[ids]]
         nk = np.bincount(owner, minlength=fd.size)
         sproj = (uf[ids] - xs_d[owner]) * ddx[owner] + (vf[ids] - ys_d[owner]) * ddy[owner]
-        smean = np.bincount(owner, weights=sproj, minlength=fd.size) / np.maximum(nk, 1)
-        outer = sproj >= smean[owner] - 1e-6
+        smax = np.full(fd.size, -np.inf, np.float32)
+        np.maximum.at(smax, owner, sproj.astype(np.float32))
+        outer = sproj >= smax[owner] - np.float32(boundary_band_px)
         no = np.maximum(np.bincount(owner[outer], minlength=fd.size), 1)
         pts = xyz[sf[ids[outer]]]
         pos[:ys_d.size] = np.stack([np.bincount(owner[outer], weights=pts[:, k], minlength=fd.size)
