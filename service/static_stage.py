@@ -17,7 +17,8 @@ Detection, on a grid of time bins (``bin_ns``, default 50 ms):
   (``cell_deg``, default 1 deg) holding the mean range per cell; two consecutive scans
   *agree* when at most ``max_changed_fraction`` of the cells both observe change range
   by more than ``max(change_tol_m, change_tol_rel * range)``.  A scan is still when it
-  agrees with both neighbours; a bin is still when every scan overlapping it is.
+  agrees with its predecessor (and, when the events cannot tell, with its successor
+  too); a bin is still when every scan overlapping it is.
 * a bin is static when both tests say so (a test without data abstains); runs of
   static bins, shrunk by ``margin_ns`` on both ends, at least ``min_duration_s`` long,
   are the static intervals.
@@ -270,9 +271,14 @@ def detect_static_intervals(rec: Recording, *, bin_ns: int = 50_000_000, min_dur
                                                change_tol_rel=change_tol_rel)
             prev = xyz
         agree = ~(changed > max_changed_fraction)            # NaN (nothing to compare) abstains
-        agree[0] = True
-        # a scan is still when it agrees with the previous AND the next scan
-        still_scan = agree & np.concatenate([agree[1:], [True]])
+        # a scan is still when it agrees with the previous one (the first: with the next).
+        # The scan in which motion begins may still look like its predecessor: when the
+        # event rate guards the onset that is fine; when the LiDAR decides alone, a scan
+        # must also agree with the next one.
+        still_scan = agree.copy()
+        still_scan[0] = agree[1]
+        if threshold is None:
+            still_scan &= np.concatenate([agree[1:], [True]])
         moving = np.flatnonzero(~still_scan)
         if moving.size:
             b0 = np.clip((tab.t_min[moving] - lo) // bin_ns, 0, n_bins - 1)
