@@ -49,7 +49,7 @@ class LidarParams:
     max_range_m: float = 200.0
     subrays: int = 7
     # avia
-    prism_hz: tuple[float, float] = (103.7, -97.31415)
+    prism_hz: tuple[float, float] = (110.31, -89.69)  # 200 petals/s, each precessing 0.1031 pi: a flower in 0.1 s
     emitters: int = 6
     # spinning
     beams: int = 32

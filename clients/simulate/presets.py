@@ -132,7 +132,7 @@ def _room(size, rng, albedo=None, nir=None) -> tuple[Scene, list[Quad]]:
     nr = dict(_BASE_NIR, **(nir or {}))
     alb = {k: float(v * rng.uniform(0.9, 1.1)) for k, v in alb.items()}
     quads, edges = room_quads(size, alb, nr)
-    scene = Scene("room", quads, [GeoEdge(p0, p1, a, b) for a, b, p0, p1 in edges], [], 0.3)
+    scene = Scene("room", quads, [GeoEdge(p0, p1, a, b) for a, b, p0, p1 in edges], [], 0.5)
     return scene, quads
 
 
@@ -140,7 +140,7 @@ def _ceiling_lights(scene: Scene, size, rng, n=(2, 2), power=4.0) -> None:
     Lx, Ly, Lz = size
     for i in range(n[0]):
         for j in range(n[1]):
-            p = np.array([(i + 0.5) * Lx / n[0], (j + 0.5) * Ly / n[1], Lz - 0.15]) + rng.normal(0, 0.2, 3) * [1, 1, 0]
+            p = np.array([(i + 0.5) * Lx / n[0], (j + 0.5) * Ly / n[1], Lz - 0.5]) + rng.normal(0, 0.2, 3) * [1, 1, 0]
             scene.lights.append((p, power * rng.uniform(0.8, 1.2)))
 
 
@@ -236,7 +236,7 @@ def corridor(rng: np.random.Generator):
         add_patch(ceiling, rng, _rect_poly(size[1] / 2 - 0.3, x - 0.6, 0.6, 1.2), "both", (0.95, 0.9))
     add_patch(floor, rng, _rect_poly(size[0] * 0.55, size[1] / 2 - 0.04, 1.2, 0.08, rng.uniform(-0.6, 0.6)), "both")
     for x in np.arange(1.2, size[0] - 0.5, 2.0):
-        scene.lights.append((np.array([x, size[1] / 2, size[2] - 0.1]), 2.5 * rng.uniform(0.8, 1.2)))
+        scene.lights.append((np.array([x, size[1] / 2, size[2] - 0.45]), 2.5 * rng.uniform(0.8, 1.2)))
     rig_xy = (0.7, size[1] / 2 + rng.uniform(-0.2, 0.2))
     specs = [(0.5, 0.4, 0.9, 0.35, 0.3, "locker"), (0.45, 0.35, 0.4, 0.55, 0.5, "box1")]
     _place_boxes(scene, rng, size, rig_xy, specs, keepout=1.5, wall_gap=0.1)

@@ -6,7 +6,8 @@
 * ``lidar_reflectivity.png`` / ``lidar_depth.png`` - the static-stage cloud on the LiDAR's
   virtual image (pinhole for solid-state, spherical for spinning);
 * ``edges_over_events.png`` - the true visible 3D edges projected with the true extrinsic
-  over the compensated events (magenta depth, cyan reflectivity, green albedo-only);
+  over the compensated events (magenta depth, cyan reflectivity + albedo, orange
+  reflectivity only (no camera contrast), green albedo only);
 * ``events_static.png`` - 20 ms of the static stage (noise and hot pixels only).
 """
 
@@ -52,7 +53,7 @@ def _splat_pol(uv, p, shape):
     return accumulate(uv[p > 0], 1.0, shape), accumulate(uv[p < 0], 1.0, shape)
 
 
-def lidar_image(points, kind: str, fov_deg, res_deg: float = 0.25):
+def lidar_image(points, kind: str, fov_deg, res_deg: float = 0.25, beams: int = 32):
     """Virtual LiDAR image of points: (reflectivity image, depth image, valid mask)."""
     xyz = points.xyz.astype(np.float64)
     rng = np.linalg.norm(xyz, axis=1)
@@ -60,9 +61,10 @@ def lidar_image(points, kind: str, fov_deg, res_deg: float = 0.25):
         az = np.arctan2(xyz[:, 1], xyz[:, 0])
         el = np.arcsin(np.clip(xyz[:, 2] / np.maximum(rng, 1e-9), -1, 1))
         W = int(360 / res_deg)
-        H = int(fov_deg[1] / res_deg) + 1
+        H = beams
+        step = np.deg2rad(fov_deg[1]) / max(beams - 1, 1)
         u = ((np.pi - az) / np.deg2rad(res_deg)).astype(np.int64) % W
-        v = ((np.deg2rad(fov_deg[1] / 2) - el) / np.deg2rad(res_deg)).astype(np.int64)
+        v = np.round((np.deg2rad(fov_deg[1] / 2) - el) / step).astype(np.int64)
     else:
         f = 1.0 / np.deg2rad(res_deg)
         W = int(2 * f * np.tan(np.deg2rad(fov_deg[0] / 2)))
@@ -109,10 +111,13 @@ def write_previews(sim, out_dir: Path) -> list[Path]:
         # true edges over the compensated events
         img = _up(comp).copy()
         T_wc = truth.T_world_camera_at(t_ref)
-        colours = {"depth": (255, 0, 255), "reflectivity": (255, 255, 0), "albedo": (0, 180, 0)}
+        types = np.asarray(truth.edge_types)
+        refl = types == "reflectivity"
+        groups = {(255, 0, 255): types == "depth", (255, 255, 0): refl & truth.edge_also_albedo,
+                  (0, 140, 255): refl & ~truth.edge_also_albedo, (0, 180, 0): types == "albedo"}
         vis = truth.edge_visible
-        for typ, col in colours.items():
-            sel = vis & (np.asarray(truth.edge_types) == typ)
+        for col, of_type in groups.items():
+            sel = vis & of_type
             if not sel.any():
                 continue
             segs = truth.edges[sel]
@@ -130,9 +135,16 @@ def write_previews(sim, out_dir: Path) -> list[Path]:
         save("events_static.png", _up(polarity_image(*_splat_pol(raw, evs.p, shape))))
     pts = sim.recording.points(s0, s1)
     if len(pts):
-        refl, depth, m = lidar_image(pts, sim.recording.lidar.kind, sim.recording.lidar.fov_deg)
+        kind = sim.recording.lidar.kind
+        refl, depth, m = lidar_image(pts, kind, sim.recording.lidar.fov_deg, res_deg=360.0 / int(truth.noise["lidar"].get("columns", 1024)) if kind == "spinning" else 0.25,
+                                     beams=int(truth.noise["lidar"].get("beams", 32)))
         r8 = np.clip(refl / max(np.percentile(refl[m], 99), 1) * 255, 0, 255).astype(np.uint8)
-        save("lidar_reflectivity.png", cv2.applyColorMap(r8, cv2.COLORMAP_JET) * m[..., None])
+        r8 = cv2.applyColorMap(r8, cv2.COLORMAP_JET) * m[..., None]
         d8 = np.clip(depth / max(np.percentile(depth[m], 99), 1e-3) * 255, 0, 255).astype(np.uint8)
-        save("lidar_depth.png", cv2.applyColorMap(d8, cv2.COLORMAP_TURBO) * m[..., None])
+        d8 = cv2.applyColorMap(d8, cv2.COLORMAP_TURBO) * m[..., None]
+        if kind == "spinning":  # one row per beam: stretch for viewing
+            r8 = cv2.resize(r8, None, fx=1, fy=6, interpolation=cv2.INTER_NEAREST)
+            d8 = cv2.resize(d8, None, fx=1, fy=6, interpolation=cv2.INTER_NEAREST)
+        save("lidar_reflectivity.png", r8)
+        save("lidar_depth.png", d8)
     return written

@@ -12,9 +12,16 @@ distortion is exact).  A render at pose ``T_world_camera``:
    pixel footprint (distance / focal / sqrt(cos incidence)), so textures do not alias;
 4. applies the optics: vignetting and a Gaussian point-spread (``blur_px``).
 
+Pixels where the visible surface changes (silhouettes, creases) are
+supersampled with 4 sub-pixel rays, so depth edges are anti-aliased too.
+
+Keyframes are ray cast on the sensor grid extended by a margin; the frames in
+between (the ESIM render rate) are warped from the last keyframe with the exact
+rotation and a depth-based parallax correction (:meth:`from_key`), which is
+exact to a few hundredths of a pixel over a keyframe interval.
+
 Output: linear irradiance image (H, W) float32 (arbitrary units) and the z-depth
-(metres, camera frame).  Depth discontinuities are point-sampled (one ray per
-pixel) and then softened by the point-spread.
+(metres, camera frame).
 """
 
 from __future__ import annotations
@@ -51,7 +58,7 @@ class CameraRenderer:
     """Renders the scene (world frame) seen by ``camera`` at any pose."""
 
     def __init__(self, camera: CameraModel, scene: Scene, textures: list[QuadTexture], *,
-                 blur_px: float = 0.6, vignetting: float = 0.25, margin_px: int = 12):
+                 blur_px: float = 0.6, vignetting: float = 0.25, margin_px: int = 12, supersample: bool = True):
         self.camera = camera
         self.scene = scene
         self.textures = textures
@@ -64,6 +71,13 @@ class CameraRenderer:
         xn = xn.reshape(H + 2 * M, W + 2 * M, 2)
         self.B = np.concatenate([xn, np.ones(xn.shape[:2] + (1,))], axis=2).astype(np.float32)
         self.bnorm = np.linalg.norm(self.B, axis=2).astype(np.float32)
+        self.supersample = bool(supersample)
+        if self.supersample:
+            subs = []
+            for ox, oy in ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)):
+                q = camera.pixels_to_normalized(np.stack([xs.ravel() + ox, ys.ravel() + oy], 1).astype(np.float64))
+                subs.append(np.concatenate([q, np.ones((q.shape[0], 1))], 1).astype(np.float32))
+            self.B_sub = np.stack(subs)  # (4, He*We, 3)
         self.col_lo, self.col_hi = xn[:, :, 0].min(axis=0), xn[:, :, 0].max(axis=0)
         self.row_lo, self.row_hi = xn[:, :, 1].min(axis=1), xn[:, :, 1].max(axis=1)
         self.b_sensor = np.ascontiguousarray(self.B[M:M + H, M:M + W].reshape(-1, 3))
@@ -130,39 +144,74 @@ class CameraRenderer:
             cosi[i0:i1, j0:j1][ok] = -dn[ok] / self.bnorm[i0:i1, j0:j1][ok]
         return z, qid, S, Rr, cosi
 
-    def render_key(self, T_world_camera: np.ndarray):
-        """Keyframe on the extended grid: linear image (He, We) float32 after the point-spread, z-depth."""
-        z, qid, S, Rr, cosi = self.raster(T_world_camera)
-        H, W = z.shape
-        img = np.zeros(H * W, np.float32)
-        flat = qid.ravel()
-        order = np.argsort(flat, kind="stable")
-        counts = np.bincount(flat + 1, minlength=len(self.textures) + 1)
+    def shade(self, qid: np.ndarray, S: np.ndarray, Rr: np.ndarray, fp: np.ndarray) -> np.ndarray:
+        """Radiance of hits (flat arrays: quad id (-1 = none), s, r, footprint in metres),
+        trilinear mip-mapped at the footprint."""
+        out = np.zeros(qid.size, np.float32)
+        order = np.argsort(qid, kind="stable")
+        counts = np.bincount(qid + 1, minlength=len(self.textures) + 1)
         bounds = np.concatenate([[0], np.cumsum(counts)])
-        fp = (z * self.bnorm).ravel() / (self.f * np.sqrt(np.maximum(cosi.ravel(), 0.05)))
-        Sf, Rf = S.ravel(), Rr.ravel()
         for k in np.flatnonzero(counts[1:]):
             idx = order[bounds[k + 1]:bounds[k + 2]]
             tex = self.textures[k]
-            lev = np.log2(np.maximum(fp[idx] / tex.texel, 1.0))
             nl = self.nlev[k]
-            lev = np.minimum(lev, nl - 1)
+            lev = np.minimum(np.log2(np.maximum(fp[idx] / tex.texel, 1.0)), nl - 1)
             l0 = np.floor(lev).astype(np.int32)
             frac = (lev - l0).astype(np.float32)
             vals = np.empty(idx.size, np.float32)
             for L in np.unique(l0):
                 sel = np.flatnonzero(l0 == L)
-                s, r = Sf[idx[sel]], Rf[idx[sel]]
+                s, r = S[idx[sel]], Rr[idx[sel]]
                 v0 = sample_level(tex.radiance[L], tex.texel, int(L), s, r)
                 if L + 1 < nl:
                     v1 = sample_level(tex.radiance[L + 1], tex.texel, int(L) + 1, s, r)
                     v0 = v0 + frac[sel] * (v1 - v0)
                 vals[sel] = v0
-            img[idx] = vals
+            out[idx] = vals
+        return out
+
+    def render_key(self, T_world_camera: np.ndarray):
+        """Keyframe on the extended grid: linear image (He, We) float32 after the point-spread, z-depth.
+
+        Pixels on a depth or surface boundary (the hit quad changes to a neighbour) are
+        supersampled with 4 sub-pixel rays, so silhouettes are anti-aliased like textures.
+        """
+        z, qid, S, Rr, cosi = self.raster(T_world_camera)
+        H, W = z.shape
+        fp = (z * self.bnorm).ravel() / (self.f * np.sqrt(np.maximum(cosi.ravel(), 0.05)))
+        img = self.shade(qid.ravel(), S.ravel(), Rr.ravel(), fp)
+        if self.supersample:
+            edge = np.zeros((H, W), bool)
+            dx = qid[:, 1:] != qid[:, :-1]
+            dy = qid[1:, :] != qid[:-1, :]
+            edge[:, 1:] |= dx
+            edge[:, :-1] |= dx
+            edge[1:, :] |= dy
+            edge[:-1, :] |= dy
+            idx = np.flatnonzero(edge)
+            if idx.size:
+                img[idx] = self._supersample(T_world_camera, idx)
         img = img.reshape(H, W)
         if self.blur_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.blur_px, borderType=cv2.BORDER_REPLICATE)
         return img, z
+
+    def _supersample(self, T_world_camera: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """Mean radiance of 4 sub-pixel rays (offsets +-0.25 px) for extended-grid pixels ``idx``."""
+        R = T_world_camera[:3, :3]
+        c = T_world_camera[:3, 3]
+        B = self.B_sub[:, idx]  # (4, n, 3) camera-frame rays
+        d = B.reshape(-1, 3).astype(np.float64) @ R.T
+        norm = np.linalg.norm(d, axis=1)
+        d /= norm[:, None]
+        quads = self.scene.cull(c, d)
+        t, k, s, r = self.scene.cast(c, d, quads=quads)
+        cos = np.ones_like(t)
+        hit = k >= 0
+        cos[hit] = np.abs(np.einsum("ij,ij->i", d[hit], self.scene.N[k[hit]]))
+        fp = np.where(hit, t, 0.0) / (self.f * np.sqrt(np.maximum(cos, 0.05)))
+        vals = self.shade(k.astype(np.int64), s, r, fp)
+        return vals.reshape(4, -1).mean(axis=0)
 
     def from_key(self, key_img: np.ndarray, key_z: np.ndarray, T_key: np.ndarray, T_t: np.ndarray) -> np.ndarray:
         """Sensor image (H, W) at pose ``T_t`` warped from a keyframe rendered at ``T_key``.

@@ -4,7 +4,7 @@ Each quad gets two float32 images over its ``(s, r)`` rectangle with square texe
 of ``texel`` metres (row = r, column = s; texel centres at ``(i + 0.5) * texel``):
 
 * ``radiance`` - Lambertian albedo times the irradiance of the point lights
-  (``ambient + sum P max(0, n.l) / d^2``), baked once since lights are static;
+  (``ambient + sum P max(0, n.l) / (d^2 + 1.5 m^2)``), baked once since lights are static;
   what the event camera sees (arbitrary linear units);
 * ``nir`` - near-infrared reflectivity in [0, 1] (> 1 for retro-reflectors),
   what the LiDAR's return energy scales with.
@@ -71,7 +71,7 @@ def _irradiance(scene: Scene, q: Quad, S: np.ndarray, Rr: np.ndarray) -> np.ndar
         d = np.asarray(pos) - P
         dist2 = np.einsum("...j,...j->...", d, d)
         cos = np.einsum("...j,j->...", d, n) / np.sqrt(dist2)
-        E += power * np.maximum(cos, 0.0) / dist2
+        E += power * np.maximum(cos, 0.0) / (dist2 + 1.5)  # + 1.5 m^2: lamps are diffusers, not points
     return E
 
 
