@@ -31,7 +31,7 @@ import numpy as np
 from evlcal.service.errors import CalibrationError
 
 __all__ = ["read_extrinsic", "parse_extrinsic", "quaternion_to_matrix", "matrix_to_quaternion", "rpy_deg",
-           "extrinsic_to_dict", "NOMINAL"]
+           "extrinsic_to_dict", "rotation_exp", "rotation_log", "NOMINAL"]
 
 NOMINAL = "nominal"
 _ORTHO_TOL = 1e-3
@@ -90,6 +90,32 @@ def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
     q = np.asarray(q)
     q /= np.linalg.norm(q)
     return -q if q[0] < 0 else q
+
+
+def rotation_exp(w: np.ndarray) -> np.ndarray:
+    """3x3 rotation of a rotation vector ``w`` (rad), Rodrigues."""
+    w = np.asarray(w, np.float64)
+    th = float(np.linalg.norm(w))
+    Kx = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]], np.float64)
+    if th < 1e-12:
+        return np.eye(3) + Kx
+    return np.eye(3) + np.sin(th) / th * Kx + (1 - np.cos(th)) / th**2 * Kx @ Kx
+
+
+def rotation_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (rad) of a 3x3 rotation (inverse of :func:`rotation_exp`)."""
+    R = np.asarray(R, np.float64)
+    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    th = float(np.arccos(c))
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if th < 1e-9:
+        return 0.5 * v
+    if th > np.pi - 1e-6:  # near pi: axis from the symmetric part
+        ax = np.sqrt(np.maximum((np.diag(R) + 1.0) / 2.0, 0.0))
+        i = int(np.argmax(ax))
+        ax = (R[:, i] + np.eye(3)[:, i]) / np.sqrt(2.0 * (1.0 + R[i, i]))
+        return th * ax
+    return th / (2.0 * np.sin(th)) * v
 
 
 def rpy_deg(R: np.ndarray) -> np.ndarray:

@@ -20,31 +20,12 @@ import numpy as np
 
 from evlcal.service.errors import CalibrationError, EvlcalError
 
+from .extrinsic_io import rotation_exp as _exp
+from .extrinsic_io import rotation_log as _log
+
 __all__ = ["SCHEMA", "perturbed_starts", "deviation", "extrinsic_error", "run_trials", "summarise"]
 
 SCHEMA = "evlcal.robustness/1"
-
-
-def _exp(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    Kx = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]], np.float64)
-    if th < 1e-12:
-        return np.eye(3) + Kx
-    return np.eye(3) + np.sin(th) / th * Kx + (1 - np.cos(th)) / th**2 * Kx @ Kx
-
-
-def _log(R: np.ndarray) -> np.ndarray:
-    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    th = float(np.arccos(c))
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if th < 1e-9:
-        return 0.5 * v
-    if th > np.pi - 1e-6:  # near pi: axis from the symmetric part
-        ax = np.sqrt(np.maximum((np.diag(R) + 1.0) / 2.0, 0.0))
-        i = int(np.argmax(ax))
-        ax = (R[:, i] + np.eye(3)[:, i]) / np.sqrt(2.0 * (1.0 + R[i, i]))
-        return th * ax
-    return th / (2.0 * np.sin(th)) * v
 
 
 def perturbed_starts(center: np.ndarray, n: int, rot_deg: float, trans_m: float, seed: int = 0) -> np.ndarray:

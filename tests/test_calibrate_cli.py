@@ -196,3 +196,107 @@ def test_deviation_and_error_of_a_known_perturbation():
     np.testing.assert_allclose(deviation(T, C), [0, 0, 2.0, 0.01, 0.0, -0.03], atol=1e-9)
     e = extrinsic_error(T, C)
     assert e[0] == pytest.approx(2.0, abs=1e-9) and e[1] == pytest.approx(np.hypot(0.01, 0.03), abs=1e-12)
+
+
+# ----------------------------------------------------------------------------- end to end (simulator)
+
+@pytest.fixture(scope="module")
+def cli_run(sim_office_file, tmp_path_factory):
+    from calib_run import calibrated_run
+
+    return calibrated_run(sim_office_file, tmp_path_factory)
+
+
+@pytest.mark.e2e
+def test_calibrate_writes_every_field_and_exit_code_matches_status(cli_run):
+    doc = cli_run.doc
+    for key in RESULT_FIELDS:
+        assert key in doc, key
+    assert doc["status"] in ("ok", "ill_conditioned", "failed")
+    assert cli_run.rc == {"ok": 0, "ill_conditioned": 3, "failed": 4}[doc["status"]], (cli_run.rc, cli_run.err[-2000:])
+    T = np.asarray(doc["T_lidar_camera"])
+    assert T.shape == (4, 4)
+    np.testing.assert_allclose(T[:3, 3], doc["translation_m"], atol=1e-12)
+    # the quaternion is the matrix's rotation (checked through an independent rebuild)
+    w, x, y, z = doc["quaternion_wxyz"]
+    Rq = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                   [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                   [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    np.testing.assert_allclose(Rq, T[:3, :3], atol=1e-9)
+    cov = np.asarray(doc["covariance"])
+    assert cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) > 0)
+    np.testing.assert_allclose(doc["std_rotation_deg"], np.degrees(np.sqrt(np.diag(cov)[:3])), rtol=1e-9)
+    np.testing.assert_allclose(doc["std_translation_m"], np.sqrt(np.diag(cov)[3:]), rtol=1e-9)
+    assert doc["windows_used"] >= 5 and doc["edge_points"] >= 50 and doc["elapsed_s"] > 0
+    assert 0 < doc["ppre_px"] < 3 and (doc["ppre_holdout_px"] is None or 0 < doc["ppre_holdout_px"] < 3)
+    # the summary on stdout names the status, the translation and the held-out error
+    assert f"status: {doc['status']}" in cli_run.out
+    assert "held out" in cli_run.out and "weak directions" in cli_run.out
+    assert f"{T[0, 3]:+.4f}" in cli_run.out
+    # a progress bar went to stderr
+    assert "calibrate" in cli_run.err and "%" in cli_run.err
+
+
+@pytest.mark.e2e
+def test_calibrate_converges_near_the_truth(cli_run):
+    T = np.asarray(cli_run.doc["T_lidar_camera"])
+    e_start = extrinsic_error(cli_run.start, cli_run.truth)
+    assert e_start[0] == pytest.approx(2.0, abs=1e-6) and e_start[1] == pytest.approx(0.10, abs=1e-9)
+    e = extrinsic_error(T, cli_run.truth)
+    assert e[0] < 0.5 and e[1] < 0.05, e
+
+
+@pytest.mark.e2e
+def test_result_json_is_accepted_as_init(cli_run):
+    T = read_extrinsic(cli_run.result_path)
+    np.testing.assert_allclose(T, np.asarray(cli_run.doc["T_lidar_camera"]), atol=1e-9)
+
+
+@pytest.mark.e2e
+def test_robustness_runs_and_writes_its_files(sim_office_file, tmp_path, capsys):
+    import cv2
+
+    path, truth_path = sim_office_file
+    out = tmp_path / "rob"
+    rc = main(["robustness", str(path), "--trials", "2", "--rot-deg", "1", "--trans-m", "0.05", "--seed", "4",
+               "--truth", str(truth_path), "--out", str(out), "--quiet",
+               "--param", "max_windows=6", "--param", "max_rounds=1", "--param", "gates_px=[12]"])
+    printed = capsys.readouterr().out
+    doc = json.loads((out / "trials.json").read_text())
+    assert doc["schema"] == "evlcal.robustness/1" and len(doc["trials"]) == 2
+    from evlcal.clients.simulate import Truth
+
+    truth = Truth.load(truth_path).T_lidar_camera
+    for tr in doc["trials"]:
+        S = np.asarray(tr["start"])
+        # starts: 1 deg / 5 cm from the nominal (the default centre)
+        assert _angle_deg(NOMINAL[:3, :3].T @ S[:3, :3]) == pytest.approx(1.0, abs=1e-9)
+        assert np.linalg.norm(S[:3, 3]) == pytest.approx(0.05, abs=1e-12)
+        if tr["result"] is not None:
+            e = extrinsic_error(tr["result"], truth)
+            assert tr["error_deg"] == pytest.approx(e[0], abs=1e-9) and tr["error_m"] == pytest.approx(e[1], abs=1e-12)
+            assert tr["within_tolerance"] == (e[0] <= 0.2 and e[1] <= 0.02)
+    n_within = sum(1 for tr in doc["trials"] if tr.get("within_tolerance"))
+    assert doc["summary"]["within_tolerance"] == n_within
+    assert f"within 0.2 deg / 0.02 m of the truth: {n_within} of 2" in printed
+    assert "spread" in printed or doc["summary"]["with_result"] == 0
+    all_ok = n_within == 2
+    assert rc == (0 if all_ok else 4)
+    img = cv2.imread(str(out / "robustness.png"))
+    assert img is not None and img.shape[0] >= 500 and img.shape[1] >= 1000
+    # grey start dots and orange/red result dots are drawn
+    grey = np.all(img == (160, 160, 160), axis=2).sum()
+    coloured = (np.all(img == (0, 140, 255), axis=2) | np.all(img == (40, 40, 220), axis=2)).sum()
+    assert grey > 100 and coloured > 100
+
+
+def test_rotation_log_inverts_exp_up_to_pi():
+    from evlcal.clients.extrinsic_io import rotation_exp, rotation_log
+
+    rng = np.random.default_rng(2)
+    for th in (0.0, 1e-8, 0.3, 2.0, np.pi - 1e-4, np.pi - 1e-7):
+        a = rng.normal(size=3)
+        w = th * a / np.linalg.norm(a)
+        R = rotation_exp(w)
+        np.testing.assert_allclose(R, _rot_about(a, np.degrees(th)), atol=1e-12)
+        np.testing.assert_allclose(rotation_exp(rotation_log(R)), R, atol=1e-6)

@@ -99,8 +99,12 @@ def run(args) -> int:
         if args.report:
             raise CalibrationError("--report needs the engine's intermediate data (sharp images, poses); "
                                    "it cannot be used with --remote")
+        from evlcal.clients.extrinsic_io import rotation_log
         from evlcal.clients.remote import remote_calibrate
 
+        if "init" in params:  # the service takes the start as [rx, ry, rz, tx, ty, tz] (rad, m)
+            T0 = np.asarray(params.pop("init"), np.float64).reshape(4, 4)
+            params["initial"] = [float(v) for v in np.concatenate([rotation_log(T0[:3, :3]), T0[:3, 3]])]
         res = remote_calibrate(args, params, timeout=args.timeout, progress=not args.quiet)
         doc = res.result
         if not doc or "T_lidar_camera" not in doc:
