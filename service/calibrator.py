@@ -38,7 +38,8 @@ from .association import AssociationConfig, associate
 from .errors import CalibrationError, EvlcalError
 from .recording import Recording
 
-__all__ = ["CalibrateParams", "CalibrationResult", "calibrate", "nominal_extrinsic", "RESULT_SCHEMA"]
+__all__ = ["CalibrateParams", "CalibrationResult", "calibrate", "service_engine", "PARAMETERS", "nominal_extrinsic",
+           "RESULT_SCHEMA"]
 
 RESULT_SCHEMA = "evlcal.result/1"
 
@@ -75,6 +76,7 @@ class CalibrateParams:
     static_interval_ns: list | None = None
     motion_interval_ns: list | None = None
     window_spacing_ns: int = 50_000_000
+    window_duration_ns: int | None = None  # None: chosen from the event rate (event_window.plan_windows)
     max_windows: int = 60
     holdout_every: int = 5
     gates_px: tuple = (12.0, 6.0, 4.0, 3.0, 3.0)
@@ -106,8 +108,15 @@ class CalibrateParams:
         out = cls()
         for k, v in d.items():
             default = getattr(out, k)
+            if v is None:
+                setattr(out, k, None)
+                continue
+            if default is None and k == "window_duration_ns":
+                default = 0
             try:
-                if isinstance(default, bool):
+                if default is None:  # list-valued (init, intervals): checked where used
+                    v = list(np.asarray(v, np.float64).ravel()) if k == "init" else [int(x) for x in v]
+                elif isinstance(default, bool):
                     if not isinstance(v, bool):
                         raise TypeError
                 elif isinstance(default, int) and not isinstance(default, bool):
@@ -215,7 +224,11 @@ def _motion_stage(rec: Recording, cfg: CalibrateParams, t_static_end: int, progr
         # the rig moves after the static stage: from its end to the end of the recording
         # (windows where the camera is still fail contrast maximisation and are dropped)
         m0, m1 = int(t_static_end), int(rec.time_range()[1]) + 1
-    plan = plan_windows(rec, m0, m1, spacing_ns=cfg.window_spacing_ns)
+    if cfg.window_duration_ns:
+        plan = plan_windows(rec, m0, m1, mode="duration", duration_ns=int(cfg.window_duration_ns),
+                            spacing_ns=cfg.window_spacing_ns)
+    else:
+        plan = plan_windows(rec, m0, m1, spacing_ns=cfg.window_spacing_ns)
     wins = list(plan.windows)
     if len(wins) > cfg.max_windows:
         pick = np.unique(np.linspace(0, len(wins) - 1, cfg.max_windows).round().astype(int))
@@ -479,7 +492,8 @@ def _calibrate(recording: Recording, params, progress_fn) -> CalibrationResult:
         if c is not None and np.linalg.norm(c - X_start[:3, 3]) > 0.02:
             Xm = X_start.copy()
             Xm[:3, 3] = c
-            starts.append(("motion_translation", Xm))
+            # with no start given (the nominal's zero translation is only a guess) the pivot goes first
+            starts.insert(0 if cfg.init is None else len(starts), ("motion_translation", Xm))
             diag["motion_translation"] = {"pivot_lidar_m": c.tolist(),
                                           "moved_m": float(np.linalg.norm(c - X_start[:3, 3]))}
     tried = []
@@ -559,3 +573,49 @@ def _calibrate(recording: Recording, params, progress_fn) -> CalibrationResult:
     del depths, info
     return CalibrationResult(doc, X_out, cov, status, {"states": states, "edges": edges, "static": se,
                                                        "solution": sol, "X_start": X_start})
+
+
+# --------------------------------------------------------------------------- the service's engine
+
+def _engine_parameters() -> dict:
+    """Every :class:`CalibrateParams` field as a node parameter ``(type, default, help)``,
+    except those the node's common parameters already cover (init, intervals)."""
+    d = CalibrateParams()
+    out = {}
+    for name in CalibrateParams.__dataclass_fields__:
+        if name in ("init", "static_interval_ns", "motion_interval_ns"):
+            continue
+        v = getattr(d, name)
+        typ = list if isinstance(v, tuple) else (int if v is None else type(v))
+        out[name] = (typ, None, f"CalibrateParams.{name} (default {v!r})")
+    return out
+
+
+PARAMETERS = _engine_parameters()
+"""The engine's own calibrate parameters, beside the node's common ones (protocol.CALIBRATE_PARAMETERS)."""
+
+
+def service_engine(recording: Recording, params: dict, progress: ProgressFn) -> dict:
+    """The zenoh node's engine: the node's query parameters -> :func:`calibrate` -> result document.
+
+    ``t0_ns``/``t1_ns`` crop the buffered recording; ``initial`` [rx, ry, rz, tx, ty, tz]
+    (rotation vector rad, translation m) is the start ``T_lidar_camera``; ``max_iterations``
+    the outer rounds; ``window_ms`` a fixed event-window duration; the rest as
+    :class:`CalibrateParams`.
+    """
+    import gtsam
+
+    from .recording import CroppedRecording
+
+    p = {k: v for k, v in dict(params or {}).items() if v is not None}
+    t0, t1 = p.pop("t0_ns", None), p.pop("t1_ns", None)
+    if t0 is not None or t1 is not None:
+        recording = CroppedRecording(recording, t0, t1)
+    if "initial" in p:
+        v = np.asarray(p.pop("initial"), np.float64)
+        p["init"] = gtsam.Pose3(gtsam.Rot3.Expmap(v[:3]), v[3:]).matrix().tolist()
+    if "max_iterations" in p:
+        p["max_rounds"] = int(p.pop("max_iterations"))
+    if "window_ms" in p:
+        p["window_duration_ns"] = int(round(float(p.pop("window_ms")) * 1e6))
+    return calibrate(recording, p, progress).document

@@ -8,7 +8,7 @@ Key expressions (``<ns>`` = namespace, default ``evlcal``; ``<rig>`` = rig id), 
 ``<ns>/<rig>/lidar``        subscriber   wire scan packets
 ``<ns>/<rig>/camera_info``  subscriber   JSON ``evlcal.camera_info/1``
 ``<ns>/<rig>/calibrate``    queryable    start a job; replies ``evlcal.job/1`` at once
-``<ns>/<rig>/result``       queryable    ``evlcal.result/1`` by ``job`` id or latest
+``<ns>/<rig>/result``       queryable    ``evlcal.job_result/1`` by ``job`` id or latest
 ``<ns>/<rig>/status``       queryable    ``evlcal.status/1``
 ``<ns>/<rig>/reset``        queryable    clear the rig's buffers and counters
 ``<ns>/<rig>/history``      queryable    ``evlcal.history/1``: past jobs, newest first
@@ -42,7 +42,7 @@ from .errors import CalibrationError, EvlcalError, ServiceError
 from .io import wire
 from .protocol import (CALIBRATE_PARAMETERS, FINISHED_STATES, HISTORY_PARAMETERS, NO_PARAMETERS,
                        RESULT_PARAMETERS, check_rig_id, dumps, error_doc, job_doc, merge_parameters,
-                       parse_camera_info, parse_query, result_doc, schema)
+                       params_from_dataclass, parse_camera_info, parse_query, result_doc, schema)
 from .recording import Recording
 from .store import Store
 
@@ -59,16 +59,16 @@ _MAX_CAMERA_INFO = 1024 ** 2  # bytes of a camera_info document
 
 
 def default_engine(recording: Recording, params: dict, progress: Callable[[float, str], None]) -> dict:
-    """``evlcal.service.calibrator.calibrate`` when it exists, else a :class:`CalibrationError`."""
+    """``evlcal.service.calibrator.service_engine`` when it exists, else a :class:`CalibrationError`."""
     try:
-        from .calibrator import calibrate  # the estimation issue's engine
+        from .calibrator import service_engine  # the estimation issue's engine
     except ModuleNotFoundError as exc:
         if exc.name and exc.name.endswith("calibrator"):
             raise CalibrationError("calibration engine not built yet") from None
         raise
-    except ImportError as exc:  # module there but no calibrate()
+    except ImportError as exc:  # module there but no service_engine()
         raise CalibrationError(f"calibration engine not usable: {exc}") from None
-    return calibrate(recording, params, progress)
+    return service_engine(recording, params, progress)
 
 
 def rig_key_exprs(rigs: str) -> list[str]:
@@ -433,8 +433,10 @@ class ServiceNode:
         return result_doc(job)
 
     def calibrate_parameters(self) -> dict:
-        """The calibrate parameters: the common ones plus the engine's own ``PARAMETERS`` (an
-        attribute of the engine callable, or of ``evlcal.service.calibrator`` for the default)."""
+        """The calibrate parameters: the engine's own ``PARAMETERS`` (an attribute of the engine
+        callable, or of ``evlcal.service.calibrator`` for the default engine, else its
+        ``CalibrateParams`` fields); the common :data:`CALIBRATE_PARAMETERS` for an engine
+        that declares none."""
         extra = getattr(self.engine, "PARAMETERS", None)
         if extra is None and self.engine is default_engine:
             try:
@@ -442,10 +444,13 @@ class ServiceNode:
             except ImportError:
                 calibrator = None
             extra = getattr(calibrator, "PARAMETERS", None)
-        return merge_parameters(CALIBRATE_PARAMETERS, extra)
+            if extra is None and hasattr(calibrator, "CalibrateParams"):
+                return params_from_dataclass(calibrator.CalibrateParams)
+        return merge_parameters({}, extra) if extra is not None else dict(CALIBRATE_PARAMETERS)
 
     def _q_calibrate(self, rig: _Rig, payload, params: str) -> dict:
         p = parse_query(payload, params, self.calibrate_parameters())
+        p = {k: v for k, v in p.items() if v is not None}  # the engine applies its own defaults
         for j in self.store.active(rig.name):
             raise ServiceError(f"rig {rig.name!r} already has job {j['job_id']!r} {j['state']}; "
                                f"wait for it (query {self.key(rig.name, 'result')}?job={j['job_id']})")
@@ -505,6 +510,8 @@ class ServiceNode:
             result = self.engine(recording, dict(job["params"]), progress)
             if self._stop.is_set():
                 return  # close() has already recorded this job as failed
+            if not isinstance(result, dict) and callable(getattr(result, "to_dict", None)):
+                result = result.to_dict()  # e.g. the engine's CalibrationResult
             if not isinstance(result, dict):
                 raise CalibrationError(f"the engine returned {type(result).__name__}, not a result document")
             dumps(result)  # must be JSON (no NaN)

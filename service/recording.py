@@ -35,6 +35,7 @@ __all__ = [
     "RecordingReport",
     "Recording",
     "MemoryRecording",
+    "CroppedRecording",
 ]
 
 
@@ -465,3 +466,43 @@ class MemoryRecording(Recording):
     @property
     def all_points(self) -> LidarPoints:
         return self._points
+
+
+class CroppedRecording(Recording):
+    """A view of another recording restricted to ``[t0, t1)`` (events by index, scans
+    overlapping the interval; :meth:`points` masks per-point times as usual)."""
+
+    def __init__(self, base: Recording, t0: int | None = None, t1: int | None = None):
+        lo, hi = base.time_range()
+        self.t0 = lo if t0 is None else int(t0)
+        self.t1 = hi + 1 if t1 is None else int(t1)
+        if self.t1 <= self.t0:
+            raise RecordingError(f"time range [{self.t0}, {self.t1}) ns is empty")
+        self.base = base
+        self._i0 = base._event_index(self.t0)
+        self._i1 = base._event_index(self.t1)
+        self.event_count = max(0, self._i1 - self._i0)
+        rows = base.scan_table.overlapping(self.t0, self.t1)
+        bt = base.scan_table
+        self.scan_table = ScanTable(bt.start[rows], bt.stop[rows], np.maximum(bt.t_min[rows], self.t0),
+                                    np.minimum(bt.t_max[rows], self.t1 - 1), bt.stamp[rows])
+        self.camera, self.lidar, self.report = base.camera, base.lidar, base.report
+        self.source = f"{base.source} [{self.t0}, {self.t1}) ns"
+
+    @property
+    def point_count(self) -> int:
+        return int(np.sum(self.scan_table.stop - self.scan_table.start))
+
+    def _event_index(self, t: int) -> int:
+        return int(np.clip(self.base._event_index(t), self._i0, self._i1)) - self._i0
+
+    def _read_events(self, i0: int, i1: int) -> EventArray:
+        return self.base._read_events(i0 + self._i0, i1 + self._i0)
+
+    def _read_points(self, i0: int, i1: int) -> LidarPoints:
+        return self.base._read_points(i0, i1)
+
+    def points(self, t0: int | None = None, t1: int | None = None) -> LidarPoints:
+        t0 = self.t0 if t0 is None else max(int(t0), self.t0)
+        t1 = self.t1 if t1 is None else min(int(t1), self.t1)
+        return super().points(t0, t1)

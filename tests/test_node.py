@@ -245,6 +245,33 @@ def test_query_parameters_are_validated(sessions, ns):
                                   "bad_query_result": 1}
 
 
+def test_default_engine_parameters_are_the_calibrators(sessions, ns):
+    srv, cli = sessions
+    from evlcal.service import calibrator
+    from evlcal.service.protocol import params_from_dataclass
+
+    fields = set(calibrator.CalibrateParams.__dataclass_fields__)
+    derived = params_from_dataclass(calibrator.CalibrateParams)
+    assert set(derived) == fields and derived["max_windows"].type is int and derived["joint"].type is bool
+    assert derived["sigma_px"].type is float and derived["init"].type is list and derived["gates_px"].type is list
+    with ServiceNode(srv, namespace=ns) as node:  # the default engine
+        spec = node.calibrate_parameters()
+        declared = getattr(calibrator, "PARAMETERS", None)
+        assert set(spec) == (set(declared) if declared is not None else fields)
+        assert set(spec) <= fields  # nothing the engine would refuse
+        assert spec["max_windows"].type is int
+        rig = Rig(cli, "r", namespace=ns)
+        rig.wait_for_service()
+        with pytest.raises(ServiceError, match="parameter 'max_windows' must be an integer, got 'lots'"):
+            rig.start_calibration(max_windows="lots")
+        with pytest.raises(ServiceError, match="unknown parameter 'window_ms'.*max_windows"):
+            rig.start_calibration(window_ms=5.0)
+        # accepted parameters reach the engine, which fails honestly on an empty buffer
+        with pytest.raises(CalibrationError, match="rig 'r' job .*: .+"):
+            rig.calibrate(progress=False, max_windows=4)
+        assert rig.result().envelope["params"] == {"max_windows": 4}
+
+
 def test_reset_clears_buffers_and_counters(sessions, ns):
     srv, cli = sessions
     rec = make_recording(seed=10, seconds=0.2, rate=50_000)
@@ -338,7 +365,7 @@ def test_engine_failures_end_jobs_as_failed(sessions, ns, monkeypatch):
             rig.calibrate(progress=False)
         assert rig.result().state == "failed"
     fake = types.ModuleType("evlcal.service.calibrator")
-    fake.calibrate = lambda recording, params, progress: {"source": recording.source, "n": recording.event_count,
+    fake.service_engine = lambda recording, params, progress: {"source": recording.source, "n": recording.event_count,
                                                           "sigma": params["sigma_px"]}
     fake.PARAMETERS = {"sigma_px": (float, 1.5, "pixel noise")}  # an engine's own parameter
     monkeypatch.setitem(sys.modules, "evlcal.service.calibrator", fake)
