@@ -154,9 +154,9 @@ class VirtualImageModel:
     def to_dict(self) -> dict:
         d = {"kind": self.kind, "width": self.width, "height": self.height, "R": self.R.tolist()}
         if self.kind == "pinhole":
-            d.update(f=self.f, cx=self.cx, cy=self.cy)
+            d.update(f=float(self.f), cx=float(self.cx), cy=float(self.cy))
         else:
-            d.update(az0=self.az0, el0=self.el0, res_az=self.res_az, res_el=self.res_el)
+            d.update(az0=float(self.az0), el0=float(self.el0), res_az=float(self.res_az), res_el=float(self.res_el))
         d["resolution_deg"] = [float(np.rad2deg(r)) for r in self.resolution_rad]
         return d
 
@@ -633,7 +633,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     model (or pass ``model``).  ``depth_canny`` (low, high) in 8-bit log-depth Sobel units
     defaults to the values a relative step of ``depth_edge_ratio`` produces;
     ``reflectivity_canny`` in 8-bit reflectivity Sobel units.  ``spacing_m`` the
-    thinning voxel (default: the footprint of one pixel at the median edge range).
+    thinning voxel (default: the finer pixel side at the median edge range).
     """
     import time
 
@@ -887,7 +887,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     else:
         direction, linearity = np.empty((0, 3)), np.empty(0)
     if spacing_m is None:
-        spacing_m = float(pix_rad * np.median(rng_e)) if rng_e.size else 0.02
+        spacing_m = float(min(model.resolution_rad) * np.median(rng_e)) if rng_e.size else 0.02
     if spacing_m <= 0:
         raise EdgeError(f"spacing_m must be positive, got {spacing_m}")
     sel = _thin(pos, spacing_m)
@@ -913,7 +913,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
 
 def render_edge_images(result: EdgeResult, min_size: int = 800) -> dict[str, np.ndarray]:
     """BGR uint8 images: ``"depth"`` (turbo colour map of log depth, black = no data),
-    ``"reflectivity"`` (grey), ``"edges"`` (purple depth edges, blue reflectivity edges
+    ``"reflectivity"`` (grey, stretched between its 1st and 99th percentiles), ``"edges"`` (purple depth edges, blue reflectivity edges
     over the dimmed reflectivity image, as in the paper's Fig. 8c).  Images smaller than
     ``min_size`` pixels are enlarged by an integer factor (nearest neighbour)."""
     d = result.depth
@@ -927,7 +927,11 @@ def render_edge_images(result: EdgeResult, min_size: int = 800) -> dict[str, np.
     depth = cv2.applyColorMap(255 - g, cv2.COLORMAP_TURBO)
     depth[~valid] = 0
     r8 = np.clip(result.reflectivity, 0, 255).astype(np.uint8)
-    refl = cv2.cvtColor(r8, cv2.COLOR_GRAY2BGR)
+    rv = result.reflectivity[valid]
+    r_lo, r_hi = np.percentile(rv, [1, 99]) if rv.size else (0.0, 255.0)
+    shown = np.clip((result.reflectivity - r_lo) / max(r_hi - r_lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+    shown[~valid] = 0
+    refl = cv2.cvtColor(shown, cv2.COLOR_GRAY2BGR)      # contrast-stretched for display
     edges = cv2.cvtColor((r8 * 0.35).astype(np.uint8), cv2.COLOR_GRAY2BGR)
     edges[result.reflectivity_edges] = _BLUE
     edges[result.depth_edges] = _PURPLE

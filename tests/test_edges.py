@@ -331,7 +331,7 @@ def _sim_scores(sim, res, div):
 # Regression floors measured on 2026-12-13 (seed 0, 1 s static stage = 240 k / 328 k points).
 # The targets are 90 % precision / 70 % coverage; they are NOT met at 1 s:
 # avia office 0.80 / 0.59, lab 0.82 / 0.67 (with a 3 s static stage 0.86 / 0.73 and
-# 0.85 / 0.80); spinning32 0.44-0.46 / 0.12-0.13 - its 1.46 deg ring spacing places an
+# 0.85 / 0.80); spinning32 0.41 / 0.16-0.18 - its 1.46 deg ring spacing places an
 # edge between rings only to +-0.73 deg (2-7 cm at 2-6 m) and samples vertical edges
 # once per ring, so the 2 cm discs cover little of their length.
 _FLOORS = {"avia": (0.75, 0.55), "spinning32": (0.40, 0.09)}
