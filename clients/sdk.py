@@ -55,7 +55,7 @@ class Result:
 
     @classmethod
     def from_envelope(cls, doc: dict) -> "Result":
-        check_schema(doc, "result")
+        check_schema(doc, "job_result")
         return cls(doc["job_id"], doc["rig"], doc["state"], doc.get("result"), doc.get("error"), doc)
 
 

@@ -19,7 +19,7 @@ from .recording import LidarInfo
 
 __all__ = [
     "SCHEMA_VERSION", "schema", "Param", "CALIBRATE_PARAMETERS", "RESULT_PARAMETERS", "HISTORY_PARAMETERS",
-    "NO_PARAMETERS", "merge_parameters", "JOB_STATES", "FINISHED_STATES", "validate_params", "parse_query", "error_doc",
+    "NO_PARAMETERS", "merge_parameters", "params_from_dataclass", "JOB_STATES", "FINISHED_STATES", "validate_params", "parse_query", "error_doc",
     "job_doc", "result_doc", "dumps", "loads", "parse_camera_info", "camera_info_doc", "RIG_ID_RE",
     "check_rig_id", "check_schema",
 ]
@@ -98,6 +98,8 @@ def _pose6(v):
     return None
 
 
+# used when the engine declares no parameters of its own (PARAMETERS, or the default engine's
+# CalibrateParams); a parameter that is not given is not passed to the engine
 CALIBRATE_PARAMETERS: dict[str, Param] = {
     "t0_ns": Param(int, None, "first timestamp to use (ns); default: the oldest buffered"),
     "t1_ns": Param(int, None, "end of the time range (ns, exclusive); default: the newest buffered"),
@@ -117,9 +119,23 @@ NO_PARAMETERS: dict[str, Param] = {}
 _TYPE_NAMES = {int: "an integer", float: "a number", bool: "a boolean", str: "a string", list: "a list"}
 
 
+def params_from_dataclass(cls) -> dict[str, Param]:
+    """Parameters named and typed after a dataclass's fields and defaults (the engine's
+    ``CalibrateParams``): bool/int/float/str as they are, tuples and None defaults as lists.
+    Defaults are left to the engine (``None`` here: a parameter not given is not passed)."""
+    import dataclasses
+
+    out = {}
+    for f in dataclasses.fields(cls):
+        d = f.default if f.default is not dataclasses.MISSING else None
+        t = next((k for k in (bool, int, float, str) if type(d) is k), list)
+        out[f.name] = Param(t, None, f"default {list(d) if isinstance(d, tuple) else d!r} (engine)")
+    return out
+
+
 def merge_parameters(base: dict[str, Param], extra) -> dict[str, Param]:
-    """``base`` plus an engine's own parameters: a dict of name -> :class:`Param` or
-    ``(type, default, help)`` tuples (so an engine module need not import this one)."""
+    """``base`` plus (or overridden by) an engine's parameters: a dict of name -> :class:`Param`
+    or ``(type, default, help)`` tuples (so an engine module need not import this one)."""
     out = dict(base)
     if not extra:
         return out
@@ -236,8 +252,9 @@ def job_doc(job: dict) -> dict:
 
 
 def result_doc(job: dict) -> dict:
-    """``evlcal.result/1``: the envelope around the engine's result document."""
-    return {"schema": schema("result"), "job_id": job.get("job_id"), "rig": job.get("rig"),
+    """``evlcal.job_result/1``: a job and, once done, the engine's result document in ``result``
+    (which carries its own ``schema``, ``evlcal.result/1`` for the calibration engine)."""
+    return {"schema": schema("job_result"), "job_id": job.get("job_id"), "rig": job.get("rig"),
             "state": job.get("state"), "params": job.get("params"), "created": job.get("created"),
             "finished": job.get("finished"), "error": job.get("error"), "result": job.get("result")}
 

@@ -12,6 +12,7 @@ import textwrap
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -184,36 +185,38 @@ def test_calibrate_via_an_in_process_service_equals_the_offline_engine():
     assert stats["events"] == rec.event_count == res.result["events"]
 
 
-@pytest.mark.e2e  # fast today; runs the real engine once it exists (service/calibrator.py)
-def test_simulated_recording_served_calibration_equals_offline():
-    """A simulator recording through an in-process service: it arrives intact (checksums), and the
-    default engine run by the service gives what the same engine gives offline on the same data -
-    today both end in the same honest 'not built yet' failure; with the engine, the same result."""
+QUICK = {"max_windows": 8, "max_rounds": 2, "starts": 1}  # a short run of the real engine
+
+
+@pytest.mark.e2e
+def test_simulated_recording_served_calibration_equals_offline(sim_office):
+    """The shared simulator recording through an in-process service: it arrives intact
+    (checksums), and the calibration served equals the engine's offline result on the same data."""
     from evlcal.clients.remote import calibrate_via_service
-    from evlcal.clients.simulate import simulate
-    from evlcal.service.errors import CalibrationError
-    from evlcal.service.node import default_engine
-    from evlcal.service.protocol import CALIBRATE_PARAMETERS, validate_params
+    from evlcal.service.calibrator import calibrate
     from zenoh_helpers import digest_engine
 
-    rec = simulate(scene="office", seed=3, static_s=0.3, motion_s=0.3, lidar="avia").recording
-    res, _ = calibrate_via_service(rec, engine=digest_engine, progress=False, timeout=60)
-    assert res.result == digest_engine(rec, res.result["params"], lambda f, m: None)
-    params = validate_params({"seed": 0}, CALIBRATE_PARAMETERS)
+    rec = sim_office.recording
+    res, stats = calibrate_via_service(rec, engine=digest_engine, progress=False, timeout=60)
+    assert res.result == digest_engine(rec, {}, lambda f, m: None) and stats["events"] == rec.event_count
+    from evlcal.service.errors import CalibrationError
+
     try:
-        offline, offline_err = default_engine(rec, dict(params), lambda f, m: None), None
+        offline, offline_err = calibrate(rec, dict(QUICK), lambda f, m: None).to_dict(), None
     except CalibrationError as exc:
         offline, offline_err = None, str(exc)
     try:
-        served, _ = calibrate_via_service(rec, {"seed": 0}, progress=False, timeout=600)
-        served_doc, served_err = served.result, None
+        served, _ = calibrate_via_service(rec, QUICK, progress=False, timeout=600)  # the default engine
+        doc, served_err = served.result, None
     except CalibrationError as exc:
-        served_doc, served_err = None, str(exc)
-    if offline_err is not None:
-        assert served_err is not None and served_err.endswith(offline_err), (served_err, offline_err)
-    else:
-        assert served_err is None and "T_lidar_camera" in offline
-        assert served_doc["T_lidar_camera"] == pytest.approx(offline["T_lidar_camera"], abs=1e-9)
+        doc, served_err = None, str(exc)
+    if offline_err is not None:  # the engine refuses this data: the service says exactly the same
+        assert served_err is not None and served_err.endswith(": " + offline_err), (served_err, offline_err)
+        return
+    assert served_err is None, served_err
+    assert doc["schema"] == "evlcal.result/1" and doc["status"] == offline["status"]
+    np.testing.assert_allclose(doc["T_lidar_camera"], offline["T_lidar_camera"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(doc["covariance"], offline["covariance"], rtol=1e-6, atol=1e-15)
 
 
 def test_cli_reports_bad_input_in_one_line(tmp_path):
