@@ -226,6 +226,15 @@ def test_cli_reports_bad_input_in_one_line(tmp_path):
     r = subprocess.run(EVLCAL + ["serve", "--rigs", "a/b"], capture_output=True, text=True, timeout=60,
                        env=_env(), cwd=tmp_path)
     assert r.returncode == 2 and "--rigs pattern 'a/b'" in r.stderr and r.stderr.count("\n") == 1
+    # replay waits for a service and says so in one line when there is none
+    rec_path = tmp_path / "r.h5"
+    write_native(rec_path, make_recording(seed=23, seconds=0.05, rate=1000))
+    cfg = tmp_path / "c.json5"
+    cfg.write_text('{ mode: "peer", scouting: { multicast: { enabled: false } } }')
+    r = subprocess.run(EVLCAL + ["replay", str(rec_path), "--rig", "nobody", "--wait", "0.5", "--config", str(cfg)],
+                       capture_output=True, text=True, timeout=60, env=_env())
+    assert r.returncode == 2 and "no evlcal service answered evlcal/nobody/status" in r.stderr
+    assert r.stderr.count("\n") == 1
 
 
 def _router_config(tmp: Path, endpoint: str) -> Path:

@@ -18,6 +18,8 @@ def run(args) -> int:
     try:
         rig = Rig(session, args.rig, namespace=args.namespace)
         try:
+            if args.wait > 0:  # data sent before zenoh routes the service's subscription is lost
+                rig.wait_for_service(args.wait)
             stats = replay(rec, rig, rate=rate, window_ms=args.window_ms, progress=not args.quiet)
         finally:
             rig.close()
@@ -35,6 +37,8 @@ def register(sub) -> None:
     p.add_argument("--rig", required=True, help="rig id to stream as")
     p.add_argument("--rate", default="1.0", help="speed relative to the data clock, or 'max' (default 1.0)")
     p.add_argument("--window-ms", type=float, default=20.0, help="data time per event packet (ms)")
+    p.add_argument("--wait", type=float, default=10.0,
+                   help="seconds to wait for a service subscribed to the rig (0: send at once, to anyone)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_zenoh_args(p)
     p.set_defaults(func=run)
