@@ -530,3 +530,22 @@ def test_store_round_trip_and_recovery(tmp_path):
             s.update("j1", colour="red")
     finally:
         s.close()
+
+
+def test_zenoh_config_files_and_overrides(tmp_path):
+    from evlcal.clients.zenoh_config import make_config
+
+    good = tmp_path / "z.json5"
+    good.write_text('// comment\n{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7447"] } }\n')
+    cfg = make_config(good, listen=["tcp/127.0.0.1:0"])
+    assert '"client"' in cfg.get_json("mode") and "7447" in cfg.get_json("connect/endpoints")
+    assert "127.0.0.1:0" in cfg.get_json("listen/endpoints")
+    assert '"peer"' in make_config(good, mode="peer").get_json("mode")
+    with pytest.raises(ServiceError, match="no such file"):
+        make_config(tmp_path / "missing.json5")
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    with pytest.raises(ServiceError, match="bad.json5"):
+        make_config(bad)
+    with pytest.raises(ServiceError, match="zenoh mode 'boss'"):
+        make_config(None, mode="boss")
