@@ -48,12 +48,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from .errors import EdgeError
 from .recording import LidarInfo
+
+if TYPE_CHECKING:
+    from .static_stage import StaticCloud, StaticInterval
 
 __all__ = [
     "DEPTH_EDGE",
@@ -1009,8 +1013,8 @@ def read_edge_ply(path: str | Path) -> EdgeCloud:
 class StaticEdges:
     """The static stage end to end: the interval used, the static cloud P_s and the edges."""
 
-    interval: "StaticInterval"
-    cloud: "StaticCloud"
+    interval: StaticInterval
+    cloud: StaticCloud
     result: EdgeResult
 
     def summary(self) -> dict:

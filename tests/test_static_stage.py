@@ -114,7 +114,6 @@ def test_bad_parameters_name_the_value(avia_scene):
 
 
 def test_scan_disagreement_is_zero_for_the_same_scene_and_large_after_a_turn():
-    rng = np.random.default_rng(0)
     sc = make_scene("avia", static_s=0.3, motion_s=0.0, seed=6, moving_rate_hz=0.0)
     p = sc.recording.all_points
     a = p.xyz[p.scan == 0]
@@ -124,7 +123,6 @@ def test_scan_disagreement_is_zero_for_the_same_scene_and_large_after_a_turn():
     b_turned = b @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
     assert scan_disagreement(a, b_turned) > 0.2
     assert np.isnan(scan_disagreement(a[:5], b[:5]))
-    assert rng is not None
 
 
 def test_accumulate_keeps_exactly_the_interval_points(avia_scene):
