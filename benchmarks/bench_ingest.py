@@ -99,6 +99,28 @@ def run_once(rig: Rig, ev: EventArray, scans, packet_ms: float) -> dict:
             "realtime_factor": round(data_s / t_done, 2)}
 
 
+def codec_speed(ev: EventArray, scans, packet_events: int = 120_000, repeats: int = 20) -> dict:
+    """Encode / decode rates of the wire codec alone (one core, no zenoh)."""
+    from evlcal.service.io import wire
+
+    chunk = ev[:packet_events]
+    t = time.perf_counter()
+    for _ in range(repeats):
+        data = wire.encode_events(chunk, 346, 260)
+    enc = repeats * len(chunk) / (time.perf_counter() - t)
+    t = time.perf_counter()
+    for _ in range(repeats):
+        wire.decode(data)
+    dec = repeats * len(chunk) / (time.perf_counter() - t)
+    sdata = wire.encode_scan(scans[0])
+    t = time.perf_counter()
+    for _ in range(repeats):
+        wire.decode(sdata)
+    sdec = repeats * len(scans[0]) / (time.perf_counter() - t)
+    return {"mode": "codec", "packet_events": packet_events, "encode_events_per_s": round(enc),
+            "decode_events_per_s": round(dec), "decode_points_per_s": round(sdec)}
+
+
 def busy_engine(recording, params, progress):
     """Worst-case engine for --busy: pure Python (holds the GIL) for ``max_iterations`` seconds."""
     t_end = time.monotonic() + float(params.get("max_iterations") or 30)
@@ -158,6 +180,8 @@ def main() -> int:
     args = ap.parse_args()
     load = os.getloadavg()[0]
     ev, scans = make_data(args.seconds)
+    codec = codec_speed(ev, scans)
+    print(json.dumps(codec), flush=True)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     tmp = Path(tempfile.mkdtemp(prefix="evlcal-bench-"))
@@ -233,6 +257,9 @@ def main() -> int:
                          f"max {latency['max_ms']} ms; sender at most {latency['max_behind_real_time_ms']} ms "
                          f"behind real time; rejected {latency['rejected'] or 'none'}. (The issue's window -> "
                          f"estimate latency needs the online engine, not built yet.)")
+        lines.append(f"\nWire codec alone (one core, 120 k-event packets, checks included): encode "
+                     f"{codec['encode_events_per_s'] / 1e6:.0f} M events/s, decode {codec['decode_events_per_s'] / 1e6:.0f} "
+                     f"M events/s, scan decode {codec['decode_points_per_s'] / 1e6:.0f} M points/s.")
         with open(ROOT / "benchmarks" / "RESULTS.md", "a") as f:
             f.write("\n".join(lines) + "\n")
     return 0
