@@ -125,7 +125,7 @@ def payload_size(kind: int, count: int, time_offsets: bool) -> int:
 def _time_column(t: np.ndarray, time_offsets: bool | None) -> tuple[bytes | np.ndarray, int, int]:
     """Return (column, flags, t_base)."""
     if not t.size:
-        return t.astype("<i8"), 0, 0
+        return t, 0, 0
     t0, t1 = int(t.min()), int(t.max())
     if time_offsets is None:
         time_offsets = (t1 - t0) <= _U32_MAX
@@ -133,8 +133,8 @@ def _time_column(t: np.ndarray, time_offsets: bool | None) -> tuple[bytes | np.n
         if t1 - t0 > _U32_MAX:
             raise WireError(f"time span {t1 - t0} ns exceeds uint32 offsets (max {_U32_MAX} ns); "
                             f"send absolute times or smaller packets")
-        return (t - t0).astype("<u4"), FLAG_TIME_OFFSETS, t0
-    return t.astype("<i8", copy=False), 0, t0
+        return t - t0, FLAG_TIME_OFFSETS, t0  # written as uint32 by the caller
+    return t, 0, t0
 
 
 def encode_events(events: EventArray, width: int, height: int, *, seq: int = 0,
@@ -152,10 +152,21 @@ def encode_events(events: EventArray, width: int, height: int, *, seq: int = 0,
         raise WireError("events must be sorted by time to be sent")
     tcol, flags, t_base = _time_column(events.t, time_offsets)
     size = payload_size(KIND_EVENTS, n, bool(flags))
-    header = _HEADER.pack(MAGIC, VERSION, KIND_EVENTS, flags, HEADER_SIZE, int(width), int(height), 0,
-                          n, size, int(seq), t_base, int(events.t[0]) if n else 0, 0, 0, 0, 0)
-    return b"".join([header, np.ascontiguousarray(tcol).tobytes(), events.x.astype("<u2", copy=False).tobytes(),
-                     events.y.astype("<u2", copy=False).tobytes(), events.p.astype("i1", copy=False).tobytes()])
+    buf = bytearray(HEADER_SIZE + size)  # columns are written once, straight into the packet
+    _HEADER.pack_into(buf, 0, MAGIC, VERSION, KIND_EVENTS, flags, HEADER_SIZE, int(width), int(height), 0,
+                      n, size, int(seq), t_base, int(events.t[0]) if n else 0, 0, 0, 0, 0)
+    off = _put(buf, HEADER_SIZE, tcol, "<u4" if flags else "<i8")
+    off = _put(buf, off, events.x, "<u2")
+    off = _put(buf, off, events.y, "<u2")
+    _put(buf, off, events.p, "i1")
+    return bytes(buf)
+
+
+def _put(buf: bytearray, off: int, col: np.ndarray, dtype) -> int:
+    """Copy ``col`` into ``buf`` at ``off`` as ``dtype``; the offset after it."""
+    view = np.frombuffer(buf, dtype, col.size, off)
+    view[...] = col.reshape(-1)
+    return off + view.nbytes
 
 
 def encode_scan(points: LidarPoints, *, scan_id: int = 0, stamp: int | None = None, seq: int = 0,
@@ -169,11 +180,13 @@ def encode_scan(points: LidarPoints, *, scan_id: int = 0, stamp: int | None = No
     if stamp is None:
         stamp = int(points.t.max()) if n else 0
     size = payload_size(KIND_SCAN, n, bool(flags))
-    header = _HEADER.pack(MAGIC, VERSION, KIND_SCAN, flags, HEADER_SIZE, 0, 0, 0, n, size, int(seq), t_base,
-                          int(stamp), int(scan_id), 0, 0, 0)
-    return b"".join([header, np.ascontiguousarray(tcol).tobytes(),
-                     np.ascontiguousarray(points.xyz, dtype="<f4").tobytes(),
-                     points.reflectivity.astype("<f4", copy=False).tobytes()])
+    buf = bytearray(HEADER_SIZE + size)
+    _HEADER.pack_into(buf, 0, MAGIC, VERSION, KIND_SCAN, flags, HEADER_SIZE, 0, 0, 0, n, size, int(seq), t_base,
+                      int(stamp), int(scan_id), 0, 0, 0)
+    off = _put(buf, HEADER_SIZE, tcol, "<u4" if flags else "<i8")
+    off = _put(buf, off, points.xyz, "<f4")
+    _put(buf, off, points.reflectivity, "<f4")
+    return bytes(buf)
 
 
 # ---------------------------------------------------------------------------------------------
