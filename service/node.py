@@ -491,6 +491,7 @@ class ServiceNode:
         rig = self.rig(rig_name)
         job = self.store.get(job_id)
         self.store.update(job_id, state="running", started=time.time(), message="started")
+        log.info("rig %s: job %s started (%s)", rig_name, job_id, job["params"])
         self._publish_job(job_id)
         last = [0.0]
 
@@ -525,9 +526,11 @@ class ServiceNode:
         except Exception as exc:
             if self._stop.is_set():
                 return
-            log.exception("job %s failed", job_id)
+            log.exception("job %s: engine error", job_id)
             self.store.update(job_id, state="failed", finished=time.time(), message="failed",
                               error=f"internal error: {type(exc).__name__}: {exc}")
+        end = self.store.get(job_id)
+        log.info("rig %s: job %s %s%s", rig_name, job_id, end["state"], f": {end['error']}" if end["error"] else "")
         self._publish_job(job_id)
 
     # ---- online estimates --------------------------------------------------------------------

@@ -33,6 +33,10 @@ def run(args) -> int:
     # calibration jobs run in threads of this process: a short GIL switch interval keeps the
     # ingest threads and queryables responsive while a job computes (measured: bench_ingest --busy)
     sys.setswitchinterval(args.switch_interval_ms / 1000.0)
+    import logging
+
+    logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     limits = BufferLimits(max_seconds=args.buffer_seconds, max_bytes=int(args.buffer_mb * 1024 ** 2))
     cfg = config_from_args(args)
     stop = threading.Event()
@@ -72,6 +76,8 @@ def register(sub) -> None:
     p.add_argument("--jobs", type=int, default=1, help="calibrations run at once")
     p.add_argument("--switch-interval-ms", type=float, default=1.0,
                    help="Python GIL switch interval of the service process (default 1 ms; Python's is 5)")
+    p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"),
+                   help="log to stderr from this level (info: every rejected packet, job start and end)")
     p.add_argument("--engine", metavar="MODULE:FUNCTION",
                    help="calibration engine (default: evlcal.service.calibrator.calibrate)")
     p.set_defaults(func=run)
