@@ -23,8 +23,9 @@ def add_params_args(p: argparse.ArgumentParser) -> None:
                    help="one calibration parameter, e.g. max_windows=30 (repeatable; overrides --params)")
 
 
-def params_from_args(args) -> dict:
-    """The parameter dict of ``args.params`` and ``args.param`` (validated by CalibrateParams)."""
+def params_from_args(args, *, validate: bool = True) -> dict:
+    """The parameter dict of ``args.params`` and ``args.param``, checked against CalibrateParams
+    unless ``validate`` is False (a remote service checks its own parameters)."""
     from evlcal.service.calibrator import CalibrateParams
 
     out: dict = {}
@@ -49,5 +50,6 @@ def params_from_args(args) -> dict:
         except json.JSONDecodeError:
             value = text
         out[key] = value
-    CalibrateParams.from_dict(out)  # check names and types now, before any work
+    if validate:
+        CalibrateParams.from_dict(out)  # check names and types now, before any work
     return out

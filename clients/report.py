@@ -403,7 +403,7 @@ def robustness_figure(start_dev: np.ndarray, result_dev: np.ndarray, *, truth_de
     for j in range(6):
         r, c = divmod(j, 3)
         bx0, by0 = 20 + c * pw, top_pad + r * ph
-        x0, x1, y1, y0 = bx0 + 62, bx0 + pw - 12, by0 + 26, by0 + ph - 30  # y0 bottom
+        x0, x1, y1, y0 = bx0 + 62, bx0 + pw - 30, by0 + 26, by0 + ph - 30  # y0 bottom
         vals = np.concatenate([start_dev[:, j], result_dev[:, j]] + ([[truth_dev[j]]] if truth_dev is not None else []))
         vals = vals[np.isfinite(vals)]
         lim = float(np.abs(vals).max()) * 1.1 if vals.size else 1.0
@@ -418,7 +418,9 @@ def robustness_figure(start_dev: np.ndarray, result_dev: np.ndarray, *, truth_de
         for yv in np.arange(-np.floor(lim / step) * step, lim + 1e-12, step):
             y = Y(yv)
             cv2.line(img, (x0 - 4, y), (x0, y), _INK, 1)
-            _text(img, f"{yv:.3g}", (bx0, y + 4), 0.38)
+            lab = f"{yv:.3g}" if abs(yv) > 1e-12 * lim else "0"
+            (tw, _), _ = cv2.getTextSize(lab, _FONT, 0.38, 1)
+            _text(img, lab, (x0 - 7 - tw, y + 4), 0.38)
         if truth_dev is not None and np.isfinite(truth_dev[j]):
             yt = Y(float(truth_dev[j]))
             for xs in range(x0, x1, 10):

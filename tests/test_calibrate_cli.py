@@ -300,3 +300,69 @@ def test_rotation_log_inverts_exp_up_to_pi():
         R = rotation_exp(w)
         np.testing.assert_allclose(R, _rot_about(a, np.degrees(th)), atol=1e-12)
         np.testing.assert_allclose(rotation_exp(rotation_log(R)), R, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- --remote (a fake engine)
+
+def test_remote_calibrate_writes_the_service_result(tmp_path, capsys):
+    import uuid
+
+    from zenoh_helpers import free_port
+    import zenoh
+
+    from evlcal.clients.extrinsic_io import rotation_exp
+    from evlcal.clients.zenoh_config import loopback_config
+    from evlcal.service.node import ServiceNode
+
+    seen = {}
+
+    def engine(recording, params, progress):
+        seen.update(params)
+        progress(0.5, "half way")
+        v = np.asarray(params["initial"], float)
+        T = np.eye(4)
+        T[:3, :3] = rotation_exp(v[:3])
+        T[:3, 3] = v[3:]
+        return {"schema": "evlcal.result/1", "T_lidar_camera": T.tolist(), "quaternion_wxyz": [1, 0, 0, 0],
+                "translation_m": v[3:].tolist(), "covariance": np.eye(6).tolist(), "std_rotation_deg": [1, 1, 1],
+                "std_translation_m": [0.1, 0.1, 0.1], "status": "ill_conditioned", "ppre_px": 0.5,
+                "ppre_holdout_px": None, "windows_used": 3, "windows_holdout": 0, "edge_points": 99,
+                "elapsed_s": 0.1, "observability": {"weak_directions": [
+                    {"name": "translation along camera z", "rotation_deg": 0.0, "translation_m": 0.3}]}}
+
+    # the node's common 'initial' is declared too: node.calibrate_parameters() keeps only an
+    # engine's own PARAMETERS when it has some
+    engine.PARAMETERS = {"max_windows": (int, None, "at most this many windows"),
+                         "initial": (list, None, "start [rx, ry, rz, tx, ty, tz]")}
+    ns = f"t{uuid.uuid4().hex[:8]}"
+    port = free_port()
+    init = _write(tmp_path / "init.json", {"T_lidar_camera": RZ90.tolist()})
+    srv = zenoh.open(loopback_config(listen=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        with ServiceNode(srv, namespace=ns, engine=engine):
+            rc = main(["calibrate", "--remote", "rig7", "--namespace", ns, "--connect", f"tcp/127.0.0.1:{port}",
+                       "--init", str(init), "--param", "max_windows=5", "--out", str(tmp_path / "r.json"),
+                       "--quiet", "--timeout", "30"])
+    finally:
+        srv.close()
+    cap = capsys.readouterr()
+    out = cap.out
+    assert rc == 3, cap.err
+    assert seen["max_windows"] == 5
+    np.testing.assert_allclose(rotation_exp(np.asarray(seen["initial"][:3])), RZ90[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(seen["initial"][3:], RZ90[:3, 3], atol=1e-12)
+    doc = json.loads((tmp_path / "r.json").read_text())
+    assert doc["source"] == "remote:rig7" and doc["status"] == "ill_conditioned"
+    np.testing.assert_allclose(doc["T_lidar_camera"], RZ90, atol=1e-12)
+    assert "translation along camera z" in out and "status: ill_conditioned" in out
+
+
+def test_summary_of_a_failed_result_says_the_start_is_returned():
+    from evlcal.clients.commands.cmd_calibrate import EXIT, summary_lines
+
+    doc = {"T_lidar_camera": NOMINAL.tolist(), "status": "failed", "std_rotation_deg": [0.1] * 3,
+           "std_translation_m": [0.01] * 3, "ppre_px": 2.0, "ppre_holdout_px": 2.5, "windows_used": 4,
+           "windows_holdout": 1, "edge_points": 10, "elapsed_s": 1.0, "observability": {"weak_directions": []}}
+    text = "\n".join(summary_lines(doc))
+    assert "start extrinsic is returned" in text and "rpy [-90.000 +0.000 -90.000] deg" in text
+    assert EXIT == {"ok": 0, "ill_conditioned": 3, "failed": 4}

@@ -28,7 +28,7 @@ def summary_lines(doc: dict) -> list[str]:
     from evlcal.clients.extrinsic_io import rpy_deg
 
     T = np.asarray(doc["T_lidar_camera"], np.float64).reshape(4, 4)
-    r = rpy_deg(T[:3, :3])
+    r = np.round(rpy_deg(T[:3, :3]), 3) + 0.0  # no "-0.000"
     t = T[:3, 3]
     sr = doc.get("std_rotation_deg") or [float("nan")] * 3
     st = doc.get("std_translation_m") or [float("nan")] * 3
@@ -61,14 +61,15 @@ class _Bar:
     def __init__(self, desc: str, enabled: bool):
         from tqdm import tqdm
 
-        self.bar = tqdm(total=1000, desc=desc, file=sys.stderr, disable=not enabled, leave=True,
-                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed} {postfix}")
+        # the stage message goes where tqdm puts {desc}: after the bar, so the bar does not move
+        self.bar = tqdm(total=1000, desc="", file=sys.stderr, disable=not enabled, leave=True,
+                        bar_format=desc + ": {percentage:3.0f}%|{bar}| {elapsed} {desc}")
         self.last = ""
 
     def __call__(self, fraction: float, message: str) -> None:
         self.bar.n = int(round(1000 * fraction))
         if message != self.last:
-            self.bar.set_postfix_str(message, refresh=False)
+            self.bar.set_description_str(message, refresh=False)
             self.last = message
         self.bar.refresh()
 
@@ -91,7 +92,7 @@ def run(args) -> int:
     from evlcal.clients.params_io import params_from_args
     from evlcal.service.errors import CalibrationError
 
-    params = params_from_args(args)
+    params = params_from_args(args, validate=not args.remote)
     if args.init is not None:
         params["init"] = read_extrinsic(args.init).tolist()
     out = Path(args.out)

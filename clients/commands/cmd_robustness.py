@@ -46,16 +46,15 @@ def run(args) -> int:
 
     outer = tqdm(total=args.trials, desc="trials", file=sys.stderr, disable=args.quiet, position=0)
     inner = tqdm(total=1000, desc="trial 1", file=sys.stderr, disable=args.quiet, position=1, leave=False,
-                 bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}")
+                 bar_format="{percentage:3.0f}%|{bar}| {desc}")
     state = {"i": 0}
 
     def progress(i: int, f: float, msg: str) -> None:
         if i != state["i"]:
             outer.update(i - state["i"])
             state["i"] = i
-            inner.set_description_str(f"trial {i + 1}")
         inner.n = int(1000 * f)
-        inner.set_postfix_str(msg, refresh=True)
+        inner.set_description_str(f"trial {i + 1}: {msg}", refresh=True)
 
     try:
         trials = run_trials(rec, starts, params, center=center, truth=truth, tol_deg=args.tol_deg, tol_m=args.tol_m,
