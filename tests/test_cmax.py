@@ -164,17 +164,32 @@ def test_sharp_image_and_edge_pixels_lie_on_the_true_edges(cam):
     assert res.sharp_image.shape == (solver.canvas.height, solver.canvas.width)
     # sharper than the unwarped image
     assert np.var(res.sharp_image) > 1.5 * np.var(res.blurred_image)
-    truth = sim.edge_pixels_at(T_K)
+    dist = _distance_to(sim.edge_pixels_at(T_K), solver.canvas)
     edges = res.edges.uv
     assert len(res.edges) > 300
-    # distance of each edge pixel to the nearest densely sampled true edge point
-    d = np.sqrt(((edges[:, None, :] - truth[None, ::3, :]) ** 2).sum(-1)).min(1)
+    d = dist(edges)                      # distance of each edge pixel to the true edges at t_k
     assert np.median(d) < 0.8
     assert np.mean(d < 2.0) > 0.9
-    # with the time-uniform noise (10 %), thresholding kept nearly no isolated noise pixels
-    blurred_edges = solver.edge_pixels(res.blurred_image)
-    db = np.sqrt(((blurred_edges.uv[:, None, :] - truth[None, ::3, :]) ** 2).sum(-1)).min(1)
-    assert np.median(db) > np.median(d)
+    # edge pixels of the unwarped image lie farther from the edges at t_k
+    assert np.median(dist(solver.edge_pixels(res.blurred_image).uv)) > np.median(d)
+
+
+def _distance_to(points: np.ndarray, canvas, up: int = 4):
+    """Distance (undistorted px) from query pixels to the nearest of ``points``, via a
+    distance transform on a ``up``-times finer grid of the canvas."""
+    import cv2
+
+    grid = np.full((canvas.height * up, canvas.width * up), 255, np.uint8)
+    ij = np.rint((points - [canvas.u0, canvas.v0]) * up).astype(int)
+    ok = (ij[:, 0] >= 0) & (ij[:, 0] < grid.shape[1]) & (ij[:, 1] >= 0) & (ij[:, 1] < grid.shape[0])
+    grid[ij[ok, 1], ij[ok, 0]] = 0
+    dt = cv2.distanceTransform(grid, cv2.DIST_L2, 5) / up
+
+    def query(uv):
+        q = np.clip(np.rint((uv - [canvas.u0, canvas.v0]) * up).astype(int), 0,
+                    [grid.shape[1] - 1, grid.shape[0] - 1])
+        return dt[q[:, 1], q[:, 0]]
+    return query
 
 
 def test_too_few_events_is_flagged_not_raised(cam):
@@ -299,3 +314,35 @@ def test_motion_command_bad_input_exits_2(cam, tmp_path, capsys):
     path = write_native(tmp_path / "empty.h5", rec)
     assert main(["motion", str(path), "--out", str(tmp_path / "m.json")]) == 2
     assert "no events" in capsys.readouterr().err
+
+
+# ---- acceptance on the simulator ---------------------------------------------------------------
+
+@pytest.fixture(scope="module", params=[("office", 1), ("lab", 1)], ids=lambda p: f"{p[0]}-seed{p[1]}")
+def simulated(request):
+    from evlcal.clients.simulate import simulate
+
+    scene, seed = request.param
+    return simulate(scene=scene, seed=seed, static_s=0.3, motion_s=1.5)
+
+
+@pytest.mark.e2e
+def test_angular_velocity_on_simulator_presets(simulated):
+    """Issue 5 acceptance: against the true omega at t_k, median error < 2 % of |w| (or
+    0.02 rad/s when |w| < 1 rad/s), 95th percentile < 6 %, over the windows reported as
+    converged, which must be at least 85 % of them."""
+    rec, truth = simulated.recording, simulated.truth
+    mask = hot_pixels(rec)
+    assert mask.sum() == len(truth.noise["hot_pixels_xy"])
+    plan = plan_windows(rec, *truth.motion_interval_ns)
+    res = estimate_motion(rec, plan, pixel_mask=mask)
+    err = []
+    for r in res:
+        w = truth.omega_at(r.t_k)
+        e = float(np.linalg.norm(r.omega - w))
+        if r.converged:
+            err.append(e / np.linalg.norm(w) if np.linalg.norm(w) > 1.0 else e)
+    err = np.array(err)
+    assert len(err) >= 0.85 * len(res) and len(res) >= 25
+    assert np.median(err) < 0.02
+    assert np.percentile(err, 95) < 0.06
