@@ -5,7 +5,8 @@ each with ``register(subparsers)`` that adds its parser and sets ``func``; they
 are discovered, so adding a command touches no shared file.
 
 Exit status: 0 success, 2 bad input (any :class:`EvlcalError`), 3 calibration
-result ill-conditioned (written all the same), 130 interrupted.
+result ill-conditioned (written all the same), 4 calibration failed (refinement
+rejected by the held-out check; the start is written), 130 interrupted.
 """
 
 from __future__ import annotations
