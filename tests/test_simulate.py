@@ -131,6 +131,23 @@ def test_true_edges_land_on_event_edges_and_a_1_degree_error_is_visible(sim_offi
         assert np.mean(d_err <= 1.0) < np.mean(d_true <= 1.0) - 0.2
 
 
+def test_events_do_not_depend_on_the_render_rate():
+    """ESIM interpolation: rendering 3x less often gives the same events (count and image)."""
+    runs = {}
+    for px in (0.4, 1.2):
+        sim = simulate("office", seed=4, static_s=0.01, motion_s=0.3, px_per_render=px,
+                       lidar_params={"rate_hz": 2000.0})
+        ev = sim.recording.all_events
+        ev = ev.time_slice(sim.truth.motion_interval_ns[0] + 150_000_000, None)
+        runs[px] = (len(ev), np.bincount(ev.y.astype(np.int64) * 346 + ev.x, minlength=346 * 260),
+                    sim.truth.stats["renders"])
+    (n_fine, img_fine, r_fine), (n_coarse, img_coarse, r_coarse) = runs[0.4], runs[1.2]
+    assert r_fine > 2.5 * r_coarse
+    assert n_fine > 50_000
+    assert abs(n_fine - n_coarse) < 0.02 * n_fine
+    assert np.corrcoef(img_fine, img_coarse)[0, 1] > 0.98
+
+
 # ---- LiDAR -----------------------------------------------------------------------------------
 def test_static_lidar_points_lie_on_the_surfaces_within_the_range_noise(sim_office):
     tr = sim_office.truth

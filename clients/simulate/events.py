@@ -58,6 +58,7 @@ class EventSensor:
         rate = params.bg_rate_hz * np.exp(rng.normal(0.0, params.bg_rate_spread, n) - 0.5 * params.bg_rate_spread ** 2)
         self.hot = rng.choice(n, size=params.hot_pixels, replace=False) if params.hot_pixels else np.empty(0, np.int64)
         self.bg_rate = rate
+        self.bg_total = float(rate.sum())
         self.bg_cdf = np.cumsum(rate) / rate.sum() if rate.sum() > 0 else None
         self.ref: np.ndarray | None = None
         self.last_t = np.full(n, -(10 ** 18), np.int64)
@@ -143,7 +144,7 @@ class EventSensor:
         rng = self.rng
         out_p, out_t, out_s = [], [], []
         if self.bg_cdf is not None:
-            nb = rng.poisson(self.bg_rate.sum() * dt)
+            nb = rng.poisson(self.bg_total * dt)
             if nb:
                 pix = np.minimum(np.searchsorted(self.bg_cdf, rng.uniform(size=nb)), self.bg_cdf.size - 1)
                 out_p.append(pix)

@@ -26,6 +26,9 @@ Output: linear irradiance image (H, W) float32 (arbitrary units) and the z-depth
 
 from __future__ import annotations
 
+import functools
+import json
+
 import cv2
 import numpy as np
 
@@ -54,6 +57,26 @@ def _clip_near(P: np.ndarray, z0: float) -> np.ndarray:
     return np.array(out)
 
 
+@functools.lru_cache(maxsize=4)
+def _ray_tables(camera_json: str, M: int, sub: bool):
+    """Undistorted normalized coordinates of the extended grid's pixel centres (and of 4 sub-pixel
+    samples per pixel), cached per camera since the Newton undistortion is the slow part."""
+    camera = CameraModel.from_dict(json.loads(camera_json))
+    H, W = camera.height, camera.width
+    ys, xs = np.mgrid[-M:H + M, -M:W + M]
+    xn = camera.pixels_to_normalized(np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64))
+    subs = None
+    if sub:
+        rays = []
+        for ox, oy in ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)):
+            q = camera.pixels_to_normalized(np.stack([xs.ravel() + ox, ys.ravel() + oy], 1).astype(np.float64))
+            rays.append(np.concatenate([q, np.ones((q.shape[0], 1))], 1).astype(np.float32))
+        subs = np.stack(rays)
+        subs.setflags(write=False)
+    xn.setflags(write=False)
+    return xn, subs
+
+
 class CameraRenderer:
     """Renders the scene (world frame) seen by ``camera`` at any pose."""
 
@@ -66,18 +89,13 @@ class CameraRenderer:
         self.M = M = int(margin_px)
         H, W = camera.height, camera.width
         # keyframes are rendered on the sensor grid extended by M pixels on every side
-        ys, xs = np.mgrid[-M:H + M, -M:W + M]
-        xn = camera.pixels_to_normalized(np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64))
-        xn = xn.reshape(H + 2 * M, W + 2 * M, 2)
+        luts = _ray_tables(json.dumps(camera.to_dict(), sort_keys=True), M, bool(supersample))
+        xn = luts[0].reshape(H + 2 * M, W + 2 * M, 2)
         self.B = np.concatenate([xn, np.ones(xn.shape[:2] + (1,))], axis=2).astype(np.float32)
         self.bnorm = np.linalg.norm(self.B, axis=2).astype(np.float32)
         self.supersample = bool(supersample)
         if self.supersample:
-            subs = []
-            for ox, oy in ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)):
-                q = camera.pixels_to_normalized(np.stack([xs.ravel() + ox, ys.ravel() + oy], 1).astype(np.float64))
-                subs.append(np.concatenate([q, np.ones((q.shape[0], 1))], 1).astype(np.float32))
-            self.B_sub = np.stack(subs)  # (4, He*We, 3)
+            self.B_sub = luts[1]  # (4, He*We, 3) rays of the sub-pixel samples
         self.col_lo, self.col_hi = xn[:, :, 0].min(axis=0), xn[:, :, 0].max(axis=0)
         self.row_lo, self.row_hi = xn[:, :, 1].min(axis=1), xn[:, :, 1].max(axis=1)
         self.b_sensor = np.ascontiguousarray(self.B[M:M + H, M:M + W].reshape(-1, 3))
@@ -190,27 +208,52 @@ class CameraRenderer:
             edge[:-1, :] |= dy
             idx = np.flatnonzero(edge)
             if idx.size:
-                img[idx] = self._supersample(T_world_camera, idx)
+                img[idx] = self._supersample(T_world_camera, idx, qid)
         img = img.reshape(H, W)
         if self.blur_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.blur_px, borderType=cv2.BORDER_REPLICATE)
         return img, z
 
-    def _supersample(self, T_world_camera: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """Mean radiance of 4 sub-pixel rays (offsets +-0.25 px) for extended-grid pixels ``idx``."""
+    def _supersample(self, T_world_camera: np.ndarray, idx: np.ndarray, qid: np.ndarray) -> np.ndarray:
+        """Mean radiance of 4 sub-pixel rays (offsets +-0.25 px) for extended-grid pixels ``idx``.
+
+        A sub-ray can only hit a quad seen by the pixel or one of its 4 neighbours, so each
+        is intersected with those 5 candidates only (a sub-ray that misses all keeps radiance 0,
+        which cannot happen in a closed room).
+        """
+        sc = self.scene
+        H, W = qid.shape
         R = T_world_camera[:3, :3]
         c = T_world_camera[:3, 3]
-        B = self.B_sub[:, idx]  # (4, n, 3) camera-frame rays
-        d = B.reshape(-1, 3).astype(np.float64) @ R.T
-        norm = np.linalg.norm(d, axis=1)
-        d /= norm[:, None]
-        quads = self.scene.cull(c, d)
-        t, k, s, r = self.scene.cast(c, d, quads=quads)
-        cos = np.ones_like(t)
-        hit = k >= 0
-        cos[hit] = np.abs(np.einsum("ij,ij->i", d[hit], self.scene.N[k[hit]]))
-        fp = np.where(hit, t, 0.0) / (self.f * np.sqrt(np.maximum(cos, 0.05)))
-        vals = self.shade(k.astype(np.int64), s, r, fp)
+        y, x = np.divmod(idx, W)
+        cand = np.stack([qid[y, x], qid[np.maximum(y - 1, 0), x], qid[np.minimum(y + 1, H - 1), x],
+                         qid[y, np.maximum(x - 1, 0)], qid[y, np.minimum(x + 1, W - 1)]], axis=1)  # (n,5)
+        valid = cand >= 0
+        cq = np.where(valid, cand, 0)
+        Nq, Uq, Vq, Oq = sc.N[cq], sc.U[cq], sc.V[cq], sc.O[cq]  # (n,5,3)
+        co = c - Oq
+        num = -np.einsum("nkj,nkj->nk", co, Nq)
+        cu = np.einsum("nkj,nkj->nk", co, Uq)
+        cv = np.einsum("nkj,nkj->nk", co, Vq)
+        A, Bq = sc.A[cq], sc.B[cq]
+        d = self.B_sub[:, idx].astype(np.float64) @ R.T  # (4,n,3)
+        d /= np.linalg.norm(d, axis=2, keepdims=True)
+        dn = np.einsum("snj,nkj->snk", d, Nq)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = num / dn
+        s = cu + t * np.einsum("snj,nkj->snk", d, Uq)
+        r = cv + t * np.einsum("snj,nkj->snk", d, Vq)
+        ok = valid & (dn < -1e-12) & (t > 1e-6) & (s >= 0) & (s <= A) & (r >= 0) & (r <= Bq)
+        t = np.where(ok, t, np.inf)
+        best = np.argmin(t, axis=2)  # (4,n)
+        tb = np.take_along_axis(t, best[..., None], 2)[..., 0]
+        hit = np.isfinite(tb)
+        kb = np.where(hit, np.take_along_axis(np.broadcast_to(cand, t.shape), best[..., None], 2)[..., 0], -1)
+        sb = np.take_along_axis(s, best[..., None], 2)[..., 0]
+        rb = np.take_along_axis(r, best[..., None], 2)[..., 0]
+        dnb = np.take_along_axis(dn, best[..., None], 2)[..., 0]
+        fp = np.where(hit, tb, 0.0) / (self.f * np.sqrt(np.maximum(np.abs(dnb), 0.05)))
+        vals = self.shade(kb.ravel().astype(np.int64), sb.ravel(), rb.ravel(), fp.ravel())
         return vals.reshape(4, -1).mean(axis=0)
 
     def from_key(self, key_img: np.ndarray, key_z: np.ndarray, T_key: np.ndarray, T_t: np.ndarray) -> np.ndarray:

@@ -243,9 +243,11 @@ class Scene:
 
 
 def cast_rays(scene: Scene, origins, dirs, chunk: int = 16384, quads=None, margin_per_m: float = 0.0):
-    dirs = np.asarray(dirs, np.float64)
+    """See :meth:`Scene.cast`.  Computes in float32 (10 um at 10 m), returns float64."""
+    f4 = np.float32
+    dirs = np.asarray(dirs, f4)
     M = dirs.shape[0]
-    origins = np.asarray(origins, np.float64)
+    origins = np.asarray(origins, f4)
     single = origins.ndim == 1
     t_out = np.full(M, np.inf)
     k_out = np.full(M, -1, np.int32)
@@ -256,12 +258,12 @@ def cast_rays(scene: Scene, origins, dirs, chunk: int = 16384, quads=None, margi
     if sel.size == 0 or M == 0:
         return (t_out, k_out, s_out, r_out, amb_out) if margin_per_m > 0 else (t_out, k_out, s_out, r_out)
     Nq, Uq, Vq, Oq = scene.N[sel], scene.U[sel], scene.V[sel], scene.O[sel]
-    Aq, Bq = scene.A[sel], scene.B[sel]
-    NUV = np.concatenate([Nq, Uq, Vq], axis=0).T  # (3, 3K)
+    Aq, Bq = scene.A[sel].astype(f4), scene.B[sel].astype(f4)
+    NUV = np.ascontiguousarray(np.concatenate([Nq, Uq, Vq], axis=0).T.astype(f4))  # (3, 3K)
     K = sel.size
-    nO = np.einsum("kj,kj->k", Nq, Oq)
-    uO = np.einsum("kj,kj->k", Uq, Oq)
-    vO = np.einsum("kj,kj->k", Vq, Oq)
+    nO = np.einsum("kj,kj->k", Nq, Oq).astype(f4)
+    uO = np.einsum("kj,kj->k", Uq, Oq).astype(f4)
+    vO = np.einsum("kj,kj->k", Vq, Oq).astype(f4)
     for i0 in range(0, M, chunk):
         d = dirs[i0:i0 + chunk]
         c = origins if single else origins[i0:i0 + chunk]
@@ -276,7 +278,7 @@ def cast_rays(scene: Scene, origins, dirs, chunk: int = 16384, quads=None, margi
             t = (nO - cn) / dn
         s = (cu - uO) + t * du
         r = (cv - vO) + t * dv
-        front = (dn < -1e-12) & (t > 1e-6)
+        front = (dn < f4(-1e-9)) & (t > f4(1e-6))
         ok = front & (s >= 0) & (s <= Aq) & (r >= 0) & (r <= Bq)
         tt = np.where(ok, t, np.inf)
         k = np.argmin(tt, axis=1)
@@ -288,13 +290,13 @@ def cast_rays(scene: Scene, origins, dirs, chunk: int = 16384, quads=None, margi
         s_out[i0:i0 + chunk] = s[rows, k]
         r_out[i0:i0 + chunk] = r[rows, k]
         if margin_per_m > 0:
-            m = np.abs(t) * margin_per_m
+            m = np.abs(t) * f4(margin_per_m)
             near = front & (s >= -m) & (s <= Aq + m) & (r >= -m) & (r <= Bq + m)
             mk = m[rows, k]
             sk, rk = s[rows, k], r[rows, k]
             deep = hit & (sk >= mk) & (sk <= Aq[k] - mk) & (rk >= mk) & (rk <= Bq[k] - mk)
             tk_cmp = np.where(hit, tk, np.inf)
-            in_front = near & (t < tk_cmp[:, None] - 1e-9)
+            in_front = near & (t < tk_cmp[:, None] - f4(1e-5))
             amb_out[i0:i0 + chunk] = ~deep | in_front.any(axis=1)
     if margin_per_m > 0:
         return t_out, k_out, s_out, r_out, amb_out

@@ -69,23 +69,21 @@ def default_extrinsic(rng: np.random.Generator) -> np.ndarray:
     return make_pose(R, t)
 
 
-def _pixel_speed(traj, t_ns: int, cam: CameraModel, grid: np.ndarray, z_near: float) -> float:
-    """Upper estimate of the image speed (px/s) at time t: rotation flow on a pixel grid + translation."""
+def _pixel_speed(traj, t_ns: int, cam: CameraModel, grid: np.ndarray, z_near: float, lever_m: float) -> float:
+    """Upper estimate of the image speed (px/s) at time t: rotation flow on a pixel grid, plus the
+    translation flow of the camera centre swinging at ``lever_m`` from the pivot (and drifting)."""
     w = traj.omega_camera(np.array([t_ns]))[0]
     b = grid  # (G,3) normalized rays (x, y, 1)
     bd = -np.cross(w, b)
     flow = bd[:, :2] - b[:, :2] * bd[:, 2:3]
     rot = float(np.max(np.linalg.norm(flow, axis=1)))
-    h = 200_000
-    c0 = traj.T_world_camera(np.array([t_ns - h]))[0, :3, 3]
-    c1 = traj.T_world_camera(np.array([t_ns + h]))[0, :3, 3]
-    v = float(np.linalg.norm(c1 - c0)) / (2 * h * 1e-9)
+    v = float(np.linalg.norm(w)) * lever_m + 0.02
     r2 = float(np.max(np.sum(b[:, :2] ** 2, axis=1)))
     return max(cam.fx, cam.fy) * (rot + v / max(z_near, 0.2) * (1.0 + r2))
 
 
 def simulate(scene: str = "office", seed: int = 0, static_s: float = 1.0, motion_s: float = 1.5,
-             lidar: str = "avia", *, peak_omega: float = 3.0, px_per_render: float = 0.5,
+             lidar: str = "avia", *, peak_omega: float = 3.0, px_per_render: float = 0.8,
              event_params: EventParams | dict | None = None, lidar_params: dict | None = None,
              T_lidar_camera: np.ndarray | None = None, camera: CameraModel | None = None,
              t_start_ns: int | None = None, truth_rate_hz: float = 1000.0, key_interval_s: float = 0.01,
@@ -140,11 +138,12 @@ def simulate(scene: str = "office", seed: int = 0, static_s: float = 1.0, motion
     t = t_motion
     z_near = float(np.percentile(z[np.isfinite(z)], 2)) if np.isfinite(z).any() else 1.0
     dts = []
+    lever = float(np.linalg.norm(T_lc[:3, 3] - traj.pivot_world))
     T_key = traj.T_world_camera(np.array([t]))[0]
     key_img, key_z = renderer.render_key(T_key)
     t_key, keys = t, 1
     while t < t_end:
-        speed = _pixel_speed(traj, t, cam, grid, z_near)
+        speed = _pixel_speed(traj, t, cam, grid, z_near, lever)
         dt = px_per_render / max(speed, 1e-6)
         dt_ns = int(np.clip(dt * 1e9, 10_000, 5_000_000) // 1000) * 1000
         t_next = min(t + dt_ns, t_end)

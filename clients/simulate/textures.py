@@ -54,11 +54,14 @@ def _coverage(poly_tex: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray,
 
 
 def _grain(rng: np.random.Generator, shape, amp: float) -> np.ndarray:
-    """Smooth multiplicative fine texture ~ 1 +- amp (a few texels in size)."""
+    """Smooth multiplicative fine texture ~ 1 +- amp (blobs of a few texels), drawn at half
+    resolution and upsampled."""
     if amp <= 0:
         return np.ones(shape, np.float32)
-    g = rng.standard_normal(shape).astype(np.float32)
-    g = cv2.GaussianBlur(g, (0, 0), 2.0)
+    h, w = shape
+    g = rng.standard_normal((h // 2 + 2, w // 2 + 2)).astype(np.float32)
+    g = cv2.GaussianBlur(g, (0, 0), 1.0)
+    g = cv2.resize(g, (w, h), interpolation=cv2.INTER_LINEAR)
     g /= max(float(g.std()), 1e-6)
     return (1.0 + amp * g).astype(np.float32)
 
