@@ -433,10 +433,9 @@ class ServiceNode:
         return result_doc(job)
 
     def calibrate_parameters(self) -> dict:
-        """The calibrate parameters: the engine's own ``PARAMETERS`` (an attribute of the engine
-        callable, or of ``evlcal.service.calibrator`` for the default engine, else its
-        ``CalibrateParams`` fields); the common :data:`CALIBRATE_PARAMETERS` for an engine
-        that declares none."""
+        """The calibrate parameters: the common :data:`CALIBRATE_PARAMETERS` plus the engine's own
+        ``PARAMETERS`` (an attribute of the engine callable, or of ``evlcal.service.calibrator``
+        for the default engine, else that module's ``CalibrateParams`` fields)."""
         extra = getattr(self.engine, "PARAMETERS", None)
         if extra is None and self.engine is default_engine:
             try:
@@ -445,8 +444,8 @@ class ServiceNode:
                 calibrator = None
             extra = getattr(calibrator, "PARAMETERS", None)
             if extra is None and hasattr(calibrator, "CalibrateParams"):
-                return params_from_dataclass(calibrator.CalibrateParams)
-        return merge_parameters({}, extra) if extra is not None else dict(CALIBRATE_PARAMETERS)
+                extra = params_from_dataclass(calibrator.CalibrateParams)
+        return merge_parameters(CALIBRATE_PARAMETERS, extra)
 
     def _q_calibrate(self, rig: _Rig, payload, params: str) -> dict:
         p = parse_query(payload, params, self.calibrate_parameters())

@@ -18,7 +18,7 @@ from evlcal.service.buffers import BufferedRecording, BufferLimits, Rejected, Ri
 from evlcal.service.errors import CalibrationError, ServiceError
 from evlcal.service.io import wire
 from evlcal.service.node import ServiceNode, rig_key_exprs
-from evlcal.service.protocol import camera_info_doc, dumps
+from evlcal.service.protocol import CALIBRATE_PARAMETERS, camera_info_doc, dumps
 from evlcal.service.recording import EventArray, LidarPoints
 from evlcal.service.store import Store
 
@@ -257,19 +257,20 @@ def test_default_engine_parameters_are_the_calibrators(sessions, ns):
     with ServiceNode(srv, namespace=ns) as node:  # the default engine
         spec = node.calibrate_parameters()
         declared = getattr(calibrator, "PARAMETERS", None)
-        assert set(spec) == (set(declared) if declared is not None else fields)
-        assert set(spec) <= fields  # nothing the engine would refuse
+        engine_own = set(declared) if declared is not None else fields
+        assert set(spec) == set(CALIBRATE_PARAMETERS) | engine_own  # the common ones and the engine's
         assert spec["max_windows"].type is int
         rig = Rig(cli, "r", namespace=ns)
         rig.wait_for_service()
         with pytest.raises(ServiceError, match="parameter 'max_windows' must be an integer, got 'lots'"):
             rig.start_calibration(max_windows="lots")
-        with pytest.raises(ServiceError, match="unknown parameter 'window_ms'.*max_windows"):
-            rig.start_calibration(window_ms=5.0)
-        # accepted parameters reach the engine, which fails honestly on an empty buffer
+        with pytest.raises(ServiceError, match="unknown parameter 'max_window'.*max_windows"):
+            rig.start_calibration(max_window=5)
+        # accepted parameters (common and the engine's) reach the engine, which fails honestly
+        # on an empty buffer
         with pytest.raises(CalibrationError, match="rig 'r' job .*: .+"):
-            rig.calibrate(progress=False, max_windows=4)
-        assert rig.result().envelope["params"] == {"max_windows": 4}
+            rig.calibrate(progress=False, max_windows=4, initial=[0, 0, 0, 0.1, 0, 0])
+        assert rig.result().envelope["params"] == {"max_windows": 4, "initial": [0, 0, 0, 0.1, 0, 0]}
 
 
 def test_reset_clears_buffers_and_counters(sessions, ns):
