@@ -59,7 +59,7 @@ def main() -> None:
         f"from the nominal; exit {rc}, status {doc['status']}",
         f"wall {wall:.1f} s -> real-time factor {wall / length_s:.2f}; process CPU {cpu:.1f} s "
         f"(CPU / length {cpu / length_s:.2f}); 1-min load average at the start {load:.1f}",
-        "stages (s): " + ", ".join(f"{k.replace('_s', '')} {v:.1f}" for k, v in tm.items()),
+        "stages (s): " + ", ".join(f"{k[:-2] if k.endswith('_s') else k} {v:.1f}" for k, v in tm.items()),
         f"error vs truth: {e[0]:.3f} deg, {100 * e[1]:.2f} cm; ppre {doc['ppre_px']:.3f} px, held out "
         f"{doc['ppre_holdout_px'] if doc['ppre_holdout_px'] is None else round(doc['ppre_holdout_px'], 3)} px; "
         f"{doc['windows_used']} windows",
