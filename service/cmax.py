@@ -96,7 +96,11 @@ class CmaxConfig:
     max_iters         BFGS iterations per level.
     xtol_px           convergence: step below this image displacement (pixels, at rms tau).
     sub_xtol_px       the same for the subsample BFGS (level pixels; Newton refines after it).
-    newton_steps      Newton steps on all events with the finite-difference Hessian.
+    newton_steps      quasi-Newton (BFGS) iterations on all events, seeded with the
+                      finite-difference Hessian.
+    newton_tol_px     converged only if the Newton step left at the end is below this (px).
+    direct_newton_px  a warm start whose Newton refinement moves less than this (px) skips
+                      the subsample stage.
     hessian_step_px   finite-difference step for the curvature (pixels at rms tau).
     edge_sigmas       edge pixels: smoothed sharp image above mean + this many std.
     edge_min_neighbors  edge pixels: at least this many of the 8 neighbours are edges too.
@@ -113,7 +117,9 @@ class CmaxConfig:
     max_iters: int = 40
     xtol_px: float = 0.01
     sub_xtol_px: float = 0.05
-    newton_steps: int = 2
+    newton_steps: int = 6
+    newton_tol_px: float = 0.25
+    direct_newton_px: float = 1.0
     hessian_step_px: float = 0.4
     edge_sigmas: float = 2.0
     edge_min_neighbors: int = 2
@@ -279,7 +285,7 @@ class WindowObjective:
     _MAX_TERMS = 5                      # series terms (in tau^2) for alpha, beta, gamma
 
     def __init__(self, camera: CameraModel, canvas: Canvas, xn, yn, tau, weight=None, *,
-                 scale: int = 1, sigma_px: float = 1.0, dtype=np.float32, chunk: int = 16384):
+                 scale: int = 1, sigma_px: float = 1.0, dtype=np.float32, chunk: int = 32768):
         self.dtype = dt = np.dtype(dtype)
         n = int(np.shape(xn)[0])
         self.n = n
@@ -409,8 +415,10 @@ class WindowObjective:
             iz = np.reciprocal(uvz[2], out=uvz[2])
             uc = np.multiply(uvz[0], iz, out=uvz[0])
             vc = np.multiply(uvz[1], iz, out=uvz[1])
-            np.clip(uc, 0, Wp - 2, out=uc)
-            np.clip(vc, 0, Hp - 2, out=vc)
+            np.maximum(uc, 0, out=uc)
+            np.minimum(uc, Wp - 2, out=uc)
+            np.maximum(vc, 0, out=vc)
+            np.minimum(vc, Hp - 2, out=vc)
             ax, ay = self._axy[c]
             x0 = np.floor(uc)
             y0 = np.floor(vc)
@@ -632,8 +640,13 @@ class ContrastMaximizer:
         tau_rms = float(np.sqrt(np.mean(obj.tau2, dtype=np.float64))) if obj.n else 0.0
         return obj.scale / (self._f * max(tau_rms, 1e-6))
 
-    def _bfgs(self, obj: WindowObjective, w0: np.ndarray, max_step_px: float = 3.0, xtol: float | None = None):
-        """Maximise ``obj`` from ``w0``; returns (omega, f, converged, grad)."""
+    def _bfgs(self, obj: WindowObjective, w0: np.ndarray, max_step_px: float = 3.0, xtol: float | None = None,
+              hessian: np.ndarray | None = None, fg0=None, max_iters: int | None = None):
+        """Maximise ``obj`` from ``w0``; returns (omega, f, converged, grad).
+
+        ``hessian`` (3,3) of f w.r.t. omega, negative definite, seeds the inverse-Hessian
+        estimate; ``fg0`` = (f, grad) at ``w0`` when already known.
+        """
         cfg = self.config
         xtol = cfg.xtol_px if xtol is None else float(xtol)
         unit = self._unit(obj)
@@ -643,10 +656,13 @@ class ContrastMaximizer:
             f, g = obj.value_and_grad(zz * unit)
             return -f, -g * unit
 
-        F, g = fg(z)
-        Hinv = None
+        if fg0 is None:
+            F, g = fg(z)
+        else:
+            F, g = -float(fg0[0]), -np.asarray(fg0[1], np.float64) * unit
+        Hinv = None if hessian is None else np.linalg.inv(-np.asarray(hessian) * unit * unit)
         converged = False
-        for _ in range(cfg.max_iters):
+        for _ in range(cfg.max_iters if max_iters is None else max_iters):
             gn = float(np.linalg.norm(g))
             if gn == 0.0:
                 converged = True
@@ -721,6 +737,22 @@ class ContrastMaximizer:
             H[:, j] = (obj.value_and_grad(w + e)[1] - g0) / h
         return 0.5 * (H + H.T)
 
+    def _refine(self, full: WindowObjective, w: np.ndarray):
+        """Newton steps on all events with the finite-difference Hessian taken at the start.
+
+        Returns (omega, f, grad, H, ok, rest_px): ``ok`` False when H is not negative
+        definite; ``rest_px`` the length of the Newton step still left at the end (pixels).
+        """
+        cfg = self.config
+        unit = self._unit(full)
+        f, g = full.value_and_grad(w)
+        H = self.curvature(full, w, g)
+        if not np.all(np.linalg.eigvalsh(H) < 0):
+            return w, f, g, H, False, np.inf
+        w, f, _, g = self._bfgs(full, w, hessian=H, fg0=(f, g), max_iters=cfg.newton_steps)
+        rest = float(np.linalg.norm(np.linalg.solve(H, g))) / unit
+        return w, f, g, H, True, rest
+
     # -- one window ------------------------------------------------------------------------
     def solve(self, events: EventArray, t_k: int, omega0=None, *, t0: int | None = None,
               t1: int | None = None, with_images: bool = False, with_edges: bool = False,
@@ -743,6 +775,9 @@ class ContrastMaximizer:
         sub_stride = max(full_stride, math.ceil(n_in / cfg.coarse_events))
         evals = 0
         message = []
+        full = self.objective(events, t_k, stride=full_stride, accel=accel)
+        unit = self._unit(full)
+        direct = None
         if omega0 is None or not np.all(np.isfinite(omega0)):
             w, e = self._initial_guess(events, t_k, sub_stride, accel)
             evals += e
@@ -750,39 +785,32 @@ class ContrastMaximizer:
         else:
             w = np.asarray(omega0, np.float64)
             message.append("warm start")
-        sub = self.objective(events, t_k, stride=sub_stride, scale=cfg.subsample_scale, accel=accel)
-        w, _, conv_sub, _ = self._bfgs(sub, w, xtol=cfg.sub_xtol_px)
-        evals += sub.evaluations
-        full = self.objective(events, t_k, stride=full_stride, accel=accel)
-        f, g = full.value_and_grad(w)
-        H = self.curvature(full, w, g)
-        unit = self._unit(full)
-        newton_ok = True
-        for _ in range(cfg.newton_steps):
-            if not np.all(np.linalg.eigvalsh(H) < 0):
-                newton_ok = False
-                break
-            step = -np.linalg.solve(H, g)
-            if np.linalg.norm(step) / unit < cfg.xtol_px:
-                break
-            if np.linalg.norm(step) / unit > 3.0:
-                step *= 3.0 * unit / np.linalg.norm(step)
-            fn, gn = full.value_and_grad(w + step)
-            if fn <= f:
-                break
-            w, f, g = w + step, fn, gn
+            # close warm starts: Newton on all events straight away (no subsample stage)
+            direct = self._refine(full, w)
+            moved = float(np.linalg.norm(direct[0] - w)) / unit
+            if direct[4] and direct[5] < cfg.newton_tol_px and moved < cfg.direct_newton_px:
+                message.append("Newton on all events")
+            else:
+                direct = None
+        if direct is None:
+            sub = self.objective(events, t_k, stride=sub_stride, scale=cfg.subsample_scale, accel=accel)
+            w, _, conv_sub, _ = self._bfgs(sub, w, xtol=cfg.sub_xtol_px)
+            evals += sub.evaluations
+            if not conv_sub:
+                message.append("BFGS on the subsample did not converge")
+            w, f, g, H, newton_ok, rest_px = self._refine(full, w)
+        else:
+            conv_sub = True
+            w, f, g, H, newton_ok, rest_px = direct
         evals += full.evaluations
         eig = np.linalg.eigvalsh(H)
         neg_def = bool(np.all(eig < 0))
-        gnorm_px = float(np.linalg.norm(np.linalg.solve(H, g))) / unit if neg_def else np.inf
-        converged = bool(conv_sub and newton_ok and neg_def and gnorm_px < 0.25
+        converged = bool(conv_sub and newton_ok and neg_def and rest_px < cfg.newton_tol_px
                          and np.all(np.isfinite(w)))
-        if not conv_sub:
-            message.append("BFGS on the subsample did not converge")
         if not neg_def:
             message.append(f"curvature not negative definite (eigenvalues {eig.tolist()})")
-        elif gnorm_px >= 0.25:
-            message.append(f"Newton step still {gnorm_px:.2f} px")
+        elif rest_px >= cfg.newton_tol_px:
+            message.append(f"Newton step still {rest_px:.2f} px")
         res = WindowMotion(int(t_k), t0, t1, w, f, H, full.n, converged, evals, "; ".join(message),
                            accel=None if accel is None else np.asarray(accel, np.float64))
         if with_images or with_edges:
@@ -834,7 +862,7 @@ def estimate_motion(recording, windows, config: CmaxConfig | None = None, *, wit
     :func:`evlcal.service.event_window.plan_windows`), in order.
 
     First pass (the paper's constant angular velocity): each window is warm-started from the
-    last converged one; the first window, and any window after a failure, starts from the
+    last converged one (extrapolated linearly when the two last windows converged); the first window, and any window after a failure, starts from the
     coarse grid + pyramid.  A warm-started window that fails is retried once from the
     coarse initialisation and the better result kept.
 
@@ -859,7 +887,14 @@ def estimate_motion(recording, windows, config: CmaxConfig | None = None, *, wit
     for i, win in enumerate(windows):
         ev = recording.events(win.t0, win.t1)
         kw = dict(t0=win.t0, t1=win.t1, with_images=with_images, with_edges=with_edges)
-        res = solver.solve(ev, win.t_k, prev, **kw)
+        guess = prev
+        if prev is not None and len(out) >= 2 and out[-2].converged:
+            # extrapolate linearly from the last two windows (hand-held motion is smooth)
+            a, b = out[-2], out[-1]
+            dt = (b.t_k - a.t_k) * 1e-9
+            if 0 < dt * 1e9 <= max_accel_gap_ns:
+                guess = b.omega + (b.omega - a.omega) * ((win.t_k - b.t_k) * 1e-9 / dt)
+        res = solver.solve(ev, win.t_k, guess, **kw)
         if not res.converged and prev is not None and res.n_events >= 200:
             retry = solver.solve(ev, win.t_k, None, **kw)
             retry.evaluations += res.evaluations
