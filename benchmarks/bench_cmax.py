@@ -4,8 +4,8 @@ WindowObjective, all events, full resolution) maximised by scipy's Nelder-Mead w
 gradients, from the same warm start.
 
 Single thread (OpenBLAS / OpenCV pinned to 1 thread); CPU time of this process
-(``time.process_time``) per window, so another process on the machine inflates the
-numbers less than wall time would.  Windows are synthetic (tests/cmax_synth.py: segments
+(``time.process_time``) per window, the best of ``--repeats`` runs of the same window (other
+jobs on the shared machine inflate single runs), then the median over windows.  Windows are synthetic (tests/cmax_synth.py: segments
 on a sphere, DAVIS346-like camera with distortion, 10 % noise events, known omega) or,
 with ``--sim PRESET``, taken from the simulator when it is installed.
 
@@ -67,21 +67,27 @@ def nelder_mead(solver: ContrastMaximizer, ev, w0):
     return res.x, obj.evaluations
 
 
-def run(n_events: int, count: int, seed: int):
+def _best(fn, repeats: int):
+    best = None
+    for _ in range(repeats):
+        t = time.process_time()
+        wall = time.perf_counter()
+        out = fn()
+        cpu, wl = time.process_time() - t, time.perf_counter() - wall
+        if best is None or cpu < best[0]:
+            best = (cpu, wl, out)
+    return best
+
+
+def run(n_events: int, count: int, seed: int, repeats: int = 3):
     rows = {"cmax": [], "nelder-mead": []}
     for cam, ev, w, w0 in windows(n_events, count, seed):
         solver = ContrastMaximizer(cam, CmaxConfig())
         solver.solve(ev[:2000], T_K, w0)                          # warm caches / LUT
-        t = time.process_time()
-        wall = time.perf_counter()
-        r = solver.solve(ev, T_K, w0)
-        rows["cmax"].append((time.process_time() - t, time.perf_counter() - wall, r.evaluations,
-                             np.linalg.norm(r.omega - w) / np.linalg.norm(w), r.converged))
-        t = time.process_time()
-        wall = time.perf_counter()
-        wn, ne = nelder_mead(solver, ev, w0)
-        rows["nelder-mead"].append((time.process_time() - t, time.perf_counter() - wall, ne,
-                                    np.linalg.norm(wn - w) / np.linalg.norm(w), True))
+        cpu, wall, r = _best(lambda: solver.solve(ev, T_K, w0), repeats)
+        rows["cmax"].append((cpu, wall, r.evaluations, np.linalg.norm(r.omega - w) / np.linalg.norm(w), r.converged))
+        cpu, wall, (wn, ne) = _best(lambda: nelder_mead(solver, ev, w0), repeats)
+        rows["nelder-mead"].append((cpu, wall, ne, np.linalg.norm(wn - w) / np.linalg.norm(w), True))
     summary = {}
     for name, r in rows.items():
         a = np.array(r, dtype=float)
@@ -97,11 +103,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--windows", type=int, default=8, help="windows per size (default 8)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=3, help="runs per window, the fastest counts (default 3)")
     ap.add_argument("--append", action="store_true", help="append the table to benchmarks/RESULTS.md")
     args = ap.parse_args()
     lines = []
     for n in (30_000, 100_000):
-        s = run(n, args.windows, args.seed)
+        s = run(n, args.windows, args.seed, args.repeats)
         c, b = s["cmax"], s["nelder-mead"]
         for name, v in s.items():
             lines.append(f"| {n // 1000} k | {name} | {v['cpu_ms']:.1f} | {v['wall_ms']:.1f} | {v['evals']:.0f} | "
@@ -111,10 +118,11 @@ def main() -> int:
     load = os.getloadavg()[0]
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     text = (f"\n## Contrast maximisation, one window (bench_cmax.py, {date})\n\n"
-            f"Machine: {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}, "
+            f"Machine: {os.cpu_count()} cores, 24 GiB, Debian 12, Python {platform.python_version()}, numpy {np.__version__}, "
             f"OpenCV {cv2.__version__}; single thread; load average {load:.1f} at the end of the run "
             f"(other jobs were running).  {args.windows} synthetic windows per size (20 ms, |w| 0.8-3 rad/s, "
-            f"10 % noise), warm start = truth + N(0, 0.15 rad/s) per axis.  Median CPU time per window; "
+            f"10 % noise), warm start = truth + N(0, 0.15 rad/s) per axis.  CPU time per window: best of "
+            f"{args.repeats} runs, median over windows; "
             f"error = |w - w_true| / |w_true|.\n\n"
             "| window | method | CPU ms | wall ms | evaluations | M events/s/core | median error | p95 error |\n"
             "|---|---|---|---|---|---|---|---|\n" + "\n".join(lines) + "\n")

@@ -314,18 +314,19 @@ class WindowObjective:
         self.tau2 = (self.tau * self.tau).astype(dt)
         self._tau2max = float(self.tau2.max(initial=0.0))
         m = 2 * (self._MAX_TERMS - 1) + 3                    # powers tau^1 .. tau^(2K+3)
-        powers = np.empty((m, npad), np.float64)
-        powers[0] = t64
+        powers = np.empty((nc, m, L), dt)                    # chunk-major: (nc, m, L)
+        powers[:, 0, :] = t64.reshape(nc, L)
         for j in range(1, m):
-            np.multiply(powers[j - 1], t64, out=powers[j])
-        self._powers = np.ascontiguousarray(powers.astype(dt).reshape(m, nc, L).transpose(1, 0, 2))
-        E = np.empty((11, npad), dt)
-        E[4] = 1e4                                           # padding: far off the canvas
-        E[5] = 1e4
-        E[4, :n] = xn
-        E[5, :n] = yn
-        E[6] = 1.0
-        self.E = np.ascontiguousarray(E.reshape(11, nc, L).transpose(1, 0, 2))   # (nc, 11, L)
+            np.multiply(powers[:, j - 1, :], powers[:, 0, :], out=powers[:, j, :])
+        self._powers = powers
+        E = np.empty((nc, 11, L), dt)                        # (nc, 11, L)
+        pad = np.full(npad, 1e4, dt)                         # padding: far off the canvas
+        pad[:n] = xn
+        E[:, 4, :] = pad.reshape(nc, L)
+        pad[:n] = yn
+        E[:, 5, :] = pad.reshape(nc, L)
+        E[:, 6, :] = 1.0
+        self.E = E
         if weight is None:
             self.weight = None
         else:
