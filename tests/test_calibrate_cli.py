@@ -70,8 +70,6 @@ def test_quaternion_form(tmp_path):
 
 
 def test_simulator_truth_file_is_accepted(tmp_path):
-    from evlcal.clients.simulate import Truth  # noqa: F401  (the truth format's own writer is not needed)
-
     T = RZ90.copy()
     doc = {"format": "evlcal-sim-truth", "version": 1, "T_lidar_camera": T.tolist(), "times_ns": [0, 1]}
     np.testing.assert_allclose(read_extrinsic(_write(tmp_path / "x.truth.json", doc)), T)
