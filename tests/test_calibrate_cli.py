@@ -328,10 +328,7 @@ def test_remote_calibrate_writes_the_service_result(tmp_path, capsys):
                 "elapsed_s": 0.1, "observability": {"weak_directions": [
                     {"name": "translation along camera z", "rotation_deg": 0.0, "translation_m": 0.3}]}}
 
-    # the node's common 'initial' is declared too: node.calibrate_parameters() keeps only an
-    # engine's own PARAMETERS when it has some
-    engine.PARAMETERS = {"max_windows": (int, None, "at most this many windows"),
-                         "initial": (list, None, "start [rx, ry, rz, tx, ty, tz]")}
+    engine.PARAMETERS = {"max_windows": (int, None, "at most this many windows")}  # beside the node's 'initial'
     ns = f"t{uuid.uuid4().hex[:8]}"
     port = free_port()
     init = _write(tmp_path / "init.json", {"T_lidar_camera": RZ90.tolist()})
