@@ -3,8 +3,10 @@
 Each quad gets two float32 images over its ``(s, r)`` rectangle with square texels
 of ``texel`` metres (row = r, column = s; texel centres at ``(i + 0.5) * texel``):
 
-* ``radiance`` - Lambertian albedo times the irradiance of the point lights
-  (``ambient + sum P max(0, n.l) / (d^2 + 1.5 m^2)``), baked once since lights are static;
+* ``radiance`` - Lambertian albedo times the irradiance of the lamps
+  (``ambient + sum V P max(0, n.l) / (d^2 + 1.5 m^2)``, V a soft shadow term from shadow
+  rays), baked once since lights are static; shadows are camera-only edges that are in
+  no truth edge list, as in real rooms;
   what the event camera sees (arbitrary linear units);
 * ``nir`` - near-infrared reflectivity in [0, 1] (> 1 for retro-reflectors),
   what the LiDAR's return energy scales with.
@@ -66,15 +68,31 @@ def _grain(rng: np.random.Generator, shape, amp: float) -> np.ndarray:
     return (1.0 + amp * g).astype(np.float32)
 
 
-def _irradiance(scene: Scene, q: Quad, S: np.ndarray, Rr: np.ndarray) -> np.ndarray:
+def _irradiance(scene: Scene, q: Quad, S: np.ndarray, Rr: np.ndarray, shadows: bool = True) -> np.ndarray:
+    """Irradiance on a grid of quad points: ambient + soft-shadowed diffuse lamps.
+
+    Shadows: a shadow ray per grid point and lamp; the 0/1 visibility is blurred over
+    ~7 cm (``1.5`` grid cells) for the penumbra of a lamp that is a diffuser, not a point.
+    """
     P = q.o + S[..., None] * q.u + Rr[..., None] * q.v
     n = q.n
     E = np.full(S.shape, scene.ambient, np.float64)
     for pos, power in scene.lights:
         d = np.asarray(pos) - P
         dist2 = np.einsum("...j,...j->...", d, d)
-        cos = np.einsum("...j,j->...", d, n) / np.sqrt(dist2)
-        E += power * np.maximum(cos, 0.0) / (dist2 + 1.5)  # + 1.5 m^2: lamps are diffusers, not points
+        dist = np.sqrt(dist2)
+        cos = np.einsum("...j,j->...", d, n) / dist
+        lit = power * np.maximum(cos, 0.0) / (dist2 + 1.5)  # + 1.5 m^2: lamps are diffusers, not points
+        if shadows and np.any(cos > 0):
+            sel = (cos > 0).ravel()
+            dirs = (d / dist[..., None]).reshape(-1, 3)[sel]
+            org = (P + 1e-3 * n).reshape(-1, 3)[sel]
+            t, _, _, _ = scene.cast(org, dirs)
+            vis = np.ones(S.size, np.float32)
+            vis[np.flatnonzero(sel)] = (t >= dist.ravel()[sel] - 1e-3).astype(np.float32)
+            vis = cv2.GaussianBlur(vis.reshape(S.shape), (0, 0), 1.5, borderType=cv2.BORDER_REPLICATE)
+            lit = lit * vis
+        E += lit
     return E
 
 
