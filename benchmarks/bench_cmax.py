@@ -5,11 +5,12 @@ gradients, from the same warm start.
 
 Single thread (OpenBLAS / OpenCV pinned to 1 thread); CPU time of this process
 (``time.process_time``) per window, the best of ``--repeats`` runs of the same window (other
-jobs on the shared machine inflate single runs), then the median over windows.  Windows are synthetic (tests/cmax_synth.py: segments
-on a sphere, DAVIS346-like camera with distortion, 10 % noise events, known omega) or,
-with ``--sim PRESET``, taken from the simulator when it is installed.
+jobs on the shared machine inflate single runs), then the median over windows.  Windows
+are synthetic (tests/cmax_synth.py: segments on a sphere, DAVIS346-like camera with
+distortion, 10 % noise events, known omega).  ``--sim SCENE:SEED`` also runs the whole
+motion stage on a simulated recording and reports its accuracy against the truth.
 
-    .venv/bin/python benchmarks/bench_cmax.py [--windows 8] [--append]
+    .venv/bin/python benchmarks/bench_cmax.py [--windows 8] [--sim office:1 --sim lab:1] [--append]
 """
 
 from __future__ import annotations
@@ -99,12 +100,46 @@ def run(n_events: int, count: int, seed: int, repeats: int = 3):
     return summary
 
 
+def run_sim(spec: str) -> str:
+    """Whole motion stage on one simulated recording ``scene:seed``: accuracy and throughput."""
+    from evlcal.clients.simulate import simulate
+    from evlcal.service.cmax import estimate_motion
+    from evlcal.service.event_window import hot_pixels, plan_windows
+
+    scene, _, seed = spec.partition(":")
+    sim = simulate(scene=scene, seed=int(seed or 0), static_s=0.3, motion_s=1.5)
+    rec, truth = sim.recording, sim.truth
+    mask = hot_pixels(rec)
+    plan = plan_windows(rec, *truth.motion_interval_ns)
+    rows = []
+    for accel in (False, True):
+        t = time.process_time()
+        res = estimate_motion(rec, plan, pixel_mask=mask, acceleration=accel)
+        cpu = time.process_time() - t
+        err, err_all = [], []
+        for r in res:
+            w = truth.omega_at(r.t_k)
+            e = float(np.linalg.norm(r.omega - w))
+            e = e / np.linalg.norm(w) if np.linalg.norm(w) > 1.0 else e
+            err_all.append(e)
+            if r.converged:
+                err.append(e)
+        n_ev = sum(r.n_events for r in res)
+        rows.append(f"| {scene} seed {seed or 0} | {'2 passes (accel)' if accel else '1 pass (const. omega)'} | "
+                    f"{len(res)} | {len(err)} | {100 * np.median(err):.2f} % | {100 * np.percentile(err, 95):.2f} % | "
+                    f"{100 * np.percentile(err_all, 95):.2f} % | {n_ev / cpu / 1e6:.2f} |")
+        print(rows[-1], flush=True)
+    return "\n".join(rows)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--windows", type=int, default=8, help="windows per size (default 8)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=3, help="runs per window, the fastest counts (default 3)")
     ap.add_argument("--append", action="store_true", help="append the table to benchmarks/RESULTS.md")
+    ap.add_argument("--sim", action="append", metavar="SCENE:SEED",
+                    help="also run the whole motion stage on this simulator preset (repeatable)")
     args = ap.parse_args()
     lines = []
     for n in (30_000, 100_000):
@@ -126,6 +161,15 @@ def main() -> int:
             f"error = |w - w_true| / |w_true|.\n\n"
             "| window | method | CPU ms | wall ms | evaluations | M events/s/core | median error | p95 error |\n"
             "|---|---|---|---|---|---|---|---|\n" + "\n".join(lines) + "\n")
+    if args.sim:
+        text += ("\nWhole motion stage (`estimate_motion`, default windows: 100 k events / <= 40 ms, 50 ms apart, "
+                 "hot pixels masked) on simulated recordings (static 0.3 s + motion 1.5 s, DAVIS346-like, "
+                 "hand-held rotation up to 3 rad/s about a pivot 3-8 cm from the camera).  Error = |w - w_true(t_k)| "
+                 "/ |w_true|, or absolute in rad/s when |w_true| < 1 rad/s.  Throughput = events in the windows "
+                 "/ CPU s (both passes).\n\n"
+                 "| recording | passes | windows | converged | median error (conv.) | p95 (conv.) | p95 (all) | "
+                 "M events/s/core |\n|---|---|---|---|---|---|---|---|\n"
+                 + "\n".join(run_sim(spec) for spec in args.sim) + "\n")
     print(text)
     if args.append:
         with open(ROOT / "benchmarks" / "RESULTS.md", "a") as f:

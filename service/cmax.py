@@ -42,13 +42,26 @@ tests check it against finite differences of the same objective.
 
 Optimisation
 ------------
-Maximised with BFGS (own code, backtracking line search) in pixel-scaled units on a
-subsample of the window, warm-started from the previous window; for the first window and
-after a failure, a coarse grid on a downscaled canvas (pyramid levels ``coarse_scales``)
-and BFGS through the levels.  Then on all events: the curvature (Hessian of ``f`` by
-finite differences of the analytic gradient) and Newton steps with it.  The curvature at
-the optimum is returned as the measurement information (its scale is that of ``Var(I)``,
-not a calibrated inverse covariance).
+BFGS (own code, backtracking line search) in pixel-scaled units (1 unit = the omega that
+moves an event at the rms ``tau`` by one pixel).  A warm start (the previous window,
+extrapolated) goes straight to all events: gradient, curvature (the Hessian of ``f`` by
+forward differences of the analytic gradient, ``hessian_step_px``), then BFGS seeded with
+that Hessian; when the curvature is not negative definite or the refinement moves more than
+``direct_newton_px``, BFGS first runs on a time-uniform subsample at half resolution
+(``coarse_events``, ``subsample_scale``) and the refinement is repeated from there.  The first
+window, and any after a failure, start from a coarse grid on a 4x downscaled canvas
+(``coarse_scales``) and BFGS down the pyramid.  ``converged`` requires a negative definite
+curvature, BFGS convergence and a remaining Newton step below ``newton_tol_px``.  The
+curvature (taken at the last linearisation point, within a fraction of a pixel of the
+optimum) is returned as the measurement information; its scale is that of ``Var(I)``, not a
+calibrated inverse covariance.
+
+Acceleration (an extension of the paper's constant-velocity model)
+-----------------------------------------------------------------
+:func:`estimate_motion` can solve every window a second time with the angular acceleration
+taken from its neighbours' first-pass omegas, pre-rotating each bearing by
+``Exp(accel tau^2 / 2)`` (see :meth:`ContrastMaximizer.prepare`); this halves the error
+where hand-held motion reverses within a window.
 """
 
 from __future__ import annotations
@@ -672,6 +685,9 @@ class ContrastMaximizer:
             if float(g @ d) >= 0:
                 Hinv, d = None, -g / gn
             dn = float(np.linalg.norm(d))
+            if Hinv is not None and dn < xtol:
+                converged = True                  # the quasi-Newton step left is negligible
+                break
             if dn > max_step_px:
                 d *= max_step_px / dn
             step, accepted = 1.0, False

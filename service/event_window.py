@@ -208,21 +208,35 @@ def window_events(recording: Recording, window: EventWindow) -> EventArray:
     return recording.events(window.t0, window.t1)
 
 
-def motion_interval(recording: Recording, bin_ns: int = 10 * MS, rel_threshold: float = 0.3) -> tuple[int, int]:
-    """The motion stage ``[t0, t1)`` ns: the longest run of ``bin_ns`` bins whose event count
-    exceeds ``rel_threshold`` times the 90th percentile bin count (a static camera sees
-    only noise events; a rotating one sees its scene's edges)."""
+def motion_interval(recording: Recording, bin_ns: int = 10 * MS, rel_threshold: float = 0.05,
+                    max_gap_ns: int = 200 * MS) -> tuple[int, int]:
+    """The motion stage ``[t0, t1)`` ns from the event rate: bins of ``bin_ns`` whose count
+    exceeds ``lo + rel_threshold (hi - lo)`` (``lo``, ``hi`` the 5th / 95th percentile bin
+    counts: a still camera sees only noise, a rotating one its scene's edges), runs joined
+    across dips of at most ``max_gap_ns`` (hand-held motion slows down where it reverses),
+    and the longest joined run returned."""
     if not 0 < rel_threshold < 1:
         raise MotionError(f"rel_threshold = {rel_threshold!r} must lie in (0, 1)")
     starts, counts = recording.event_counts(int(bin_ns))
     if not len(counts) or counts.max() == 0:
         raise MotionError(f"recording {recording.source!r} holds no events: cannot find the motion stage")
-    above = counts > rel_threshold * np.percentile(counts, 90)
+    lo, hi = np.percentile(counts, [5, 95])
+    above = counts > lo + rel_threshold * (hi - lo)
     padded = np.concatenate([[False], above, [False]])
-    change = np.flatnonzero(np.diff(padded.astype(np.int8)))
-    runs = change.reshape(-1, 2)
-    j = int(np.argmax(runs[:, 1] - runs[:, 0]))
-    a, b = runs[j]
+    runs = np.flatnonzero(np.diff(padded.astype(np.int8))).reshape(-1, 2)     # [start, stop) bins
+    if not len(runs):
+        raise MotionError(f"recording {recording.source!r}: the event rate never rises above its floor "
+                          f"({lo:.0f} events per {bin_ns / MS:g} ms): no motion stage")
+    gap_bins = max(0, int(max_gap_ns // bin_ns))
+    merged = [list(runs[0])]
+    for a, b in runs[1:]:
+        if a - merged[-1][1] <= gap_bins:
+            merged[-1][1] = b
+        else:
+            merged.append([a, b])
+    merged = np.array(merged)
+    j = int(np.argmax(merged[:, 1] - merged[:, 0]))
+    a, b = merged[j]
     return int(starts[a]), int(starts[b - 1] + bin_ns)
 
 

@@ -334,6 +334,8 @@ def test_angular_velocity_on_simulator_presets(simulated):
     rec, truth = simulated.recording, simulated.truth
     mask = hot_pixels(rec)
     assert mask.sum() == len(truth.noise["hot_pixels_xy"])
+    m0, m1 = motion_interval(rec)                                   # found from the event rate
+    assert abs(m0 - truth.motion_interval_ns[0]) < 100 * MS and abs(m1 - truth.motion_interval_ns[1]) < 100 * MS
     plan = plan_windows(rec, *truth.motion_interval_ns)
     res = estimate_motion(rec, plan, pixel_mask=mask)
     err = []
