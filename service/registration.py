@@ -55,11 +55,13 @@ class RegistrationConfig:
     """Parameters of deskew + GICP.  Distances in metres, times in ns."""
 
     backend: str = "auto"  # "auto" | "small_gicp" | "open3d"
+    registration_type: str = "GICP"  # small_gicp: "GICP" | "PLANE_ICP" | "VGICP" | "ICP"
     map_voxel_m: float = 0.05
     scan_voxel_m: float = 0.05
     num_neighbors: int = 20
     max_correspondence_m: float = 0.3
     max_iterations: int = 40
+    refine_correspondence_m: tuple = (0.1,)  # then GICP again with these gates (outlier rejection)
     # convergence: small_gicp's defaults (0.1 deg, 1 mm) stop far above the noise floor
     rotation_epsilon_rad: float = 2e-5
     translation_epsilon_m: float = 1e-4
@@ -72,7 +74,14 @@ class RegistrationConfig:
     max_jump_deg: float = 10.0  # from the initial guess
     max_jump_m: float = 0.5
     # honest covariance: multiplies the a-posteriori covariance (measured on the simulator, see tests)
-    covariance_inflation: float = 1.0
+    information_cell_m: float = 0.5  # cluster size of the sandwich covariance and of the map term
+    map_sigma_m: float = 0.003  # map term: common surface error of a cell of the static map
+    omega_rel_sigma: float = 0.01  # deskew term: angular-velocity error, relative
+    omega_abs_sigma: float = 0.02  # rad/s
+    deskew_lever_m: float = 0.05  # unmodelled LiDAR velocity per rad/s (rotation centre off the camera centre)
+    deskew_velocity_mps: float = 0.02  # and a floor (m/s)
+    omega_accel_sigma: float = 20.0  # rad/s^2, angular acceleration where the track extrapolates
+    covariance_inflation: float = 1.15
     num_threads: int = 1
 
 
@@ -103,13 +112,17 @@ class RotationTrack:
     """The camera's rotation over time from angular-velocity samples (camera body frame).
 
     ``times_ns`` (S,) sorted sample times, ``omegas`` (S,3) rad/s; between samples the
-    angular velocity is interpolated linearly (held constant outside), and integrated on
-    a grid of ``step_ns``.  :meth:`relative` gives ``R_camk_camt`` for any times, the
+    angular velocity is interpolated by a natural cubic spline (``interpolation="cubic"``,
+    the default; ``"linear"`` for straight segments), held constant outside, and
+    integrated on a grid of ``step_ns``.  Measured on the simulator (office, seed 0,
+    true omega sampled at the 50 ms CMax window centres): linear interpolation is off by
+    0.057 rad/s RMS (0.19 max) between samples, the spline by 0.0045 (0.023 max); from the
+    CMax estimates themselves 0.066 vs 0.028 rad/s RMS.  :meth:`relative` gives ``R_camk_camt`` for any times, the
     rotation with ``X_c(t_k) = R_camk_camt X_c(t)`` for a static point - for a constant
     omega exactly ``Exp(omega (t - t_k))``, the paper's Eq. 2/5.
     """
 
-    def __init__(self, times_ns, omegas, step_ns: int = 1_000_000):
+    def __init__(self, times_ns, omegas, step_ns: int = 1_000_000, interpolation: str = "cubic"):
         self.times_ns = np.asarray(times_ns, np.int64).reshape(-1)
         self.omegas = np.asarray(omegas, np.float64).reshape(-1, 3)
         if self.times_ns.size == 0 or self.times_ns.size != self.omegas.shape[0]:
@@ -117,18 +130,57 @@ class RotationTrack:
                                     f"times and {self.omegas.shape[0]} omegas")
         if np.any(np.diff(self.times_ns) <= 0):
             raise RegistrationError("rotation track times must be strictly increasing")
+        if not np.all(np.isfinite(self.omegas)):
+            raise RegistrationError("rotation track omegas must be finite")
+        if interpolation not in ("cubic", "linear"):
+            raise RegistrationError(f"rotation track interpolation {interpolation!r} is not one of cubic, linear")
+        self.interpolation = interpolation
         self.step_ns = int(step_ns)
         self._grid_t0: int | None = None
         self._grid_R: np.ndarray | None = None
+        self._m = self._spline_moments() if interpolation == "cubic" and self.times_ns.size >= 3 else None
+
+    def _spline_moments(self) -> np.ndarray:
+        """Second derivatives (S,3) of the natural cubic spline through the samples
+        (tridiagonal system, Thomas algorithm: a loop over samples, never over points)."""
+        x = (self.times_ns - self.times_ns[0]).astype(np.float64) * 1e-9
+        y = self.omegas
+        h = np.diff(x)
+        S = x.size
+        rhs = 6.0 * ((y[2:] - y[1:-1]) / h[1:, None] - (y[1:-1] - y[:-2]) / h[:-1, None])  # (S-2,3)
+        diag = 2.0 * (h[:-1] + h[1:])
+        off = h[1:-1]
+        c = np.empty(S - 2)
+        d = np.empty((S - 2, 3))
+        c[0] = off[0] / diag[0] if S > 3 else 0.0
+        d[0] = rhs[0] / diag[0]
+        for i in range(1, S - 2):
+            den = diag[i] - off[i - 1] * c[i - 1]
+            c[i] = off[i] / den if i < S - 3 else 0.0
+            d[i] = (rhs[i] - off[i - 1] * d[i - 1]) / den
+        m = np.zeros((S, 3))
+        m[S - 2] = d[S - 3]
+        for i in range(S - 4, -1, -1):
+            m[i + 1] = d[i] - c[i] * m[i + 2]
+        return m
 
     @classmethod
     def constant(cls, t_ns: int, omega) -> "RotationTrack":
         return cls([int(t_ns)], [np.asarray(omega, np.float64)])
 
     def omega_at(self, t_ns) -> np.ndarray:
-        t = np.asarray(t_ns, np.float64).reshape(-1)
-        ts = self.times_ns.astype(np.float64)
-        return np.stack([np.interp(t, ts, self.omegas[:, i]) for i in range(3)], axis=1)
+        """Angular velocity (N,3) rad/s at ``t_ns`` (camera frame)."""
+        t = ((np.asarray(t_ns, np.int64).reshape(-1) - self.times_ns[0]).astype(np.float64)) * 1e-9
+        x = (self.times_ns - self.times_ns[0]).astype(np.float64) * 1e-9
+        if self._m is None:
+            return np.stack([np.interp(t, x, self.omegas[:, i]) for i in range(3)], axis=1)
+        tc = np.clip(t, x[0], x[-1])
+        i = np.clip(np.searchsorted(x, tc, side="right") - 1, 0, x.size - 2)
+        h = (x[i + 1] - x[i])[:, None]
+        a = (x[i + 1][:, None] - tc[:, None]) / h
+        b = 1.0 - a
+        y, m = self.omegas, self._m
+        return a * y[i] + b * y[i + 1] + ((a ** 3 - a) * m[i] + (b ** 3 - b) * m[i + 1]) * h * h / 6.0
 
     def _ensure_grid(self, t_lo: int, t_hi: int) -> None:
         if self._grid_t0 is not None and t_lo >= self._grid_t0 and \
@@ -262,6 +314,7 @@ class LidarPose:
     num_points: int = 0
     half_window_ns: int = 0
     diagnostics: dict = field(default_factory=dict)
+    covariance: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         return {"t_ns": int(self.t_k), "T_lidar0_lidark": self.T_lidar0_lidark.tolist(),
@@ -302,32 +355,163 @@ def _nearest(map_: StaticMap, xyz_in_map: np.ndarray) -> tuple[np.ndarray, np.nd
     return idx.numpy().reshape(-1).astype(np.int64), np.sqrt(sq.numpy().reshape(-1).astype(np.float64))
 
 
+def _plane_terms(src_xyz: np.ndarray, T: np.ndarray, map_xyz: np.ndarray, map_normals: np.ndarray,
+                 idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Point-to-plane residuals ``r_i = n_i . (T p_i - q_i)`` (m), their Jacobians (N,6) in
+    [rot, trans] with right perturbation, and the map points ``q_i`` (N,3)."""
+    q = map_xyz[idx]
+    n = map_normals[idx]
+    R, t = T[:3, :3], T[:3, 3]
+    r = np.einsum("ij,ij->i", n, src_xyz @ R.T + t - q)
+    # T Exp([w, v]) p = R (p + w x p + v) + t  ->  dr/dw = (R^T n) x p ... = -(n^T R [p]x), dr/dv = n^T R
+    nr = n @ R  # rows: (R^T n_i)^T
+    return r, np.concatenate([np.cross(src_xyz, nr), nr], axis=1), q
+
+
 def point_to_plane_information(src_xyz: np.ndarray, T: np.ndarray, map_xyz: np.ndarray, map_normals: np.ndarray,
                                idx: np.ndarray, inlier: np.ndarray) -> tuple[np.ndarray, float, int]:
     """Fisher information (6x6, [rot, trans], right perturbation) of the pose ``T`` from the
     point-to-plane residuals ``r_i = n_i . (T p_i - q_i)`` of the inlier correspondences,
-    with the residual variance estimated from the same residuals.  Returns (info, sigma^2, n)."""
-    p = src_xyz[inlier]
-    q = map_xyz[idx[inlier]]
-    n = map_normals[idx[inlier]]
-    R, t = T[:3, :3], T[:3, 3]
-    r = np.einsum("ij,ij->i", n, p @ R.T + t - q)
-    # T Exp([w, v]) p = R (p + w x p + v) + t  ->  dr/dw = (R^T n) x p ... = -(n^T R [p]x), dr/dv = n^T R
-    nr = n @ R  # rows: (R^T n_i)^T
-    J = np.concatenate([np.cross(p, nr), nr], axis=1)
+    with the residual variance estimated from the same residuals, as if every residual were
+    independent.  Returns (info, sigma^2, n)."""
+    r, J, _ = _plane_terms(src_xyz[inlier], T, map_xyz, map_normals, idx[inlier])
     m = r.shape[0]
     sigma2 = float(np.sum(r * r) / max(1, m - 6))
     info = (J.T @ J) / max(sigma2, 1e-12)
     return 0.5 * (info + info.T), sigma2, m
 
 
+def _sym(A: np.ndarray) -> np.ndarray:
+    return 0.5 * (A + A.T)
+
+
+def cov_max(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """The smallest covariance that is at least ``A`` and at least ``B`` along ``B``'s
+    eigen-directions after whitening by ``A`` (``A`` positive definite): in the basis where
+    ``A = I``, eigenvalues of ``B`` below 1 are raised to 1."""
+    w, V = np.linalg.eigh(_sym(A))
+    w = np.maximum(w, 1e-30)
+    S = V * np.sqrt(w)  # A = S S^T
+    Si = (V / np.sqrt(w)).T
+    lam, U = np.linalg.eigh(_sym(Si @ B @ Si.T))
+    return _sym(S @ (U * np.maximum(lam, 1.0)) @ U.T @ S.T)
+
+
+def scan_covariance(src_xyz: np.ndarray, T: np.ndarray, map_xyz: np.ndarray, map_normals: np.ndarray,
+                    idx: np.ndarray, cell_m: float, map_sigma_m: float = 0.0) -> tuple[np.ndarray, dict]:
+    """Covariance (6x6, [rot, trans], right perturbation) of the pose from the point-to-plane
+    residuals of the correspondences ``src_xyz[i] -> map[idx[i]]``.
+
+    Residuals of neighbouring points are not independent (the same map surface, its normal,
+    voxel centroid and any left-over distortion are shared), so the covariance is the
+    cluster-robust sandwich ``B^-1 (sum_c s_c s_c^T) B^-1`` with ``B = J^T J`` and
+    ``s_c = sum_{i in c} J_i^T r_i`` over cubic cells of ``cell_m`` (map frame), with the
+    small-sample factor ``G/(G-1) (n-1)/(n-6)``; it is never smaller than the independent-
+    residual covariance ``sigma^2 B^-1``.
+
+    Map term: an error of the static map that is common to a cell (its surface offset along
+    the normal by ``delta_c ~ N(0, map_sigma_m^2)``: voxel centroids and normals of the noisy
+    static stage) moves every residual of the cell together; the pose absorbs it, so the
+    residuals cannot show it.  It adds ``map_sigma_m^2 B^-1 (sum_c g_c g_c^T) B^-1`` with
+    ``g_c = sum_{i in c} J_i``, a term that does not shrink with more scan points.
+    Returns (covariance, diagnostics)."""
+    r, J, q = _plane_terms(src_xyz, T, map_xyz, map_normals, idx)
+    m = r.shape[0]
+    B = J.T @ J
+    Bi = np.linalg.inv(_sym(B) + 1e-12 * np.trace(B) * np.eye(6))
+    sigma2 = float(np.sum(r * r) / max(1, m - 6))
+    cov_iid = sigma2 * Bi
+    key = np.floor(q / cell_m).astype(np.int64)
+    _, g = np.unique(key, axis=0, return_inverse=True)
+    g = g.reshape(-1)
+    G = int(g.max()) + 1 if g.size else 0
+    S = np.zeros((max(G, 1), 6))
+    np.add.at(S, g, J * r[:, None])
+    if G > 6:
+        cov_cl = Bi @ (S.T @ S) @ Bi * (G / (G - 1.0)) * ((m - 1.0) / max(1.0, m - 6.0))
+        cov = cov_max(cov_iid, _sym(cov_cl))
+    else:
+        cov = cov_iid
+    if map_sigma_m > 0:
+        Gs = np.zeros((max(G, 1), 6))
+        np.add.at(Gs, g, J)
+        cov = cov + map_sigma_m ** 2 * (Bi @ (Gs.T @ Gs) @ Bi)
+    return _sym(cov), {"plane_sigma_m": float(np.sqrt(sigma2)), "clusters": G, "residuals": int(m),
+                       "cluster_over_iid": float(np.trace(np.linalg.solve(cov_iid, cov)) / 6.0)}
+
+
+def deskew_covariance(map_: StaticMap, xyz_k: np.ndarray, dt_s: np.ndarray, T: np.ndarray,
+                      T_lidar_camera: np.ndarray, omega_sigma: float, velocity_sigma: float,
+                      outside_s: np.ndarray | None = None, accel_sigma: float = 0.0,
+                      max_points: int = 4000) -> np.ndarray:
+    """Pose covariance (6x6) caused by what the deskew model gets wrong.
+
+    The deskew moves each point by the camera rotation about the camera centre.  An error
+    ``d_omega`` (rad/s, camera frame) of the angular velocity, and a LiDAR velocity ``v``
+    (m/s, ``lidark`` frame) the rotation-only model does not have (the rig turns about a
+    point away from the camera centre, or translates), displace a point of time offset
+    ``dt`` by ``dt (R_X d_omega) x (p - t_X) + dt v``.  The least-squares pose absorbs part
+    of that shear: ``d_x = -(J^T J)^-1 J^T A theta`` with ``A`` the point-to-plane
+    sensitivity to ``theta = [d_omega, v]``; with ``theta ~ N(0, diag(omega_sigma^2 I,
+    velocity_sigma^2 I))`` the covariance is ``G Sigma G^T``.  Computed on at most
+    ``max_points`` of the deskewed points ``xyz_k`` (N,3) with their offsets ``dt_s`` (N,)
+    seconds from ``t_k``; the result does not depend on how densely the scan is sampled.
+
+    ``outside_s`` (N,): how far each point's time lies outside the rotation track's samples
+    (where the angular velocity is held constant); an angular acceleration of
+    ``accel_sigma`` rad/s^2 there rotates the point by ``accel (outside^2 / 2)``, a third,
+    independent block of ``theta``.
+    """
+    n = xyz_k.shape[0]
+    if n < 10 or (omega_sigma <= 0 and velocity_sigma <= 0):
+        return np.zeros((6, 6))
+    outside_s = np.zeros(n) if outside_s is None else np.asarray(outside_s, np.float64)
+    if n > max_points:
+        sel = np.linspace(0, n - 1, max_points).astype(np.int64)
+        xyz_k, dt_s, outside_s = xyz_k[sel], dt_s[sel], outside_s[sel]
+    cfg = map_.config
+    map_xyz, map_n = _map_arrays(map_)
+    idx, d = _nearest(map_, xyz_k @ T[:3, :3].T + T[:3, 3])
+    inl = d < _final_gate(cfg)
+    if inl.sum() < 10:
+        return np.zeros((6, 6))
+    p, tau, out = xyz_k[inl], dt_s[inl], outside_s[inl]
+    _, J, _ = _plane_terms(p, T, map_xyz, map_n, idx[inl])
+    nr = J[:, 3:]  # n^T R
+    R_x, t_x = T_lidar_camera[:3, :3], T_lidar_camera[:3, 3]
+    # d/d(d_omega) of n^T R [dt (R_X d_omega) x (p - t_X)] = -dt (n^T R) [p - t_X]x R_X
+    # n^T R (a x lever) = a . (lever x R^T n); a = R_X d_omega  ->  row (lever x nr) R_X
+    rot_rows = np.cross(p - t_x, nr) @ R_x
+    A = np.concatenate([tau[:, None] * rot_rows, tau[:, None] * nr, (0.5 * out * out)[:, None] * rot_rows], axis=1)
+    B = J.T @ J
+    Gm = np.linalg.solve(_sym(B) + 1e-12 * np.trace(B) * np.eye(6), J.T @ A)
+    Sigma = np.diag([omega_sigma ** 2] * 3 + [velocity_sigma ** 2] * 3 + [accel_sigma ** 2] * 3)
+    return _sym(Gm @ Sigma @ Gm.T)
+
+
+def _final_gate(cfg: RegistrationConfig) -> float:
+    gates = tuple(cfg.refine_correspondence_m)
+    return float(gates[-1]) if gates else float(cfg.max_correspondence_m)
+
+
+def _information(cov: np.ndarray) -> np.ndarray:
+    w, V = np.linalg.eigh(_sym(cov))
+    if not np.all(np.isfinite(w)) or w[-1] <= 0:
+        return np.zeros((6, 6))
+    w = np.maximum(w, 1e-12 * w[-1])
+    return _sym((V / w) @ V.T)
+
+
 def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: np.ndarray, t_k: int = 0
                   ) -> LidarPose:
     """GICP of a deskewed scan (``lidark`` frame, (N,3)) against the static map.
 
-    The information matrix is the point-to-plane Fisher information at the solution, with
-    the residual variance estimated from the residuals themselves (the same computation for
-    both backends), divided by ``covariance_inflation`` for what it does not model.
+    GICP runs with the wide gate ``max_correspondence_m`` (the basin), then again with each
+    of the shrinking gates ``refine_correspondence_m``: points the map does not explain
+    (surfaces outside the static stage's view, edges, mixed returns) otherwise pull the pose.
+    The covariance is :func:`scan_covariance` of the inliers of the last gate (the same
+    computation for both backends), times ``covariance_inflation``; ``information`` is its
+    inverse.  :func:`localise_window` adds the deskew term.
     """
     cfg = map_.config
     scan_xyz = np.asarray(scan_xyz, np.float64)
@@ -335,17 +519,21 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
     if scan_xyz.shape[0] < 50:
         return LidarPose(t_k, init.copy(), np.zeros((6, 6)), False, f"only {scan_xyz.shape[0]} points in the window",
                          num_points=int(scan_xyz.shape[0]))
+    gates = (cfg.max_correspondence_m,) + tuple(float(g) for g in cfg.refine_correspondence_m)
     if map_.backend == "small_gicp":
         import small_gicp
 
         src, _ = small_gicp.preprocess_points(scan_xyz, downsampling_resolution=cfg.scan_voxel_m,
                                               num_neighbors=cfg.num_neighbors, num_threads=cfg.num_threads)
-        res = small_gicp.align(map_._cloud, src, map_._tree, init_T_target_source=init, registration_type="GICP",
-                               max_correspondence_distance=cfg.max_correspondence_m, num_threads=cfg.num_threads,
-                               max_iterations=cfg.max_iterations, rotation_epsilon=cfg.rotation_epsilon_rad,
-                               translation_epsilon=cfg.translation_epsilon_m)
-        T = np.asarray(res.T_target_source, np.float64)
-        converged = bool(res.converged)
+        T = init
+        converged = True
+        for gate in gates:
+            res = small_gicp.align(map_._cloud, src, map_._tree, init_T_target_source=T,
+                                   registration_type=cfg.registration_type, max_correspondence_distance=gate,
+                                   num_threads=cfg.num_threads, max_iterations=cfg.max_iterations,
+                                   rotation_epsilon=cfg.rotation_epsilon_rad, translation_epsilon=cfg.translation_epsilon_m)
+            T = np.asarray(res.T_target_source, np.float64)
+            converged = converged and bool(res.converged)
         src_pts = np.asarray(src.points())[:, :3]
     else:
         import open3d as o3d
@@ -353,25 +541,30 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
         reg = o3d.pipelines.registration
         src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan_xyz)).voxel_down_sample(cfg.scan_voxel_m)
         src.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(cfg.num_neighbors))
-        res = reg.registration_generalized_icp(
-            src, map_._cloud, cfg.max_correspondence_m, init,
-            reg.TransformationEstimationForGeneralizedICP(),
-            reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=cfg.max_iterations))
-        T = np.asarray(res.transformation, np.float64)
+        T = init
+        for gate in gates:
+            res = reg.registration_generalized_icp(
+                src, map_._cloud, gate, T, reg.TransformationEstimationForGeneralizedICP(),
+                reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=cfg.max_iterations))
+            T = np.asarray(res.transformation, np.float64)
         converged = True
         src_pts = np.asarray(src.points)
-    # fitness, RMSE and information measured the same way for both backends
+    # fitness, RMSE and covariance measured the same way for both backends
     map_xyz, map_n = _map_arrays(map_)
     in_map = src_pts @ T[:3, :3].T + T[:3, 3]
     idx, d = _nearest(map_, in_map)
     inl = d < cfg.max_correspondence_m
     fitness = float(inl.mean()) if d.size else 0.0
     rmse = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("inf")
-    if inl.sum() > 6:
-        info, sigma2, n_inl = point_to_plane_information(src_pts, T, map_xyz, map_n, idx, inl)
-        info = info / cfg.covariance_inflation
+    fin = d < gates[-1]
+    diag: dict = {}
+    if fin.sum() > 12:
+        cov, diag = scan_covariance(src_pts[fin], T, map_xyz, map_n, idx[fin], cfg.information_cell_m,
+                                    cfg.map_sigma_m)
+        cov = cov * cfg.covariance_inflation
+        info = _information(cov)
     else:
-        info, sigma2 = np.zeros((6, 6)), float("nan")
+        cov, info = np.full((6, 6), np.nan), np.zeros((6, 6))
     # failure detection
     dT = np.linalg.inv(init) @ T
     jump_deg = float(np.degrees(np.linalg.norm(_so3_log(dT[:3, :3]))))
@@ -392,17 +585,80 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
         reasons.append(f"degenerate geometry (information eigenvalue ratio {ratio:.1e})")
     if jump_deg > cfg.max_jump_deg or jump_m > cfg.max_jump_m:
         reasons.append(f"moved {jump_deg:.1f} deg / {jump_m:.2f} m from the initial guess")
+    diag.update({"inliers": int(inl.sum()), "inliers_final_gate": int(fin.sum()), "jump_deg": jump_deg,
+                 "jump_m": jump_m, "information_ratio": ratio, "backend": map_.backend})
     return LidarPose(t_k, T, info, not reasons, "; ".join(reasons), fitness, rmse, int(scan_xyz.shape[0]),
-                     diagnostics={"inliers": int(inl.sum()), "plane_sigma_m": float(np.sqrt(sigma2)), "jump_deg": jump_deg, "jump_m": jump_m,
-                                  "information_ratio": ratio, "backend": map_.backend})
+                     diagnostics=diag, covariance=cov)
 
 
-def localise_window(recording: Recording, map_: StaticMap, t_k: int, half_window_ns: int, omega: np.ndarray,
+def localise_window(recording: Recording, map_: StaticMap, t_k: int, half_window_ns: int, omega,
                     T_lidar_camera: np.ndarray, init_T_lidar0_lidark: np.ndarray, *, deskew_points: bool = True
                     ) -> LidarPose:
-    """Points of the window around ``t_k``, deskewed with ``omega`` and the extrinsic, registered to the map."""
-    pts, h = window_points(recording, t_k, half_window_ns, map_.config)
-    xyz = deskew(pts, t_k, omega, T_lidar_camera) if deskew_points else pts.xyz.astype(np.float64)
+    """Points of the window around ``t_k``, deskewed with ``omega`` (3,) rad/s or a
+    :class:`RotationTrack` and the extrinsic, registered to the map.
+
+    The pose covariance is the scan term of :func:`register_scan` plus the deskew term of
+    :func:`deskew_covariance` (angular-velocity error ``omega_rel_sigma |omega| +
+    omega_abs_sigma``; unmodelled LiDAR velocity ``deskew_lever_m |omega| +
+    deskew_velocity_mps``), times ``covariance_inflation``."""
+    cfg = map_.config
+    X = np.asarray(T_lidar_camera, np.float64)
+    pts, h = window_points(recording, t_k, half_window_ns, cfg)
+    xyz = deskew(pts, t_k, omega, X) if deskew_points else pts.xyz.astype(np.float64)
     pose = register_scan(map_, xyz, init_T_lidar0_lidark, t_k)
     pose.half_window_ns = h
+    if deskew_points and pose.covariance is not None and np.all(np.isfinite(pose.covariance)) and len(pts) >= 10:
+        w = omega.omega_at(np.array([t_k]))[0] if isinstance(omega, RotationTrack) else np.asarray(omega, np.float64)
+        wn = float(np.linalg.norm(w))
+        s_w = cfg.omega_rel_sigma * wn + cfg.omega_abs_sigma
+        s_v = cfg.deskew_lever_m * wn + cfg.deskew_velocity_mps
+        dt = (pts.t - np.int64(t_k)).astype(np.float64) * 1e-9
+        if isinstance(omega, RotationTrack) and omega.times_ns.size >= 2:
+            ts = omega.times_ns
+            out = np.maximum(np.maximum(ts[0] - pts.t, pts.t - ts[-1]), 0).astype(np.float64) * 1e-9
+        else:  # one constant omega for the whole window: the window itself is the extrapolation
+            out = np.abs(dt)
+        C_d = deskew_covariance(map_, xyz, dt, pose.T_lidar0_lidark, X, s_w, s_v, out,
+                                cfg.omega_accel_sigma) * cfg.covariance_inflation
+        pose.diagnostics["outside_track_ms"] = float(out.max() * 1e3) if out.size else 0.0
+        pose.covariance = _sym(pose.covariance + C_d)
+        pose.information = _information(pose.covariance)
+        pose.diagnostics["deskew_over_scan"] = float(np.trace(C_d) / max(1e-30, np.trace(pose.covariance - C_d)))
     return pose
+
+
+def _conjugate(X: np.ndarray, R_c: np.ndarray) -> np.ndarray:
+    """LiDAR motion of a camera rotation about the camera centre: ``X [R_c 0; 0 1] X^-1``."""
+    T = np.eye(4)
+    T[:3, :3] = R_c
+    return X @ T @ np.linalg.inv(X)
+
+
+def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_window_ns: int, track: RotationTrack,
+                     T_lidar_camera: np.ndarray, *, t_static_end: int | None = None, deskew_points: bool = True
+                     ) -> list[LidarPose]:
+    """:func:`localise_window` for every window centre in ``times_ns`` (sorted), chained.
+
+    The first window (and any after which no registration succeeded yet) starts from the
+    camera rotation integrated along ``track`` since ``t_static_end`` (default: the track's
+    first sample; the camera is still before it), carried into the LiDAR by the extrinsic;
+    later windows start from the previous successful pose times the camera rotation
+    between the two centres, so the integration drift of the track does not accumulate.
+    """
+    X = np.asarray(T_lidar_camera, np.float64)
+    times = np.asarray(times_ns, np.int64).reshape(-1)
+    if times.size and np.any(np.diff(times) < 0):
+        raise RegistrationError("window centres must be sorted in time")
+    t_ref = int(track.times_ns[0]) if t_static_end is None else int(t_static_end)
+    out: list[LidarPose] = []
+    prev: LidarPose | None = None
+    for t_k in times:
+        if prev is None:
+            init = _conjugate(X, track.relative(t_ref, np.array([t_k]))[0])
+        else:
+            init = prev.T_lidar0_lidark @ _conjugate(X, track.relative(prev.t_k, np.array([t_k]))[0])
+        pose = localise_window(recording, map_, int(t_k), half_window_ns, track, X, init, deskew_points=deskew_points)
+        out.append(pose)
+        if pose.ok:
+            prev = pose
+    return out
