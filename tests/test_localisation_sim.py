@@ -180,3 +180,52 @@ def test_information_is_honest_over_two_recordings(office0, office1):
     assert 4.0 <= nees.mean() <= 8.0, (nees.mean(), np.median(nees))
     # and not by a few huge values balancing many tiny ones
     assert 2.0 <= np.median(nees) <= 8.0, np.median(nees)
+
+
+def test_motion_command_writes_lidar_poses(sim_office_file, sim_office, tmp_path, capsys):
+    """``evlcal motion`` with ``--extrinsic`` (the true one): per-window LiDAR poses against
+    the truth, a 6x6 symmetric positive-definite information, a success flag."""
+    import json
+
+    from evlcal.clients.cli import main
+
+    path, _ = sim_office_file
+    truth = sim_office.truth
+    xfile = tmp_path / "x.json"
+    xfile.write_text(json.dumps({"T_lidar_camera": truth.T_lidar_camera.tolist()}))
+    out = tmp_path / "motion.json"
+    assert main(["motion", str(path), "--out", str(out), "--extrinsic", str(xfile)]) == 0
+    doc = json.loads(out.read_text())
+    np.testing.assert_allclose(doc["lidar"]["T_lidar_camera"], truth.T_lidar_camera)
+    wins = [w for w in doc["windows"] if w["converged"]]
+    assert len(wins) >= 20
+    rows = []
+    for w in doc["windows"]:
+        lid = w["lidar"]
+        assert isinstance(lid["ok"], bool)
+        if not w["converged"]:
+            assert lid["ok"] is False and "T_lidar0_lidark" not in lid
+            continue
+        assert lid["t_ns"] == w["t_k"]
+        if lid["ok"]:
+            info = np.array(lid["information"])
+            assert info.shape == (6, 6) and np.allclose(info, info.T) and np.all(np.linalg.eigvalsh(info) > 0)
+            rows.append(_err(np.array(lid["T_lidar0_lidark"]), truth.T_world_lidar_at(int(w["t_k"]))))
+    assert len(rows) >= 0.9 * len(wins)
+    assert np.median([r[0] for r in rows]) < 0.1 and np.median([r[1] for r in rows]) < 0.01
+
+
+def test_motion_command_rejects_a_bad_extrinsic_file(sim_office_file, tmp_path, capsys):
+    from evlcal.clients.cli import main
+
+    path, _ = sim_office_file
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"T_lidar_camera": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 2, 0], [0, 0, 0, 1]]}')
+    assert main(["motion", str(path), "--out", str(tmp_path / "m.json"), "--extrinsic", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "bad.json" in err and "rigid" in err
+    missing = tmp_path / "none.json"
+    missing.write_text('{"X": 1}')
+    assert main(["motion", str(path), "--out", str(tmp_path / "m.json"), "--extrinsic", str(missing)]) == 2
+    assert "T_lidar_camera" in capsys.readouterr().err
+    assert not (tmp_path / "m.json").exists()

@@ -7,6 +7,14 @@ Writes a JSON object ``{"schema": "evlcal.motion/1", "source", "camera", "window
 (rad/s^2 assumed in the warp, or null).  Later stages add their own keys (e.g. LiDAR
 poses) to the same per-window dicts.  Hot pixels (found in the static stage) are ignored
 unless ``--keep-hot-pixels``.
+
+LiDAR (unless ``--no-lidar`` or the recording has no LiDAR points): each window also gets
+``"lidar"``: ``T_lidar0_lidark`` (4x4, the LiDAR at ``t_k`` in the frame of the static
+stage), ``information`` (6x6, [rotation, translation], right perturbation), ``ok`` (the
+success flag; ``reason`` says why not), ``fitness``, ``rmse_m``, ``num_points``,
+``half_window_ns``; the document gets a top-level ``"lidar"`` summary with the extrinsic
+used (``--extrinsic FILE``: a JSON with ``T_lidar_camera`` or a result.json; default the
+paper's nominal extrinsic).
 """
 
 from __future__ import annotations
@@ -28,6 +36,12 @@ def run(args) -> int:
     rec = open_from_args(args)
     if rec.camera is None:
         raise MotionError(f"{args.recording}: the recording has no camera model; pass --camera FILE.yaml")
+    X = None
+    if not args.no_lidar:  # a bad --extrinsic fails before the long work
+        from evlcal.service.calibrator import nominal_extrinsic
+        from evlcal.service.motion_lidar import load_extrinsic
+
+        X = load_extrinsic(args.extrinsic) if args.extrinsic else nominal_extrinsic()
     t0 = None if args.t0 is None else int(args.t0)
     t1 = None if args.t1 is None else int(args.t1)
     plan = plan_windows(rec, t0, t1, mode=args.window_mode,
@@ -51,6 +65,7 @@ def run(args) -> int:
                  "hot_pixels": [] if mask is None else [[int(x), int(y)] for y, x in zip(*mask.nonzero())]},
         "windows": [r.to_dict() for r in results],
     }
+    lidar_msg = "" if args.no_lidar else _add_lidar(doc, rec, results, X, args)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=1))
@@ -59,8 +74,33 @@ def run(args) -> int:
 
         write_previews(rec, results, preview, cfg, pixel_mask=mask)
     n_ok = sum(r.converged for r in results)
-    print(f"{len(results)} windows ({plan.reason}); {n_ok} converged; written to {out}")
+    print(f"{len(results)} windows ({plan.reason}); {n_ok} converged{lidar_msg}; written to {out}")
     return 0
+
+
+def _add_lidar(doc: dict, rec, results, X, args) -> str:
+    """Per-window LiDAR poses into ``doc`` (see the module doc); returns a note for the summary line.
+    A LiDAR-side failure (no static interval, ...) is reported in ``doc["lidar"]["error"]`` and
+    on stderr; the angular velocities are still written."""
+    import sys
+
+    from evlcal.service.errors import EvlcalError
+    from evlcal.service.motion_lidar import lidar_poses
+
+    if rec.point_count == 0:
+        doc["lidar"] = None
+        return "; no LiDAR points, no LiDAR poses"
+    try:
+        poses, summary = lidar_poses(rec, results, X)
+    except EvlcalError as exc:
+        doc["lidar"] = {"error": str(exc), "T_lidar_camera": X.tolist()}
+        print(f"evlcal motion: no LiDAR poses: {exc}", file=sys.stderr)
+        return "; LiDAR poses failed (see stderr)"
+    summary["extrinsic_source"] = str(args.extrinsic) if args.extrinsic else "nominal"
+    doc["lidar"] = summary
+    for w, p in zip(doc["windows"], poses):
+        w["lidar"] = p
+    return f"; LiDAR localised in {summary['windows_ok']} of {len(poses)}"
 
 
 def register(sub) -> None:
@@ -80,4 +120,8 @@ def register(sub) -> None:
     p.add_argument("--constant-velocity", action="store_true",
                    help="skip the second pass with the angular acceleration from neighbouring windows")
     p.add_argument("--keep-hot-pixels", action="store_true", help="do not mask hot pixels")
+    p.add_argument("--extrinsic", metavar="FILE.json",
+                   help="T_lidar_camera used to deskew the LiDAR (JSON with T_lidar_camera, or a result.json; "
+                        "default: the nominal extrinsic)")
+    p.add_argument("--no-lidar", action="store_true", help="angular velocities only, no LiDAR poses")
     p.set_defaults(func=run)
