@@ -115,6 +115,10 @@ class CmaxConfig:
     direct_newton_px  a warm start whose Newton refinement moves less than this (px) skips
                       the subsample stage.
     hessian_step_px   finite-difference step for the curvature (pixels at rms tau).
+    min_events        fewer usable events than this: solved, but not reported converged.
+    max_reversal      second pass: a window whose angular velocity changes by more than this
+                      fraction of its magnitude over half the window (|accel| T/2 > r |omega|:
+                      the motion reverses inside it) is not reported converged.
     edge_sigmas       edge pixels: smoothed sharp image above mean + this many std.
     edge_min_neighbors  edge pixels: at least this many of the 8 neighbours are edges too.
     """
@@ -134,6 +138,8 @@ class CmaxConfig:
     newton_tol_px: float = 0.25
     direct_newton_px: float = 1.0
     hessian_step_px: float = 0.4
+    min_events: int = 5000
+    max_reversal: float = 0.8
     edge_sigmas: float = 2.0
     edge_min_neighbors: int = 2
 
@@ -143,6 +149,7 @@ class CmaxConfig:
                   "subsample_scale": self.subsample_scale >= 1, "omega_max": self.omega_max > 0, "max_iters": self.max_iters >= 1,
                   "xtol_px": self.xtol_px > 0, "sub_xtol_px": self.sub_xtol_px > 0, "newton_steps": self.newton_steps >= 0,
                   "hessian_step_px": self.hessian_step_px > 0, "edge_sigmas": self.edge_sigmas >= 0,
+                  "min_events": self.min_events >= 0, "max_reversal": self.max_reversal > 0,
                   "edge_min_neighbors": 0 <= self.edge_min_neighbors <= 8}
         for name, ok in checks.items():
             if not ok:
@@ -546,7 +553,9 @@ class WindowMotion:
     ``t_k`` centre (ns); ``t0, t1`` the window ``[t0, t1)`` (ns); ``omega`` (3,) rad/s camera
     frame (convention in the module doc); ``objective`` ``Var(I)`` at the optimum on all used
     events; ``curvature`` (3,3) its Hessian w.r.t. omega ((rad/s)^-2 units of the objective);
-    ``n_events`` events used; ``converged`` honest flag; ``evaluations`` objective evaluations
+    ``n_events`` events used; ``converged`` honest flag: the optimiser converged to a
+    maximum (``optimised``) and the window passed the reliability checks (enough events,
+    no reversal of the motion inside it); ``evaluations`` objective evaluations
     (all levels); ``message`` what happened; ``accel`` (3,) rad/s^2 the angular acceleration
     the warp assumed (None: constant angular velocity).  ``sharp_image`` (canvas-sized float32, smoothed)
     and ``edges`` only when asked for; ``blurred_image`` the same at omega = 0.
@@ -563,6 +572,7 @@ class WindowMotion:
     evaluations: int = 0
     message: str = ""
     accel: np.ndarray | None = None
+    optimised: bool = False
     sharp_image: np.ndarray | None = field(default=None, repr=False)
     blurred_image: np.ndarray | None = field(default=None, repr=False)
     edges: EdgePixels | None = field(default=None, repr=False)
@@ -572,6 +582,7 @@ class WindowMotion:
                 "omega": [float(v) for v in self.omega], "objective": float(self.objective),
                 "curvature": [[float(v) for v in row] for row in np.asarray(self.curvature)],
                 "n_events": int(self.n_events), "converged": bool(self.converged),
+                "optimised": bool(self.optimised),
                 "evaluations": int(self.evaluations), "message": self.message,
                 "accel": None if self.accel is None else [float(v) for v in self.accel]}
 
@@ -773,12 +784,13 @@ class ContrastMaximizer:
     # -- one window ------------------------------------------------------------------------
     def solve(self, events: EventArray, t_k: int, omega0=None, *, t0: int | None = None,
               t1: int | None = None, with_images: bool = False, with_edges: bool = False,
-              accel=None) -> WindowMotion:
+              accel=None, quick: bool = False) -> WindowMotion:
         """Angular velocity of the window ``events`` (centre ``t_k`` ns).
 
         ``omega0`` (3,) rad/s warm start, or None for the coarse initialisation; ``accel``
         (3,) rad/s^2 a known angular acceleration (see :meth:`prepare`), or None (constant
-        angular velocity, the paper's model).
+        angular velocity, the paper's model).  ``quick``: stop after the subsample stage
+        (no refinement on all events, curvature NaN) - a cheap first estimate.
         """
         cfg = self.config
         t0 = int(events.t[0]) if t0 is None and len(events) else (int(t_k) if t0 is None else int(t0))
@@ -792,8 +804,7 @@ class ContrastMaximizer:
         sub_stride = max(full_stride, math.ceil(n_in / cfg.coarse_events))
         evals = 0
         message = []
-        full = self.objective(events, t_k, stride=full_stride, accel=accel)
-        unit = self._unit(full)
+        full = None if quick else self.objective(events, t_k, stride=full_stride, accel=accel)
         direct = None
         if omega0 is None or not np.all(np.isfinite(omega0)):
             w, e = self._initial_guess(events, t_k, sub_stride, accel)
@@ -802,13 +813,25 @@ class ContrastMaximizer:
         else:
             w = np.asarray(omega0, np.float64)
             message.append("warm start")
-            # close warm starts: Newton on all events straight away (no subsample stage)
-            direct = self._refine(full, w)
-            moved = float(np.linalg.norm(direct[0] - w)) / unit
-            if direct[4] and direct[5] < cfg.newton_tol_px and moved < cfg.direct_newton_px:
-                message.append("Newton on all events")
-            else:
-                direct = None
+            if not quick:
+                # close warm starts: Newton on all events straight away (no subsample stage)
+                direct = self._refine(full, w)
+                moved = float(np.linalg.norm(direct[0] - w)) / self._unit(full)
+                if direct[4] and direct[5] < cfg.newton_tol_px and moved < cfg.direct_newton_px:
+                    message.append("Newton on all events")
+                else:
+                    direct = None
+        if quick:
+            sub = self.objective(events, t_k, stride=sub_stride, scale=cfg.subsample_scale, accel=accel)
+            w, f, conv_sub, _ = self._bfgs(sub, w, xtol=cfg.sub_xtol_px)
+            evals += sub.evaluations
+            message.append("quick: subsample only")
+            ok = bool(conv_sub and np.all(np.isfinite(w)))
+            if n_in < cfg.min_events:
+                message.append(f"only {n_in} events (< min_events {cfg.min_events}): not reliable")
+            return WindowMotion(int(t_k), t0, t1, w, f, np.full((3, 3), np.nan), sub.n, ok and n_in >= cfg.min_events,
+                                evals, "; ".join(message), accel=None if accel is None else np.asarray(accel, np.float64),
+                                optimised=ok)
         if direct is None:
             sub = self.objective(events, t_k, stride=sub_stride, scale=cfg.subsample_scale, accel=accel)
             w, _, conv_sub, _ = self._bfgs(sub, w, xtol=cfg.sub_xtol_px)
@@ -822,14 +845,18 @@ class ContrastMaximizer:
         evals += full.evaluations
         eig = np.linalg.eigvalsh(H)
         neg_def = bool(np.all(eig < 0))
-        converged = bool(conv_sub and newton_ok and neg_def and rest_px < cfg.newton_tol_px
+        enough = n_in >= cfg.min_events
+        optimised = bool(conv_sub and newton_ok and neg_def and rest_px < cfg.newton_tol_px
                          and np.all(np.isfinite(w)))
+        converged = optimised and enough
+        if not enough:
+            message.append(f"only {n_in} events (< min_events {cfg.min_events}): not reliable")
         if not neg_def:
             message.append(f"curvature not negative definite (eigenvalues {eig.tolist()})")
         elif rest_px >= cfg.newton_tol_px:
             message.append(f"Newton step still {rest_px:.2f} px")
         res = WindowMotion(int(t_k), t0, t1, w, f, H, full.n, converged, evals, "; ".join(message),
-                           accel=None if accel is None else np.asarray(accel, np.float64))
+                           accel=None if accel is None else np.asarray(accel, np.float64), optimised=optimised)
         if with_images or with_edges:
             sharp = full.image(w)
             if with_images:
@@ -883,13 +910,15 @@ def estimate_motion(recording, windows, config: CmaxConfig | None = None, *, wit
     coarse grid + pyramid.  A warm-started window that fails is retried once from the
     coarse initialisation and the better result kept.
 
-    Second pass (``acceleration=True``): hand-held motion reverses within tens of ms, so a
-    constant omega over a 30-40 ms window is biased where it changes fastest.  The angular
+    With ``acceleration=True`` (default) the first pass is quick (subsample stage only) and a
+    second pass gives the result: hand-held motion reverses within tens of ms, so a constant
+    omega over a 30-40 ms window is biased where it changes fastest.  The angular
     acceleration of each window is taken from the first-pass omegas of its converged
     neighbours (central difference, neighbours at most ``max_accel_gap_ns`` apart), and the
-    window is solved again with that acceleration in the warp (:meth:`ContrastMaximizer.prepare`),
-    warm-started from its first-pass omega; the second result replaces the first when it
-    converges.  ``pixel_mask`` (height, width) bool marks pixels to ignore (hot pixels, see
+    window is solved in full with that acceleration in the warp
+    (:meth:`ContrastMaximizer.prepare`), warm-started from its first-pass omega.  A window
+    whose omega changes by more than ``max_reversal |omega|`` over half of it (the motion
+    reverses inside it) is reported not converged.  ``pixel_mask`` (height, width) bool marks pixels to ignore (hot pixels, see
     :func:`evlcal.service.event_window.hot_pixels`).  ``progress(i, n)`` is called after
     each window solve when given.
     """
@@ -905,21 +934,24 @@ def estimate_motion(recording, windows, config: CmaxConfig | None = None, *, wit
         ev = recording.events(win.t0, win.t1)
         kw = dict(t0=win.t0, t1=win.t1, with_images=with_images, with_edges=with_edges)
         guess = prev
-        if prev is not None and len(out) >= 2 and out[-2].converged:
+        if prev is not None and len(out) >= 2 and out[-1].converged and out[-2].converged:
             # extrapolate linearly from the last two windows (hand-held motion is smooth)
             a, b = out[-2], out[-1]
             dt = (b.t_k - a.t_k) * 1e-9
             if 0 < dt * 1e9 <= max_accel_gap_ns:
                 guess = b.omega + (b.omega - a.omega) * ((win.t_k - b.t_k) * 1e-9 / dt)
-        res = solver.solve(ev, win.t_k, guess, **kw)
-        if not res.converged and prev is not None and res.n_events >= 200:
-            retry = solver.solve(ev, win.t_k, None, **kw)
+        res = solver.solve(ev, win.t_k, guess, quick=acceleration, **kw)
+        if not res.optimised and prev is not None and res.n_events >= 200:
+            retry = solver.solve(ev, win.t_k, None, quick=acceleration, **kw)
             retry.evaluations += res.evaluations
             if retry.converged or not np.isfinite(res.objective) or retry.objective > res.objective:
                 retry.message = "warm start failed, re-initialised; " + retry.message
                 res = retry
         out.append(res)
-        prev = res.omega if res.converged else None
+        if res.converged:
+            prev = res.omega
+        elif not res.optimised:
+            prev = None                   # an optimiser failure: re-initialise the next window
         if progress is not None:
             progress(i + 1, total)
     if not acceleration:
@@ -927,15 +959,27 @@ def estimate_motion(recording, windows, config: CmaxConfig | None = None, *, wit
     accels = neighbour_acceleration(out, max_accel_gap_ns)
     final = []
     for i, (win, first, acc) in enumerate(zip(windows, out, accels)):
-        if acc is not None and first.converged:
-            ev = recording.events(win.t0, win.t1)
-            res = solver.solve(ev, win.t_k, first.omega, t0=win.t0, t1=win.t1, with_images=with_images,
-                               with_edges=with_edges, accel=acc)
-            res.evaluations += first.evaluations
-            if res.converged:
-                res.message = "second pass with neighbour acceleration; " + res.message
-                first = res
-        final.append(first)
+        ev = recording.events(win.t0, win.t1)
+        kw = dict(t0=win.t0, t1=win.t1, with_images=with_images, with_edges=with_edges, accel=acc)
+        w0 = first.omega if first.optimised else None
+        res = solver.solve(ev, win.t_k, w0, **kw)
+        if not res.optimised and w0 is not None and res.n_events >= 200:
+            retry = solver.solve(ev, win.t_k, None, **kw)
+            retry.evaluations += res.evaluations
+            if retry.optimised or retry.objective > res.objective:
+                retry.message = "warm start failed, re-initialised; " + retry.message
+                res = retry
+        res.evaluations += first.evaluations
+        if acc is not None:
+            res.message = "second pass with neighbour acceleration; " + res.message
+            change = float(np.linalg.norm(acc)) * (win.t1 - win.t0) * 0.5e-9
+            if res.converged and change > solver.config.max_reversal * float(np.linalg.norm(res.omega)):
+                res.converged = False
+                res.message += (f"; omega changes by {change:.2f} rad/s over half the window, more than "
+                                f"{solver.config.max_reversal:g} |omega| (motion reverses): not reliable")
+        else:
+            res.message = "second pass (no neighbour acceleration); " + res.message
+        final.append(res)
         if progress is not None:
             progress(len(windows) + i + 1, total)
     return final
