@@ -13,6 +13,8 @@ mutate the recordings: every test of the session shares them.
 
 from __future__ import annotations
 
+import tempfile
+
 import pytest
 
 OFFICE = dict(scene="office", seed=0, static_s=1.0, motion_s=1.5, lidar="avia")
@@ -20,7 +22,10 @@ SPINNING = dict(scene="office", seed=0, static_s=0.5, motion_s=0.5, lidar="spinn
 
 
 def _cache_dir(request):
-    return request.config.cache.mkdir("evlcal-sim")
+    cache = getattr(request.config, "cache", None)
+    if cache is None:  # pytest -p no:cacheprovider: simulate into a throw-away directory
+        return tempfile.mkdtemp(prefix="evlcal-sim-")
+    return cache.mkdir("evlcal-sim")
 
 
 @pytest.fixture(scope="session")

@@ -296,6 +296,8 @@ def test_bad_parameters_are_clear_errors():
         simulate("office", static_s=-1)
     with pytest.raises(SimulationError, match="'velodyne'"):
         simulate("office", lidar="velodyne")
+    with pytest.raises(SimulationError, match="'beam_count'"):
+        simulate("office", lidar="spinning32", lidar_params={"beam_count": 64})
     assert {"office", "corridor", "lab", "textureless"} <= set(SCENES)
 
 

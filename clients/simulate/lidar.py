@@ -75,6 +75,10 @@ def lidar_profile(name: str, **overrides) -> LidarParams:
     if name not in LIDAR_PROFILES:
         raise SimulationError(f"unknown lidar profile {name!r}; use one of {', '.join(sorted(LIDAR_PROFILES))}")
     d = LIDAR_PROFILES[name].to_dict()
+    unknown = sorted(set(overrides) - set(d))
+    if unknown:
+        raise SimulationError(f"lidar parameter(s) {', '.join(map(repr, unknown))} unknown; "
+                              f"known: {', '.join(sorted(d))}")
     d.update(overrides)
     d["fov_deg"] = tuple(d["fov_deg"])
     d["prism_hz"] = tuple(d["prism_hz"])

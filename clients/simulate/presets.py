@@ -174,7 +174,8 @@ def _place_boxes(scene: Scene, rng, size, rig_xy, specs, keepout=1.3, wall_gap=0
 def _stack_box(scene: Scene, rng, base, alb, nir, name) -> None:
     cx, cy, R, dx, dy, dz, yaw, _ = base
     sx, sy, sz = dx * rng.uniform(0.45, 0.7), dy * rng.uniform(0.45, 0.7), rng.uniform(0.2, 0.45)
-    quads, edges = box_quads([cx, cy, dz + sz / 2], (sx, sy, sz), yaw + rng.uniform(-0.3, 0.3) * 0, alb, nir, name)
+    rng.uniform(-0.3, 0.3)  # an unused draw, kept so that the seeds keep their scenes
+    quads, edges = box_quads([cx, cy, dz + sz / 2], (sx, sy, sz), yaw, alb, nir, name)
     for q in quads[:4]:
         if rng.uniform() < 0.5 and min(q.a, q.b) > 0.2:
             scatter_patches(q, rng, 1, size=(0.08, min(q.a, q.b) * 0.6))
