@@ -102,12 +102,14 @@ def run(n_events: int, count: int, seed: int, repeats: int = 3):
 
 def run_sim(spec: str) -> str:
     """Whole motion stage on one simulated recording ``scene:seed``: accuracy and throughput."""
-    from evlcal.clients.simulate import simulate
+    from evlcal.clients.simulate.cache import cached_simulation
     from evlcal.service.cmax import estimate_motion
     from evlcal.service.event_window import hot_pixels, plan_windows
 
     scene, _, seed = spec.partition(":")
-    sim = simulate(scene=scene, seed=int(seed or 0), static_s=0.3, motion_s=1.5)
+    cache = ROOT / ".pytest_cache" / "d" / "evlcal-sim"           # shared with the test fixtures
+    cache.mkdir(parents=True, exist_ok=True)
+    sim = cached_simulation(cache, scene=scene, seed=int(seed or 0), static_s=0.3, motion_s=1.5, lidar="avia")
     rec, truth = sim.recording, sim.truth
     mask = hot_pixels(rec)
     plan = plan_windows(rec, *truth.motion_interval_ns)
@@ -125,7 +127,7 @@ def run_sim(spec: str) -> str:
             if r.converged:
                 err.append(e)
         n_ev = sum(r.n_events for r in res)
-        rows.append(f"| {scene} seed {seed or 0} | {'2 passes (accel)' if accel else '1 pass (const. omega)'} | "
+        rows.append(f"| {scene} seed {seed or 0} | {'quick + full with accel' if accel else '1 pass, const. omega'} | "
                     f"{len(res)} | {len(err)} | {100 * np.median(err):.2f} % | {100 * np.percentile(err, 95):.2f} % | "
                     f"{100 * np.percentile(err_all, 95):.2f} % | {n_ev / cpu / 1e6:.2f} |")
         print(rows[-1], flush=True)

@@ -60,8 +60,10 @@ Acceleration (an extension of the paper's constant-velocity model)
 -----------------------------------------------------------------
 :func:`estimate_motion` can solve every window a second time with the angular acceleration
 taken from its neighbours' first-pass omegas, pre-rotating each bearing by
-``Exp(accel tau^2 / 2)`` (see :meth:`ContrastMaximizer.prepare`); this halves the error
-where hand-held motion reverses within a window.
+``Exp(accel tau^2 / 2)`` (see :meth:`ContrastMaximizer.prepare`).  On the simulator this took
+the median error from 1.3-1.8 % to 0.95-1.5 % and the 95th percentile from 4-6 % to 1.7-3.7 %;
+the first pass then runs on the subsample only (``quick``), so both passes together cost less
+than one full pass.
 """
 
 from __future__ import annotations
