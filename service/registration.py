@@ -21,10 +21,48 @@ extrinsic's lever arm this is a rotation about the camera centre, not about the 
 Window rule: the points whose own time lies in ``[t_k - h, t_k + h)`` with ``h`` the
 event window's half width; when those are fewer than ``min_points`` the half width
 grows (doubling) up to ``max_half_window_ns``, still centred on ``t_k`` and deskewed
-with the same ``omega`` (constant angular velocity over the widened window).
+along the same rotation track (the deskew-error term below grows with the time offsets,
+so a widened window is trusted less).
 
-Backends: small_gicp (default when installed; 4-10x faster, see benchmarks/RESULTS.md)
+Registration: GICP with the wide gate ``max_correspondence_m`` (0.3 m, the basin), then
+again with ``refine_correspondence_m`` (0.1 m).  Points the map does not explain (parts
+of the room the static stage did not see, edges, mixed returns) otherwise pull the pose:
+with a perfect deskew (true per-point poses) the error fell from 0.045 deg / 5.0 mm to
+0.021 deg / 2.2 mm median (simulator, office seed 0, 28 windows).
+
+Backends: small_gicp (default when installed; see benchmarks/RESULTS.md for the times)
 and open3d's ``registration_generalized_icp``.  Both see the same preprocessed data.
+
+Honest information
+------------------
+The first model (point-to-plane Fisher information of one scan, residuals independent)
+was ~20x overconfident: NEES ``e^T Info e`` mean 119 for 6 DoF on the simulator (office
+seed 0, true omega every 20 ms, true extrinsic).  Measured causes, each isolated:
+
+* outliers the map cannot explain (above): with a perfect deskew NEES 80 -> 24;
+* the static map's own error: it is common to all residuals of a surface patch and the
+  pose absorbs it, so the residuals cannot show it.  Monte Carlo on a noise-free
+  recording of the same geometry with 2 cm range noise added: a clean map gives NEES 5.3
+  (the independent-residual model is right for scan noise), one noisy map realisation
+  NEES 26 and 2.6 mm instead of 1.0 mm.  Map density is not the lever: a 4 s static
+  stage (4x the points) was no better.  A cluster-robust sandwich (0.5 m cells) sees
+  only part of it (NEES 24 -> 19); the **map term** of :func:`scan_covariance` models it
+  (``map_sigma_m`` per 0.5 m cell);
+* the map's discretisation (5 cm voxels) is negligible: noise-free recording, perfect
+  deskew: 0.001 deg / 0.08 mm;
+* the deskew model itself: rotation about the camera centre, but the simulated hand-held
+  rig turns about a point 3-8 cm away (the real one too, somewhere): noise-free recording,
+  deskew along the true-omega track, 0.029 deg / 1.7 mm.  Plus the angular-velocity
+  error of the track (linear interpolation between 50 ms CMax windows was 0.066 rad/s RMS
+  off, the cubic spline 0.028) and the track's ends, where it is held constant.  The
+  **deskew term** of :func:`deskew_covariance` models the three;
+* calibrated on seeds 2 and 3 (CMax path, true extrinsic, 60 windows; NOT the test
+  recordings): ``map_sigma_m`` 2.5 mm gave NEES 6.4 / 9.9, 3 mm gave 5.4 / 8.3 (mean
+  6.85), so 3 mm and ``covariance_inflation`` = 1.15 for what is left.  Held out (tests,
+  seeds 0 and 1, 31 windows each): NEES mean 6.11 and 6.47 (median 3.3 and 5.5).  Only
+  the total is calibrated: per axis ``e_i^2 / var_i`` still ranges 0.1 (roll) to 2-3
+  (translation along the view axis), so do not trust single components to better than
+  ~2x.  With an extrinsic 3 deg / 0.2 m off the covariance does not know it: NEES 11-24.
 """
 
 from __future__ import annotations
@@ -46,7 +84,11 @@ __all__ = [
     "window_points",
     "register_scan",
     "localise_window",
+    "localise_windows",
     "map_points",
+    "scan_covariance",
+    "deskew_covariance",
+    "cov_max",
 ]
 
 
@@ -73,7 +115,7 @@ class RegistrationConfig:
     min_information_ratio: float = 1e-3  # smallest / largest eigenvalue, rotation scaled to metres at the scan's RMS range
     max_jump_deg: float = 10.0  # from the initial guess
     max_jump_m: float = 0.5
-    # honest covariance: multiplies the a-posteriori covariance (measured on the simulator, see tests)
+    # honest covariance (see the module doc for how each number was measured)
     information_cell_m: float = 0.5  # cluster size of the sandwich covariance and of the map term
     map_sigma_m: float = 0.003  # map term: common surface error of a cell of the static map
     omega_rel_sigma: float = 0.01  # deskew term: angular-velocity error, relative
@@ -81,7 +123,7 @@ class RegistrationConfig:
     deskew_lever_m: float = 0.05  # unmodelled LiDAR velocity per rad/s (rotation centre off the camera centre)
     deskew_velocity_mps: float = 0.02  # and a floor (m/s)
     omega_accel_sigma: float = 20.0  # rad/s^2, angular acceleration where the track extrapolates
-    covariance_inflation: float = 1.15
+    covariance_inflation: float = 1.15  # what the terms above leave (seeds 2-3 of the simulator)
     num_threads: int = 1
 
 
@@ -188,6 +230,9 @@ class RotationTrack:
             return
         lo = min(t_lo, int(self.times_ns[0])) - self.step_ns
         hi = max(t_hi, int(self.times_ns[-1])) + self.step_ns
+        if self._grid_t0 is not None:  # only ever grow the grid
+            lo = min(lo, self._grid_t0)
+            hi = max(hi, self._grid_t0 + (self._grid_R.shape[0] - 1) * self.step_ns)
         n = int((hi - lo) // self.step_ns) + 2
         tg = lo + self.step_ns * np.arange(n, dtype=np.int64)
         mid = self.omega_at(tg[:-1] + self.step_ns // 2) * (self.step_ns * 1e-9)  # midpoint rule
@@ -211,8 +256,12 @@ class RotationTrack:
 
     def relative(self, t_k: int, t_ns) -> np.ndarray:
         """``R_camk_camt`` (N,3,3) for each time in ``t_ns``."""
+        t = np.asarray(t_ns, np.int64).reshape(-1)
+        if self.times_ns.size > 1 and t.size:
+            # one grid for both ends: a grid rebuilt between the two lookups has another origin
+            self._ensure_grid(int(min(t_k, t.min())), int(max(t_k, t.max())))
         Rk = self.absolute(np.array([t_k]))[0]
-        return Rk.T[None] @ self.absolute(t_ns)
+        return Rk.T[None] @ self.absolute(t)
 
 
 def deskew(points: LidarPoints, t_k: int, omega, T_lidar_camera: np.ndarray) -> np.ndarray:
@@ -421,8 +470,8 @@ def scan_covariance(src_xyz: np.ndarray, T: np.ndarray, map_xyz: np.ndarray, map
     Bi = np.linalg.inv(_sym(B) + 1e-12 * np.trace(B) * np.eye(6))
     sigma2 = float(np.sum(r * r) / max(1, m - 6))
     cov_iid = sigma2 * Bi
-    key = np.floor(q / cell_m).astype(np.int64)
-    _, g = np.unique(key, axis=0, return_inverse=True)
+    c = np.clip(np.floor(q / cell_m).astype(np.int64) + (1 << 20), 0, (1 << 21) - 1)  # +-2^20 cells per axis
+    _, g = np.unique((c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2], return_inverse=True)
     g = g.reshape(-1)
     G = int(g.max()) + 1 if g.size else 0
     S = np.zeros((max(G, 1), 6))

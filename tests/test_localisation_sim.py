@@ -154,10 +154,11 @@ def test_isolated_true_omega_track(office0):
 
 
 def test_rotation_track_spline_follows_the_true_angular_velocity(office0):
-    """The true omega sampled at the CMax window centres (50 ms): the cubic track stays much
-    closer to the true omega between samples than straight segments."""
+    """The true omega sampled every 50 ms (the window spacing) over the motion: the cubic
+    track stays much closer to the true omega between samples than straight segments."""
     truth = office0.truth
-    ts = office0.times
+    t_lo, t_hi = truth.motion_interval_ns
+    ts = np.arange(t_lo + 20_000_000, t_hi, 50_000_000)
     tq = np.arange(ts[0], ts[-1], 1_000_000)
     ref = truth.omega_at(tq)
     e_cub = np.linalg.norm(RotationTrack(ts, truth.omega_at(ts)).omega_at(tq) - ref, axis=1)

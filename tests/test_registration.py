@@ -150,3 +150,23 @@ def test_rotation_track_integrates_a_varying_angular_velocity():
     # constant omega reduces to Exp(omega dt) (the paper's model)
     c = RotationTrack.constant(t_k, [0.3, -2.0, 1.0]).relative(t_k, np.array([t_k + 40_000_000]))[0]
     np.testing.assert_allclose(c, gtsam.Rot3.Expmap(np.array([0.3, -2.0, 1.0]) * 0.04).matrix(), atol=1e-12)
+
+
+def test_rotation_track_relative_does_not_depend_on_earlier_queries():
+    """A grid rebuilt for a query outside the previous one must not mix origins: the
+    relative rotation equals that of a fresh track and the constant-omega closed form."""
+    from evlcal.service.registration import RotationTrack
+
+    t0 = 1_700_000_000_000_000_000
+    ts = t0 + np.arange(0, 500_000_001, 50_000_000)
+    om = np.tile([0.4, -1.1, 0.7], (ts.size, 1))
+    used = RotationTrack(ts, om)
+    used.relative(int(ts[1]), np.array([ts[0] - 40_000_000]))  # grid starting before the samples
+    t_k = int(ts[-1])
+    q = np.array([t_k - 20_000_000, t_k + 30_000_000])  # past the last sample: the grid is rebuilt
+    got = used.relative(t_k, q)
+    fresh = RotationTrack(ts, om).relative(t_k, q)
+    np.testing.assert_allclose(got, fresh, atol=1e-9)
+    for Ri, tq in zip(got, q):
+        ref = gtsam.Rot3.Expmap(np.array([0.4, -1.1, 0.7]) * (tq - t_k) * 1e-9).matrix()
+        np.testing.assert_allclose(Ri, ref, atol=1e-9)
