@@ -119,7 +119,7 @@ def _footprint(params: LidarParams):
 def simulate_scan(params: LidarParams, scene: Scene, textures, traj, t_ns: np.ndarray, index: np.ndarray,
                   t_start_ns: int, rng: np.random.Generator, scan_id: int):
     """Points of one message.  Returns (LidarPoints, flags) with flags bit 1 = first echo (a farther
-    echo was dropped), bit 2 = mixed (the reported echo blends surfaces > 5 cm apart)."""
+    echo was dropped), bit 2 = mixed (the reported echo blends two surfaces > 5 cm apart)."""
     from .textures import sample_level
 
     t_rel = (t_ns - t_start_ns).astype(np.float64) * 1e-9
@@ -191,7 +191,9 @@ def simulate_scan(params: LidarParams, scene: Scene, textures, traj, t_ns: np.nd
     refl = 150.0 * (wn * rho).sum(axis=1)  # energy share of the first echo only (weights sum to 1)
     first_echo = ok & ((valid & ~near).any(axis=1))
     spread = np.max(np.where(near, t_hit, -np.inf), axis=1) - tmin
-    mixed = ok & (spread > 0.05)
+    q_first = q_hit[np.arange(n), np.argmin(np.where(valid, t_hit, np.inf), axis=1)]
+    several = (near & (q_hit != q_first[:, None])).any(axis=1)
+    mixed = ok & several & (spread > 0.05)  # a grazing footprint on ONE plane is not mixed
     # noise
     rng_m = rng_m + rng.normal(0.0, params.range_sigma_m, n)
     refl = np.clip(np.round(refl + rng.normal(0.0, params.reflectivity_sigma, n)), 0, 255)
