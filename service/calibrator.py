@@ -38,7 +38,7 @@ from .association import AssociationConfig, associate
 from .errors import CalibrationError, EvlcalError
 from .recording import Recording
 
-__all__ = ["CalibrateParams", "CalibrationResult", "calibrate", "service_engine", "PARAMETERS", "nominal_extrinsic",
+__all__ = ["CalibrateParams", "CalibrationResult", "Prepared", "prepare", "calibrate", "service_engine", "PARAMETERS", "nominal_extrinsic",
            "RESULT_SCHEMA"]
 
 RESULT_SCHEMA = "evlcal.result/1"
@@ -90,11 +90,19 @@ class CalibrateParams:
     converge_m: float = 0.0002
     starts: int = 3
     association_m: int = 10
+    min_edge_linearity: float = 0.0  # keep edge points whose local PCA is at least this line-like
     sigma_px: float = 1.0
+    hand_eye_sigma_rad: float = 2e-3  # per window: how strongly the motion ties the extrinsic rotation
     omega_rel_sigma: float = 0.02  # angular-velocity noise, relative (measured on the simulator)
     omega_abs_sigma: float = 0.02  # rad/s floor
-    systematic_floor_deg: float = 0.02
-    systematic_floor_m: float = 0.002
+    # systematic error no statistics over windows can see (event edges lag the intensity edges,
+    # edge-cloud localisation): measured on the simulator as 0.1-0.26 deg / 0.2-0.9 cm from the truth
+    # with windows agreeing among themselves to ~0.04 deg / 3 mm
+    systematic_floor_deg: float = 0.1
+    systematic_floor_m: float = 0.004
+    # converged simulator runs: 0.43-0.58 px at the final 3 px gate; associations at random
+    # inside that gate score ~0.75 px and more, so a result above this is not trusted
+    max_holdout_ppre_px: float = 0.75
     seed: int = 0
 
     @classmethod
@@ -155,6 +163,21 @@ class CalibrationResult:
 
 
 # --------------------------------------------------------------------------- helpers
+
+def _json_safe(o):
+    """Recursively: numpy to Python, non-finite floats to None (JSON has no NaN)."""
+    if isinstance(o, dict):
+        return {str(k): _json_safe(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_json_safe(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _json_safe(o.tolist())
+    if isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, float) and not np.isfinite(o):
+        return None
+    return o
+
 
 def _rot_deg(R: np.ndarray) -> float:
     c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
@@ -229,10 +252,7 @@ def _motion_stage(rec: Recording, cfg: CalibrateParams, t_static_end: int, progr
                             spacing_ns=cfg.window_spacing_ns)
     else:
         plan = plan_windows(rec, m0, m1, spacing_ns=cfg.window_spacing_ns)
-    wins = list(plan.windows)
-    if len(wins) > cfg.max_windows:
-        pick = np.unique(np.linspace(0, len(wins) - 1, cfg.max_windows).round().astype(int))
-        wins = [wins[i] for i in pick]
+    wins = list(plan.windows)  # all of them: the rotation track needs dense angular velocities
     cm = ContrastMaximizer(rec.camera)
     motions = []
     omega = None
@@ -250,6 +270,11 @@ def _motion_stage(rec: Recording, cfg: CalibrateParams, t_static_end: int, progr
                                f"windows over [{m0}, {m1}) ns; the motion stage is unusable")
     times = np.array([m.t_k for m in motions], np.int64)
     track = RotationTrack(times, np.array([m.omega for m in motions]))
+    # the graph uses at most max_windows of them, evenly spread
+    if len(motions) > cfg.max_windows:
+        pick = np.unique(np.linspace(0, len(motions) - 1, cfg.max_windows).round().astype(int))
+        motions = [motions[i] for i in pick]
+        times = times[pick]
     # camera rotation relative to the static stage (the camera is still before m0)
     R_abs = track.relative(int(m0), times)
     return plan, motions, track, R_abs, (m0, m1)
@@ -309,7 +334,7 @@ def _holdout_cost(states, edges, occluders, K, cam, X, gate, m) -> tuple[float, 
 def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool):
     from evlcal.factors.graph import CalibrationGraph, GraphOptions, Window
 
-    g = CalibrationGraph(K, GraphOptions(sigma_px=cfg.sigma_px))
+    g = CalibrationGraph(K, GraphOptions(sigma_px=cfg.sigma_px, hand_eye_sigma_rad=cfg.hand_eye_sigma_rad))
     n_rows = 0
     for s in states:
         a = assoc.get(s.k)
@@ -386,60 +411,106 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
 
 
 def calibrate(recording: Recording, params: CalibrateParams | dict | None = None,
-              progress: ProgressFn | None = None) -> CalibrationResult:
-    """Calibrate ``T_lidar_camera`` from one recording (see the module doc)."""
+              progress: ProgressFn | None = None, *, prepared: "Prepared | None" = None) -> CalibrationResult:
+    """Calibrate ``T_lidar_camera`` from one recording (see the module doc).
+
+    ``prepared`` (from :func:`prepare` with the same stage parameters) skips the static
+    stage and contrast maximisation - for many starts on one recording."""
     from evlcal.factors.errors import FactorInputError
 
     try:
-        return _calibrate(recording, params, progress)
+        return _calibrate(recording, params, progress, prepared)
     except FactorInputError as exc:
         raise CalibrationError(f"factor graph input: {exc}") from None
 
 
-def _calibrate(recording: Recording, params, progress_fn) -> CalibrationResult:
-    from evlcal.factors.graph import clustered_covariance, observability_report, x_information
+_PREPARED_KEYS = ("static_interval_ns", "motion_interval_ns", "window_spacing_ns", "window_duration_ns",
+                  "max_windows", "min_edge_linearity")
 
-    from .edges import static_edges
-    from .registration import RegistrationConfig, StaticMap
 
-    t_start = time.perf_counter()
-    cfg = params if isinstance(params, CalibrateParams) else CalibrateParams.from_dict(params)
-    progress = _Progress(progress_fn)
-    cam = recording.camera
-    if cam is None:
+@dataclass
+class Prepared:
+    """What does not depend on the start extrinsic: static stage, edge cloud, registration
+    map, contrast maximisation of every window, rotation track.  Computed once by
+    :func:`prepare` and shared by many calibrations of the same recording (robustness trials)."""
+
+    key: dict
+    static: object  # edges.StaticEdges
+    edges: object  # edges.EdgeCloud
+    smap: object  # registration.StaticMap
+    occluders: np.ndarray
+    plan: object
+    motions: list
+    track: object
+    R_abs: np.ndarray
+    motion_interval: tuple
+    timings: dict
+    diag: dict
+
+
+def _check_recording(recording: Recording) -> None:
+    if recording.camera is None:
         raise CalibrationError(f"recording {recording.source!r} has no camera intrinsics; give --camera FILE.yaml")
     if not recording.lidar.deskewable:
         raise CalibrationError(f"recording {recording.source!r} has no per-point LiDAR time; its scans cannot be "
                                "deskewed, so the motion stage cannot be used")
-    K = cam.K
-    X0 = nominal_extrinsic() if cfg.init is None else np.asarray(cfg.init, np.float64).reshape(4, 4)
-    timings = {}
-    diag: dict = {}
 
-    # 1. static stage ---------------------------------------------------------------
-    progress(0.0, "static stage: interval, static cloud, edges")
+
+def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
+            progress: ProgressFn | None = None) -> Prepared:
+    """Stages 1-2 (static stage, edges, map, contrast maximisation) for :func:`calibrate`'s ``prepared=``."""
+    from .edges import static_edges
+    from .registration import RegistrationConfig, StaticMap, map_points
+
+    cfg = params if isinstance(params, CalibrateParams) else CalibrateParams.from_dict(params)
+    prog = progress if isinstance(progress, _Progress) else _Progress(progress)
+    _check_recording(recording)
+    timings: dict = {}
+    diag: dict = {}
+    prog(0.0, "static stage: interval, static cloud, edges")
     t = time.perf_counter()
     se = static_edges(recording, tuple(cfg.static_interval_ns) if cfg.static_interval_ns else None)
     edges = se.result.edges
+    if cfg.min_edge_linearity > 0:
+        edges = edges[edges.linearity >= cfg.min_edge_linearity]
     if len(edges) < 50:
         raise CalibrationError(f"only {len(edges)} edge points in the static cloud; the scene has too few edges")
     timings["static_stage_s"] = time.perf_counter() - t
     diag["static_stage"] = se.summary()
     diag["static_stage"].pop("params", None)
-    reg_cfg = RegistrationConfig()
-    smap = StaticMap(se.cloud.xyz, reg_cfg)
-    # occluders for the z-buffer: the voxel-downsampled static cloud of the registration map
-    from .registration import map_points
-
-    occ = map_points(smap)
-    progress(0.15, f"static stage: {len(se.cloud)} points, {len(edges)} edge points")
-
-    # 2. motion stage ---------------------------------------------------------------
+    smap = StaticMap(se.cloud.xyz, RegistrationConfig())
+    occ = map_points(smap)  # z-buffer occluders: the voxel-downsampled static cloud
+    prog(0.15, f"static stage: {len(se.cloud)} points, {len(edges)} edge points")
     t = time.perf_counter()
-    plan, motions, track, R_abs, (m0, m1) = _motion_stage(recording, cfg, se.interval.t1_ns, progress)
+    plan, motions, track, R_abs, mi = _motion_stage(recording, cfg, se.interval.t1_ns, prog)
     timings["motion_stage_s"] = time.perf_counter() - t
     diag["motion_stage"] = {"plan": plan.to_dict(), "windows_converged": len(motions),
                             "windows_planned": len(plan.windows)}
+    key = {k: getattr(cfg, k) for k in _PREPARED_KEYS}
+    return Prepared(key, se, edges, smap, occ, plan, motions, track, R_abs, mi, timings, diag)
+
+
+def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | None = None) -> CalibrationResult:
+    from evlcal.factors.graph import clustered_covariance, observability_report
+
+    t_start = time.perf_counter()
+    cfg = params if isinstance(params, CalibrateParams) else CalibrateParams.from_dict(params)
+    progress = _Progress(progress_fn)
+    _check_recording(recording)
+    cam = recording.camera
+    K = cam.K
+    X0 = nominal_extrinsic() if cfg.init is None else np.asarray(cfg.init, np.float64).reshape(4, 4)
+    if prepared is None:
+        prepared = prepare(recording, cfg, progress)
+    else:
+        want = {k: getattr(cfg, k) for k in _PREPARED_KEYS}
+        if want != prepared.key:
+            diff = sorted(k for k in want if want[k] != prepared.key[k])
+            raise CalibrationError(f"prepared data was made with other parameters ({', '.join(diff)})")
+    se, edges, smap, occ = prepared.static, prepared.edges, prepared.smap, prepared.occluders
+    plan, motions, track, R_abs = prepared.plan, prepared.motions, prepared.track, prepared.R_abs
+    timings = dict(prepared.timings)
+    diag: dict = {k: dict(v) for k, v in prepared.diag.items()}
     states = []
     for i, (mo, R) in enumerate(zip(motions, R_abs)):
         st = _WindowState(i, int(mo.t_k), mo, mo.edges.uv if mo.edges is not None else np.empty((0, 2)), R)
@@ -526,14 +597,18 @@ def _calibrate(recording: Recording, params, progress_fn) -> CalibrationResult:
     floor = np.concatenate([np.full(3, np.radians(cfg.systematic_floor_deg) ** 2), np.full(3, cfg.systematic_floor_m ** 2)])
     cov = 0.5 * (cov + cov.T) + np.diag(floor)
     info = np.linalg.inv(cov)
-    depths = []
     obs = observability_report(info, cov, sol.observability.length_scale_m) if hasattr(sol.observability, "length_scale_m") \
         else sol.observability
     status = "ill_conditioned" if obs.ill_conditioned else "ok"
+    reason = "the scene does not constrain every direction (see observability)" if obs.ill_conditioned else ""
     X_out = X
     if rejected:
         X_out = X_start
+        status, reason = "failed", "the refinement made the held-out windows worse; the start is returned"
+    elif np.isfinite(hold_end[1]) and hold_end[1] > cfg.max_holdout_ppre_px:
         status = "failed"
+        reason = (f"held-out PPRE {hold_end[1]:.2f} px exceeds {cfg.max_holdout_ppre_px} px: the edges do not "
+                  f"line up on windows left out of the fit (not converged, or a wrong basin)")
     sd = np.sqrt(np.diag(cov))
     import gtsam
 
@@ -549,6 +624,7 @@ def _calibrate(recording: Recording, params, progress_fn) -> CalibrationResult:
         "std_rotation_deg": [float(v) for v in np.degrees(sd[:3])],
         "std_translation_m": [float(v) for v in sd[3:]],
         "status": status,
+        "status_reason": reason,
         "ppre_px": float(sol.reprojection.ppre_px),
         "ppre_holdout_px": hold_res[1] if np.isfinite(hold_res[1]) else None,
         "windows_used": int(sum(1 for s in states if not s.holdout and s.pose.ok)),
@@ -569,8 +645,9 @@ def _calibrate(recording: Recording, params, progress_fn) -> CalibrationResult:
             "params": cfg.to_dict(),
         },
     }
+    doc = _json_safe(doc)
     progress(1.0, f"done: {status}")
-    del depths, info
+    del info
     return CalibrationResult(doc, X_out, cov, status, {"states": states, "edges": edges, "static": se,
                                                        "solution": sol, "X_start": X_start})
 
