@@ -71,8 +71,10 @@ def run_trials(recording, starts: np.ndarray, params: dict | None = None, *, cen
     """Calibrate ``recording`` once per start; one dict per trial.  A trial whose calibration
     raises an :class:`EvlcalError` is recorded with status ``error`` and its message.
     ``progress(trial, fraction, message)`` follows each calibration."""
-    from evlcal.service.calibrator import calibrate
+    from evlcal.service.calibrator import calibrate, prepare
 
+    # the static stage and contrast maximisation do not depend on the start: once for all trials
+    prepared = prepare(recording, dict(params or {}))
     trials = []
     for i, X0 in enumerate(np.asarray(starts, np.float64)):
         p = dict(params or {})
@@ -81,7 +83,7 @@ def run_trials(recording, starts: np.ndarray, params: dict | None = None, *, cen
         cb = None if progress is None else (lambda f, m, i=i: progress(i, f, m))
         rec = {"trial": i, "start": X0.tolist(), "start_deviation": deviation(X0, center).tolist()}
         try:
-            res = calibrate(recording, p, progress=cb)
+            res = calibrate(recording, p, progress=cb, prepared=prepared)
         except EvlcalError as exc:
             rec.update(status="error", error=str(exc), result=None, result_deviation=None,
                        elapsed_s=time.perf_counter() - t)
