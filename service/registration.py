@@ -48,21 +48,26 @@ seed 0, true omega every 20 ms, true extrinsic).  Measured causes, each isolated
   stage (4x the points) was no better.  A cluster-robust sandwich (0.5 m cells) sees
   only part of it (NEES 24 -> 19); the **map term** of :func:`scan_covariance` models it
   (``map_sigma_m`` per 0.5 m cell);
+* the window widening rule played no part: no window was widened (a 100 ms Avia window
+  holds ~19-24 k points, ``min_points`` is 2000);
 * the map's discretisation (5 cm voxels) is negligible: noise-free recording, perfect
   deskew: 0.001 deg / 0.08 mm;
 * the deskew model itself: rotation about the camera centre, but the simulated hand-held
   rig turns about a point 3-8 cm away (the real one too, somewhere): noise-free recording,
   deskew along the true-omega track, 0.029 deg / 1.7 mm.  Plus the angular-velocity
   error of the track (linear interpolation between 50 ms CMax windows was 0.066 rad/s RMS
-  off, the cubic spline 0.028) and the track's ends, where it is held constant.  The
-  **deskew term** of :func:`deskew_covariance` models the three;
-* calibrated on seeds 2 and 3 (CMax path, true extrinsic, 60 windows; NOT the test
-  recordings): ``map_sigma_m`` 2.5 mm gave NEES 6.4 / 9.9, 3 mm gave 5.4 / 8.3 (mean
-  6.85), so 3 mm and ``covariance_inflation`` = 1.15 for what is left.  Held out (tests,
-  seeds 0 and 1, 31 windows each): NEES mean 6.11 and 6.47 (median 3.3 and 5.5).  Only
-  the total is calibrated: per axis ``e_i^2 / var_i`` still ranges 0.1 (roll) to 2-3
+  off, the cubic spline 0.028), the track's ends where it is held constant, and gaps left
+  by windows whose contrast maximisation failed (:meth:`RotationTrack.unsupported_s`).
+  The **deskew term** of :func:`deskew_covariance` models these;
+* the scale, set on seeds 2 and 3 (the tests' path: detected static stage, CMax track,
+  chained windows, true extrinsic; 57 windows; NOT the test recordings): first
+  ``map_sigma_m`` 2.5 mm gave NEES 6.4 / 9.9 and 3 mm 5.4 / 8.3, so 3 mm; then with the
+  gap term and the grid fix the pooled NEES was 6.54 without inflation, so
+  ``covariance_inflation`` = 1.1 for what is left.  Held out (the tests, seeds 0 and 1,
+  55 windows): NEES mean 6.35 and 6.66 (raw 6.98 / 7.33, median 6.0 / 5.4).  Only the
+  total is calibrated: per axis ``e_i^2 / var_i`` still ranges 0.1 (roll) to 2-3
   (translation along the view axis), so do not trust single components to better than
-  ~2x.  With an extrinsic 3 deg / 0.2 m off the covariance does not know it: NEES 11-24.
+  ~2x.  With an extrinsic 3 deg / 0.2 m off the covariance does not know it: NEES 10-24.
 """
 
 from __future__ import annotations
@@ -123,7 +128,7 @@ class RegistrationConfig:
     deskew_lever_m: float = 0.05  # unmodelled LiDAR velocity per rad/s (rotation centre off the camera centre)
     deskew_velocity_mps: float = 0.02  # and a floor (m/s)
     omega_accel_sigma: float = 20.0  # rad/s^2, angular acceleration where the track extrapolates
-    covariance_inflation: float = 1.15  # what the terms above leave (seeds 2-3 of the simulator)
+    covariance_inflation: float = 1.1  # what the terms above leave (seeds 2-3 of the simulator)
     num_threads: int = 1
 
 
@@ -223,6 +228,21 @@ class RotationTrack:
         b = 1.0 - a
         y, m = self.omegas, self._m
         return a * y[i] + b * y[i + 1] + ((a ** 3 - a) * m[i] + (b ** 3 - b) * m[i + 1]) * h * h / 6.0
+
+    def unsupported_s(self, t_ns) -> np.ndarray:
+        """Seconds (N,) each time is not pinned down by the samples: outside them (held
+        constant) the distance to the end sample; inside a gap left by a missing window the
+        distance to the nearest sample beyond half the track's median spacing; else 0."""
+        t = np.asarray(t_ns, np.int64).reshape(-1)
+        ts = self.times_ns
+        if ts.size < 2:
+            return np.zeros(t.size)
+        half = 0.5 * float(np.median(np.diff(ts)))
+        j = np.clip(np.searchsorted(ts, t), 1, ts.size - 1)
+        d = np.minimum(np.abs(t - ts[j - 1]), np.abs(ts[j] - t)).astype(np.float64)
+        gap = np.maximum(d - half, 0.0)
+        outside = np.maximum(np.maximum(ts[0] - t, t - ts[-1]), 0).astype(np.float64)
+        return np.where(outside > 0, outside, gap) * 1e-9
 
     def _ensure_grid(self, t_lo: int, t_hi: int) -> None:
         if self._grid_t0 is not None and t_lo >= self._grid_t0 and \
@@ -512,7 +532,7 @@ def deskew_covariance(map_: StaticMap, xyz_k: np.ndarray, dt_s: np.ndarray, T: n
     independent block of ``theta``.
     """
     n = xyz_k.shape[0]
-    if n < 10 or (omega_sigma <= 0 and velocity_sigma <= 0):
+    if n < 10 or (omega_sigma <= 0 and velocity_sigma <= 0 and accel_sigma <= 0):
         return np.zeros((6, 6))
     outside_s = np.zeros(n) if outside_s is None else np.asarray(outside_s, np.float64)
     if n > max_points:
@@ -528,8 +548,7 @@ def deskew_covariance(map_: StaticMap, xyz_k: np.ndarray, dt_s: np.ndarray, T: n
     _, J, _ = _plane_terms(p, T, map_xyz, map_n, idx[inl])
     nr = J[:, 3:]  # n^T R
     R_x, t_x = T_lidar_camera[:3, :3], T_lidar_camera[:3, 3]
-    # d/d(d_omega) of n^T R [dt (R_X d_omega) x (p - t_X)] = -dt (n^T R) [p - t_X]x R_X
-    # n^T R (a x lever) = a . (lever x R^T n); a = R_X d_omega  ->  row (lever x nr) R_X
+    # n^T R (a x lever) = a . (lever x R^T n) with a = dt R_X d_omega: row dt (lever x nr) R_X
     rot_rows = np.cross(p - t_x, nr) @ R_x
     A = np.concatenate([tau[:, None] * rot_rows, tau[:, None] * nr, (0.5 * out * out)[:, None] * rot_rows], axis=1)
     B = J.T @ J
@@ -663,8 +682,7 @@ def localise_window(recording: Recording, map_: StaticMap, t_k: int, half_window
         s_v = cfg.deskew_lever_m * wn + cfg.deskew_velocity_mps
         dt = (pts.t - np.int64(t_k)).astype(np.float64) * 1e-9
         if isinstance(omega, RotationTrack) and omega.times_ns.size >= 2:
-            ts = omega.times_ns
-            out = np.maximum(np.maximum(ts[0] - pts.t, pts.t - ts[-1]), 0).astype(np.float64) * 1e-9
+            out = omega.unsupported_s(pts.t)
         else:  # one constant omega for the whole window: the window itself is the extrapolation
             out = np.abs(dt)
         C_d = deskew_covariance(map_, xyz, dt, pose.T_lidar0_lidark, X, s_w, s_v, out,

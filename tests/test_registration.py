@@ -170,3 +170,15 @@ def test_rotation_track_relative_does_not_depend_on_earlier_queries():
     for Ri, tq in zip(got, q):
         ref = gtsam.Rot3.Expmap(np.array([0.4, -1.1, 0.7]) * (tq - t_k) * 1e-9).matrix()
         np.testing.assert_allclose(Ri, ref, atol=1e-9)
+
+
+def test_rotation_track_knows_where_it_is_not_pinned_down():
+    """Outside the samples: the distance to the end sample; in a gap left by a missing
+    window: the distance to the nearest sample beyond half the usual spacing."""
+    from evlcal.service.registration import RotationTrack
+
+    ms = 1_000_000
+    t0 = 1_700_000_000_000_000_000
+    track = RotationTrack(t0 + np.array([0, 50, 100, 200, 250]) * ms, np.zeros((5, 3)))
+    q = t0 + np.array([-10, 25, 100, 150, 130, 260]) * ms
+    np.testing.assert_allclose(track.unsupported_s(q), [0.010, 0.0, 0.0, 0.025, 0.005, 0.010], atol=1e-12)
