@@ -9,46 +9,14 @@ in the frame of the static stage, with its 6x6 information in GTSAM's tangent or
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 
 from .errors import RegistrationError
 from .recording import Recording
 
-__all__ = ["load_extrinsic", "lidar_poses"]
+__all__ = ["lidar_poses"]
 
 HALF_WINDOW_NS = 50_000_000
-
-
-def load_extrinsic(path) -> np.ndarray:
-    """``T_lidar_camera`` (4x4) from a JSON file: ``{"T_lidar_camera": [[...] x4]}`` or an
-    evlcal result document (the same top-level key).  The rotation must be orthonormal."""
-    p = Path(path)
-    try:
-        doc = json.loads(p.read_text())
-    except OSError as exc:
-        raise RegistrationError(f"extrinsic file {p}: {exc.strerror}") from None
-    except ValueError as exc:
-        raise RegistrationError(f"extrinsic file {p} is not JSON: {exc}") from None
-    if not isinstance(doc, dict) or "T_lidar_camera" not in doc:
-        keys = sorted(doc)[:10] if isinstance(doc, dict) else type(doc).__name__
-        raise RegistrationError(f"extrinsic file {p} has no 'T_lidar_camera' field (found {keys})")
-    try:
-        X = np.asarray(doc["T_lidar_camera"], np.float64)
-    except (TypeError, ValueError):
-        raise RegistrationError(f"extrinsic file {p}: T_lidar_camera = {str(doc['T_lidar_camera'])[:80]!r} "
-                                "is not a 4x4 matrix of numbers") from None
-    if X.shape != (4, 4) or not np.all(np.isfinite(X)):
-        raise RegistrationError(f"extrinsic file {p}: T_lidar_camera must be a finite 4x4 matrix, got shape "
-                                f"{X.shape}")
-    R = X[:3, :3]
-    dev = float(np.max(np.abs(R.T @ R - np.eye(3))))
-    if dev > 1e-6 or np.linalg.det(R) <= 0 or np.max(np.abs(X[3] - [0, 0, 0, 1])) > 1e-9:
-        raise RegistrationError(f"extrinsic file {p}: T_lidar_camera is not a rigid transform "
-                                f"(|R^T R - I| = {dev:.2e}, det R = {np.linalg.det(R):.4f}, last row {X[3].tolist()})")
-    return X
 
 
 def lidar_poses(recording: Recording, motions, T_lidar_camera: np.ndarray, *, config=None,

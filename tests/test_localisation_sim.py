@@ -224,7 +224,7 @@ def test_motion_command_rejects_a_bad_extrinsic_file(sim_office_file, tmp_path, 
     bad.write_text('{"T_lidar_camera": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 2, 0], [0, 0, 0, 1]]}')
     assert main(["motion", str(path), "--out", str(tmp_path / "m.json"), "--extrinsic", str(bad)]) == 2
     err = capsys.readouterr().err
-    assert "bad.json" in err and "rigid" in err
+    assert "bad.json" in err and "not orthonormal" in err
     missing = tmp_path / "none.json"
     missing.write_text('{"X": 1}')
     assert main(["motion", str(path), "--out", str(tmp_path / "m.json"), "--extrinsic", str(missing)]) == 2

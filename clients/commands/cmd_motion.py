@@ -38,10 +38,9 @@ def run(args) -> int:
         raise MotionError(f"{args.recording}: the recording has no camera model; pass --camera FILE.yaml")
     X = None
     if not args.no_lidar:  # a bad --extrinsic fails before the long work
-        from evlcal.service.calibrator import nominal_extrinsic
-        from evlcal.service.motion_lidar import load_extrinsic
+        from evlcal.clients.extrinsic_io import read_extrinsic
 
-        X = load_extrinsic(args.extrinsic) if args.extrinsic else nominal_extrinsic()
+        X = read_extrinsic(args.extrinsic or "nominal")
     t0 = None if args.t0 is None else int(args.t0)
     t1 = None if args.t1 is None else int(args.t1)
     plan = plan_windows(rec, t0, t1, mode=args.window_mode,
