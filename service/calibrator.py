@@ -189,13 +189,6 @@ def _delta(X_a: np.ndarray, X_b: np.ndarray) -> tuple[float, float]:
     return _rot_deg(D[:3, :3]), float(np.linalg.norm(D[:3, 3]))
 
 
-def _conjugate(X: np.ndarray, R_c: np.ndarray) -> np.ndarray:
-    """LiDAR motion of a rotation about the camera centre: ``X [R_c 0; 0 1] X^-1``."""
-    T = np.eye(4)
-    T[:3, :3] = R_c
-    return X @ T @ np.linalg.inv(X)
-
-
 def _omega_information(motion, cfg: CalibrateParams) -> np.ndarray:
     """3x3 information of a CMax angular velocity: the shape of the contrast curvature,
     scaled so its mean standard deviation is ``max(abs, rel |omega|)`` (calibrated on the
@@ -280,25 +273,19 @@ def _motion_stage(rec: Recording, cfg: CalibrateParams, t_static_end: int, progr
     return plan, motions, track, R_abs, (m0, m1)
 
 
-def _localise(rec, smap, states, track, X, half_ns, redo_all=True):
-    """GICP for every window, in time order.  The initial guess chains from the previous
-    window's registered pose and the camera rotation between the two (conjugated by X),
-    so CMax drift does not accumulate; without a good previous pose, from the integrated
-    rotation since the static stage.  ``redo_all=False`` starts from the current estimates."""
-    from .registration import localise_window
+def _localise(rec, smap, states, track, X, half_ns, t_static_end, redo_all=True):
+    """Deskew + GICP of every window, chained (:func:`registration.localise_windows`);
+    ``redo_all=False`` starts the windows that are already localised from their estimates."""
+    from .registration import localise_windows
 
-    prev = None
-    for s in states:
-        if not redo_all and s.L is not None and s.pose is not None and s.pose.ok:
-            init = s.L
-        elif prev is not None:
-            R_rel = track.relative(prev.t_k, np.array([s.t_k]))[0]
-            init = prev.L @ _conjugate(X, R_rel)
-        else:
-            init = _conjugate(X, s.R_cam)
-        s.pose = localise_window(rec, smap, s.t_k, half_ns, track, X, init)
-        s.L = s.pose.T_lidar0_lidark.copy()
-        prev = s if s.pose.ok else prev
+    initial = None
+    if not redo_all:
+        initial = [s.L if (s.L is not None and s.pose is not None and s.pose.ok) else None for s in states]
+    poses = localise_windows(rec, smap, [s.t_k for s in states], half_ns, track, X, t_static_end=t_static_end,
+                             initial=initial)
+    for s, pose in zip(states, poses):
+        s.pose = pose
+        s.L = pose.T_lidar0_lidark.copy()
 
 
 def _associate_all(states, edges, occluders, K, cam, X, gate, m, use_holdout):
@@ -380,7 +367,7 @@ def _pivot_from_motion(states) -> np.ndarray | None:
     return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
-def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns, progress, i_start, n_starts):
+def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns, t_ref, progress, i_start, n_starts):
     """The outer loop from one start: associate (gate shrinking), solve, re-deskew, until X settles."""
     X_deskew = X.copy()
     rounds = []
@@ -400,7 +387,7 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
                     s.L = np.asarray(sol.lidar_poses[s.k], np.float64)
             dd, dm = _delta(X_deskew, X)
             if dd > cfg.redeskew_deg or dm > cfg.redeskew_m:
-                _localise(recording, smap, states, track, X, half_ns, redo_all=False)
+                _localise(recording, smap, states, track, X, half_ns, t_ref, redo_all=False)
                 X_deskew = X.copy()
                 rounds[-1]["redeskew"] = True
         progress(0.65 + 0.3 * (i_start + (r + 1) / cfg.max_rounds) / n_starts,
@@ -521,7 +508,7 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     # 3. LiDAR localisation ---------------------------------------------------------
     half_ns = 50_000_000
     t = time.perf_counter()
-    _localise(recording, smap, states, track, X0, half_ns)
+    _localise(recording, smap, states, track, X0, half_ns, prepared.motion_interval[0])
     progress(0.6, "LiDAR scans deskewed and registered")
 
     # 4. rotation from the motion ---------------------------------------------------
@@ -535,7 +522,7 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
                 R_X = hand_eye_rotation(np.array([s.L[:3, :3] for s in ok]), np.array([s.R_cam for s in ok]))
                 X[:3, :3] = R_X
                 # deskew/GICP again with the new rotation
-                _localise(recording, smap, states, track, X, half_ns, redo_all=True)
+                _localise(recording, smap, states, track, X, half_ns, prepared.motion_interval[0], redo_all=True)
                 diag["motion_rotation"] = {"pairs": len(ok), "moved_deg": _delta(X0, X)[0]}
             except EvlcalError as exc:
                 diag["motion_rotation"] = {"skipped": str(exc)}
@@ -571,7 +558,7 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     for name, X_init in starts[: max(1, cfg.starts)]:
         st = [replace(s_) for s_ in states]
         X_fin, sol_i, rounds_i = _refine(recording, smap, st, track, edges, occ, K, cam, X_init, cfg, half_ns,
-                                         progress, len(tried), min(len(starts), max(1, cfg.starts)))
+                                         prepared.motion_interval[0], progress, len(tried), min(len(starts), max(1, cfg.starts)))
         cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m)
         tried.append({"start": name, "X": X_fin, "sol": sol_i, "rounds": rounds_i, "states": st, "holdout": cost})
     diag["starts"] = [{"start": c_["start"], "holdout_cost": c_["holdout"][0], "ppre_px": float(c_["sol"].reprojection.ppre_px),

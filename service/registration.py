@@ -702,8 +702,8 @@ def _conjugate(X: np.ndarray, R_c: np.ndarray) -> np.ndarray:
 
 
 def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_window_ns: int, track: RotationTrack,
-                     T_lidar_camera: np.ndarray, *, t_static_end: int | None = None, deskew_points: bool = True
-                     ) -> list[LidarPose]:
+                     T_lidar_camera: np.ndarray, *, t_static_end: int | None = None, deskew_points: bool = True,
+                     initial: list | None = None) -> list[LidarPose]:
     """:func:`localise_window` for every window centre in ``times_ns`` (sorted), chained.
 
     The first window (and any after which no registration succeeded yet) starts from the
@@ -711,6 +711,8 @@ def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_windo
     first sample; the camera is still before it), carried into the LiDAR by the extrinsic;
     later windows start from the previous successful pose times the camera rotation
     between the two centres, so the integration drift of the track does not accumulate.
+    ``initial`` (one 4x4 or None per window) overrides the start of the windows it gives
+    (e.g. the current estimates when only the extrinsic used for deskewing changed).
     """
     X = np.asarray(T_lidar_camera, np.float64)
     times = np.asarray(times_ns, np.int64).reshape(-1)
@@ -719,8 +721,10 @@ def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_windo
     t_ref = int(track.times_ns[0]) if t_static_end is None else int(t_static_end)
     out: list[LidarPose] = []
     prev: LidarPose | None = None
-    for t_k in times:
-        if prev is None:
+    for i, t_k in enumerate(times):
+        if initial is not None and initial[i] is not None:
+            init = np.asarray(initial[i], np.float64)
+        elif prev is None:
             init = _conjugate(X, track.relative(t_ref, np.array([t_k]))[0])
         else:
             init = prev.T_lidar0_lidark @ _conjugate(X, track.relative(prev.t_k, np.array([t_k]))[0])
