@@ -23,7 +23,7 @@ from .replay import replay
 from .sdk import Result, Rig
 from .zenoh_config import loopback_config, open_session
 
-__all__ = ["remote_calibrate", "loopback_service", "calibrate_via_service"]
+__all__ = ["remote_calibrate", "loopback_service", "calibrate_via_service", "free_port"]
 
 
 def remote_calibrate(args, params: dict, *, timeout: float | None = None, progress: bool = True) -> Result:
@@ -37,7 +37,8 @@ def remote_calibrate(args, params: dict, *, timeout: float | None = None, progre
         session.close()
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
     s = socket.socket()
     try:
         s.bind(("127.0.0.1", 0))
@@ -50,7 +51,7 @@ def _free_port() -> int:
 def loopback_service(*, engine: Engine | None = None, store=":memory:", namespace: str = "evlcal",
                      **node_kwargs) -> Iterator[tuple[ServiceNode, zenoh.Session]]:
     """``(node, client_session)``: a service and a client session on 127.0.0.1, closed on exit."""
-    port = _free_port()
+    port = free_port()
     srv = zenoh.open(loopback_config(listen=[f"tcp/127.0.0.1:{port}"]))
     try:
         cli = zenoh.open(loopback_config(connect=[f"tcp/127.0.0.1:{port}"]))

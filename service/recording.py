@@ -408,6 +408,15 @@ class Recording:
         for r in self.scan_table.overlapping(t0, t1):
             yield self._read_points(int(self.scan_table.start[r]), int(self.scan_table.stop[r]))
 
+    def close(self) -> None:
+        """Release files the reader holds (nothing for in-memory recordings)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
     def summary(self) -> dict:
         """A JSON-able description (what ``evlcal inspect`` prints)."""
         d = {

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import socket
 import time
 
 import numpy as np
@@ -21,13 +20,7 @@ CAMERA = CameraModel(346, 260, 250.0, 250.0, 173.0, 130.0, "plumb_bob", (-0.1, 0
 LIDAR = LidarInfo(name="test-avia", kind="solid_state", deskewable=True, fov_deg=(70.4, 77.2))
 
 
-def free_port() -> int:
-    s = socket.socket()
-    try:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-    finally:
-        s.close()
+from evlcal.clients.remote import free_port  # noqa: E402  (one implementation, shared)
 
 
 @contextlib.contextmanager

@@ -289,11 +289,6 @@ class DsecRecording(Recording):
     def close(self) -> None:
         self._f.close()
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     # ---- Recording primitives --------------------------------------------------------------------------------------
     @property

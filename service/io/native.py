@@ -226,11 +226,6 @@ class NativeRecording(Recording):
     def close(self) -> None:
         self._f.close()
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     def _event_time_bounds(self):
         if not self.event_count:

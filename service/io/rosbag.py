@@ -896,9 +896,3 @@ class BagRecording(Recording):
     def close(self) -> None:
         self._cache.clear()
         self._st.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
