@@ -29,7 +29,7 @@ import numpy as np
 from .errors import CalibrationError
 
 __all__ = ["AssociationConfig", "Association", "camera_points", "project_pinhole", "zbuffer_visible",
-           "associate"]
+           "image_flow", "associate"]
 
 
 @dataclass
@@ -113,11 +113,27 @@ def _knn(points2d: np.ndarray, queries2d: np.ndarray, k: int) -> tuple[np.ndarra
     return idx.numpy().astype(np.int64).reshape(-1, k), np.sqrt(sq.numpy().astype(np.float64).reshape(-1, k))
 
 
+def image_flow(p_c: np.ndarray, omega: np.ndarray, K: np.ndarray, dt: float = 1e-3) -> np.ndarray:
+    """Image velocity (N,2) px/s of static camera points ``p_c`` while the camera rotates at
+    ``omega`` (rad/s, body frame): ``X_c(t + dt) = Exp(-omega dt) X_c(t)``."""
+    from .registration import so3_exp
+
+    R = so3_exp(-np.asarray(omega, np.float64).reshape(1, 3) * dt)[0]
+    return (project_pinhole(p_c @ R.T, K) - project_pinhole(p_c, K)) / dt
+
+
 def associate(edge_xyz: np.ndarray, edge_dir: np.ndarray | None, event_px: np.ndarray, K: np.ndarray,
               width: int, height: int, T_lidar0_lidark: np.ndarray, T_lidar_camera: np.ndarray,
-              cfg: AssociationConfig | None = None, occluders_lidar0: np.ndarray | None = None) -> Association:
+              cfg: AssociationConfig | None = None, occluders_lidar0: np.ndarray | None = None, *,
+              omega: np.ndarray | None = None, lag_px: float = 0.0) -> Association:
     """Associate edge points (``edge_xyz`` (N,3) in lidar0, unit ``edge_dir`` (N,3) or None)
-    with edge event pixels ``event_px`` (M,2, undistorted pixels of I_k)."""
+    with edge event pixels ``event_px`` (M,2, undistorted pixels of I_k).
+
+    Event lag: an event fires only once the log intensity has changed by the contrast
+    threshold, so the edge of the sharp event image trails the intensity edge along the
+    image motion.  With the window's ``omega`` and ``lag_px`` > 0 each centroid is moved
+    forward along its normal, in the direction of the flow across the edge, by ``lag_px``.
+    (Measured on the simulator at the true extrinsic: +0.36 px median, per window 0.2-0.7.)"""
     cfg = cfg or AssociationConfig()
     edge_xyz = np.asarray(edge_xyz, np.float64)
     if edge_xyz.ndim != 2 or edge_xyz.shape[1] != 3:
@@ -173,6 +189,9 @@ def associate(edge_xyz: np.ndarray, edge_dir: np.ndarray | None, event_px: np.nd
         counts["direction_disagrees"] = int((ok & ~agree).sum())
         ok &= agree
     idx, c, normal, uq = idx[ok], c[ok], normal[ok], uq[ok]
+    if omega is not None and lag_px != 0.0 and idx.size:
+        flow_n = np.einsum("ij,ij->i", normal, image_flow(p_c[idx], omega, K))
+        c = c + (lag_px * np.sign(flow_n))[:, None] * normal
     res = np.einsum("ij,ij->i", normal, uq - c)
     counts["matched"] = int(idx.size)
     return Association(idx, c, normal, uq, res, counts)

@@ -90,6 +90,7 @@ class CalibrateParams:
     converge_m: float = 0.0002
     starts: int = 3
     association_m: int = 10
+    event_lag_px: float = 0.0  # event edges trail intensity edges along the flow (association.associate)
     min_edge_linearity: float = 0.0  # keep edge points whose local PCA is at least this line-like
     sigma_px: float = 1.0
     hand_eye_sigma_rad: float = 2e-3  # per window: how strongly the motion ties the extrinsic rotation
@@ -288,23 +289,23 @@ def _localise(rec, smap, states, track, X, half_ns, t_static_end, redo_all=True)
         s.L = pose.T_lidar0_lidark.copy()
 
 
-def _associate_all(states, edges, occluders, K, cam, X, gate, m, use_holdout):
+def _associate_all(states, edges, occluders, K, cam, X, gate, m, use_holdout, lag_px=0.0):
     out = {}
     cfg = AssociationConfig(m=m, gate_px=gate)
     for s in states:
         if s.holdout != use_holdout or s.L is None or (s.pose is not None and not s.pose.ok):
             continue
         a = associate(edges.positions, edges.direction, s.edge_px, K, cam.width, cam.height, s.L, X, cfg,
-                      occluders_lidar0=occluders)
+                      occluders_lidar0=occluders, omega=s.motion.omega, lag_px=lag_px)
         out[s.k] = a
     return out
 
 
-def _holdout_cost(states, edges, occluders, K, cam, X, gate, m) -> tuple[float, float, int]:
+def _holdout_cost(states, edges, occluders, K, cam, X, gate, m, lag_px=0.0) -> tuple[float, float, int]:
     """Held-out score at X: mean of min(|d|, gate) over in-view edge points, unmatched
     points counting as the gate (so losing matches cannot look like a better fit);
     and the plain PPRE of the matched ones."""
-    assoc = _associate_all(states, edges, occluders, K, cam, X, gate, m, use_holdout=True)
+    assoc = _associate_all(states, edges, occluders, K, cam, X, gate, m, use_holdout=True, lag_px=lag_px)
     tot, n, res = 0.0, 0, []
     for a in assoc.values():
         in_view = a.counts.get("in_view", 0) - a.counts.get("hidden", 0)
@@ -374,7 +375,8 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
     sol = None
     for r in range(cfg.max_rounds):
         gate = float(cfg.gates_px[min(r, len(cfg.gates_px) - 1)])
-        assoc = _associate_all(states, edges, occ, K, cam, X, gate, cfg.association_m, use_holdout=False)
+        assoc = _associate_all(states, edges, occ, K, cam, X, gate, cfg.association_m, use_holdout=False,
+                               lag_px=cfg.event_lag_px)
         sol, n_rows = _solve_round(states, assoc, K, X, cfg, staged=(r == 0))
         X_new = sol.T_lidar_camera
         d_deg, d_m = _delta(X, X_new)
@@ -543,7 +545,7 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     t = time.perf_counter()
     X_start = X.copy()
     gate_final = float(cfg.gates_px[-1])
-    hold_start = _holdout_cost(states, edges, occ, K, cam, X_start, gate_final, cfg.association_m)
+    hold_start = _holdout_cost(states, edges, occ, K, cam, X_start, gate_final, cfg.association_m, cfg.event_lag_px)
     starts = [("start", X_start)]
     if cfg.motion_translation:
         c = _pivot_from_motion(states)
@@ -559,7 +561,7 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
         st = [replace(s_) for s_ in states]
         X_fin, sol_i, rounds_i = _refine(recording, smap, st, track, edges, occ, K, cam, X_init, cfg, half_ns,
                                          prepared.motion_interval[0], progress, len(tried), min(len(starts), max(1, cfg.starts)))
-        cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m)
+        cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m, cfg.event_lag_px)
         tried.append({"start": name, "X": X_fin, "sol": sol_i, "rounds": rounds_i, "states": st, "holdout": cost})
     diag["starts"] = [{"start": c_["start"], "holdout_cost": c_["holdout"][0], "ppre_px": float(c_["sol"].reprojection.ppre_px),
                        "T_lidar_camera": c_["X"].tolist()} for c_ in tried]

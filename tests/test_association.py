@@ -86,3 +86,25 @@ def test_direction_disagreement_is_rejected():
     b = associate(pts, dirs, ev, K, W, H, L, X, AssociationConfig(max_angle_deg=20))
     assert a.counts["direction_disagrees"] > 0.3 * b.counts["matched"]
     assert len(a) < 0.7 * len(b)
+
+
+def test_event_lag_compensation_moves_centroids_along_the_flow():
+    """Events that trail the edges by 0.5 px along the image motion: with lag_px=0.5 and the
+    window's omega the residuals return to zero; without it they are biased by ~0.5 px."""
+    from evlcal.service.association import image_flow
+
+    rng = np.random.default_rng(4)
+    pts, dirs = _scene(rng)
+    X, L = _nominal(), np.eye(4)
+    omega = np.array([0.2, 1.5, -0.3])  # rad/s, camera frame
+    p_c = camera_points(pts, L, X)
+    u = project_pinhole(p_c, K)
+    f = image_flow(p_c, omega, K)
+    u_lag = u - 0.5 * f / np.linalg.norm(f, axis=1, keepdims=True)  # trailing along the motion
+    ok = (u_lag[:, 0] > 0) & (u_lag[:, 0] < W - 1) & (u_lag[:, 1] > 0) & (u_lag[:, 1] < H - 1)
+    ev = u_lag[ok]
+    plain = associate(pts, dirs, ev, K, W, H, L, X)
+    comp = associate(pts, dirs, ev, K, W, H, L, X, omega=omega, lag_px=0.5)
+    s_plain = np.sign(np.einsum("ij,ij->i", plain.n, f[plain.index])) * plain.residual
+    assert np.median(s_plain) > 0.2  # biased along the flow
+    assert np.median(np.abs(comp.residual)) < 0.5 * np.median(np.abs(plain.residual))
