@@ -50,8 +50,8 @@ def summary_lines(doc: dict) -> list[str]:
             f"{w.get('translation_m', float('nan')):.3g} m)" for w in weak))
     else:
         lines.append("weak directions: none")
-    if doc.get("status") == "failed":
-        lines.append("the refinement did worse on held-out windows than its start: the start extrinsic is returned")
+    if doc.get("status_reason"):
+        lines.append(f"why {doc.get('status')}: {doc['status_reason']}")
     return lines
 
 
