@@ -352,12 +352,14 @@ def test_remote_calibrate_writes_the_service_result(tmp_path, capsys):
     assert "translation along camera z" in out and "status: ill_conditioned" in out
 
 
-def test_summary_of_a_failed_result_says_the_start_is_returned():
+def test_summary_of_a_failed_result_says_why():
     from evlcal.clients.commands.cmd_calibrate import EXIT, summary_lines
 
     doc = {"T_lidar_camera": NOMINAL.tolist(), "status": "failed", "std_rotation_deg": [0.1] * 3,
+           "status_reason": "the refinement made the held-out windows worse; the start extrinsic is returned",
            "std_translation_m": [0.01] * 3, "ppre_px": 2.0, "ppre_holdout_px": 2.5, "windows_used": 4,
            "windows_holdout": 1, "edge_points": 10, "elapsed_s": 1.0, "observability": {"weak_directions": []}}
     text = "\n".join(summary_lines(doc))
-    assert "start extrinsic is returned" in text and "rpy [-90.000 +0.000 -90.000] deg" in text
+    assert "why failed: the refinement made the held-out windows worse" in text
+    assert "rpy [-90.000 +0.000 -90.000] deg" in text
     assert EXIT == {"ok": 0, "ill_conditioned": 3, "failed": 4}
