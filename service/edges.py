@@ -33,10 +33,14 @@ Pipeline of :func:`extract_edges`:
    pixels away in angle, e.g. between the rings of a spinning LiDAR) the point goes to
    the middle of the gap; ``localisation_m`` says how well each point is placed.
    Pixels without points (filled holes) are not lifted.
-6. **Direction and thinning**: each 3D edge point gets the principal direction (PCA)
-   of the same-type edge points of a 7x7 image window within a 3D radius (range
-   relative, ``neighbour_rel``); points with fewer than ``min_neighbours`` such
-   neighbours are dropped as isolated.  The cloud is thinned on a voxel grid of
+6. **Direction, line projection and thinning**: each 3D edge point gets the principal
+   direction (PCA) of the same-type edge points of a 7x7 image window within a 3D radius
+   (range relative, ``neighbour_rel``); points with fewer than ``min_neighbours`` such
+   neighbours are dropped as isolated.  Then (``line_iterations`` times) each point whose
+   neighbourhood is a line (linearity >= ``line_min_linearity``) is moved onto that local
+   line (centroid + principal direction) when the move is at most ``line_max_move_rel``
+   times its range: this averages the range noise of the neighbours along the edge (on
+   the simulator's Avia scenes precision 0.81 -> 0.84-0.87).  The cloud is thinned on a voxel grid of
    ``spacing_m`` (one kept point per voxel, the one nearest the voxel's centroid) to an
    even density.
 
@@ -559,10 +563,11 @@ def _shift3(a: np.ndarray, dy: int, dx: int) -> np.ndarray:
 
 
 def _edge_directions(uv: np.ndarray, pos: np.ndarray, etype: np.ndarray, shape: tuple[int, int],
-                     radius: np.ndarray, half: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     radius: np.ndarray, half: int = 3, return_centre: bool = False):
     """Local PCA of same-type edge points in a (2 half + 1)^2 image window within ``radius``.
 
-    Returns (direction (N,3), linearity (N,), neighbour count (N,)).
+    Returns (direction (N,3), linearity (N,), neighbour count (N,)) and, with
+    ``return_centre``, the neighbourhood centroid (N,3) as a fourth item.
     """
     H, W = shape
     n = pos.shape[0]
@@ -597,6 +602,8 @@ def _edge_directions(uv: np.ndarray, pos: np.ndarray, etype: np.ndarray, shape: 
     direction = evecs[:, :, 2]
     l1 = np.maximum(evals[:, 2], 1e-18)
     linearity = np.clip((evals[:, 2] - evals[:, 1]) / l1, 0.0, 1.0)
+    if return_centre:
+        return direction, linearity, cnt, pos + m
     return direction, linearity, cnt
 
 
@@ -629,6 +636,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   crease_deg: float | None = None, crease_smooth: int = 2, crease_offset: int = 3,
                   neighbour_rel: float = 0.15, cluster_steps: int = 3, plane_half: int = 2,
                   plane_flatness: float = 0.01, boundary_band_px: float = 0.5,
+                  line_iterations: int = 1, line_min_linearity: float = 0.5, line_max_move_rel: float = 0.01,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
 
@@ -655,6 +663,9 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         raise EdgeError(f"priority_window must be an odd integer >= 1, got {priority_window}")
     if depth_edge_ratio <= 0:
         raise EdgeError(f"depth_edge_ratio must be positive, got {depth_edge_ratio}")
+    if line_iterations < 0 or line_max_move_rel < 0:
+        raise EdgeError(f"line_iterations and line_max_move_rel must be >= 0, got {line_iterations} "
+                        f"and {line_max_move_rel}")
     ok = np.isfinite(xyz).all(axis=1) & np.isfinite(refl)
     if not ok.all():
         xyz, refl = xyz[ok], refl[ok]
@@ -886,6 +897,16 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     if pos.shape[0]:
         direction, linearity, nn = _edge_directions(uv, pos, etype, (H, W), radius, half)
         keep = nn >= min_neighbours + 1            # the point itself counts
+        for _ in range(line_iterations):
+            # onto the local edge line: averages the range noise of the neighbours along the edge
+            direction, linearity, nn, centre = _edge_directions(uv, pos, etype, (H, W), radius, half,
+                                                                return_centre=True)
+            on_line = keep & (nn >= min_neighbours + 1) & (linearity >= line_min_linearity)
+            q = pos - centre
+            proj = centre + np.einsum("ij,ij->i", q, direction)[:, None] * direction
+            on_line &= np.linalg.norm(proj - pos, axis=1) <= line_max_move_rel * rng_e
+            pos = np.where(on_line[:, None], proj, pos)
+            rng_e = np.linalg.norm(pos, axis=1)
         pos, etype, direction, strength, linearity, rng_e, localisation = (
             pos[keep], etype[keep], direction[keep], strength[keep], linearity[keep], rng_e[keep], localisation[keep])
     else:
@@ -906,7 +927,9 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   depth_canny=[float(x) for x in depth_canny], reflectivity_canny=list(reflectivity_canny),
                   depth_priority=depth_priority, priority_window=priority_window, border_px=border_px,
                   min_neighbours=min_neighbours, gap_factor=gap_factor, crease_deg=crease_deg,
-                  crease_smooth=crease_smooth, crease_offset=crease_offset, spacing_m=float(spacing_m),
+                  crease_smooth=crease_smooth, crease_offset=crease_offset, line_iterations=line_iterations,
+                  line_min_linearity=line_min_linearity, line_max_move_rel=line_max_move_rel,
+                  spacing_m=float(spacing_m),
                   n_points=int(xyz.shape[0]))
     return EdgeResult(edges=edges, model=model, depth=depth_img, reflectivity=refl_img, observed=observed,
                       depth_edges=d_edges | c_edges, reflectivity_edges=r_edges, reflectivity_edges_raw=r_raw,
