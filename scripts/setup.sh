@@ -9,8 +9,11 @@ what="${1:-demo}"; shift || true
 
 need_apt=()
 python3 -c 'import venv, ensurepip' 2>/dev/null || need_apt+=(python3-venv)
-ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || need_apt+=(libusb-1.0-0)
-ldconfig -p 2>/dev/null | grep -q 'libgomp.so.1' || need_apt+=(libgomp1)
+# shared libraries the wheels link against but do not bundle (open3d: libusb, EGL, GL, X11, udev)
+for pair in libusb-1.0.so.0:libusb-1.0-0 libgomp.so.1:libgomp1 libEGL.so.1:libegl1 libGL.so.1:libgl1 \
+            libX11.so.6:libx11-6 libudev.so.1:libudev1; do
+  ldconfig -p 2>/dev/null | grep -q "${pair%%:*} " || need_apt+=("${pair##*:}")
+done
 if [ ${#need_apt[@]} -gt 0 ]; then
   echo "setup: installing system packages: ${need_apt[*]}" >&2
   export DEBIAN_FRONTEND=noninteractive
