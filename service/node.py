@@ -13,13 +13,16 @@ Key expressions (``<ns>`` = namespace, default ``evlcal``; ``<rig>`` = rig id), 
 ``<ns>/<rig>/reset``        queryable    clear the rig's buffers and counters
 ``<ns>/<rig>/history``      queryable    ``evlcal.history/1``: past jobs, newest first
 ``<ns>/<rig>/jobs/<id>``    publisher    ``evlcal.job/1`` progress and final state
-``<ns>/<rig>/estimate``     publisher    ``evlcal.estimate/1`` online estimates (iSAM2; not yet)
+``<ns>/<rig>/estimate``     publisher    ``evlcal.estimate/1`` online estimates (iSAM2)   
 ==========================  ===========  ==============================================
 
 Subscriber callbacks only copy the payload into a per-rig bounded queue (bytes); when it
 is full they wait a bounded time for room (so BLOCK publishers slow down instead of losing
 data), then drop and count; a per-rig ingest thread decodes and buffers.
 Calibrations run in worker threads; the queryable replies with the job id.
+Online refinement (``online=True``): a per-rig worker thread runs
+:class:`~evlcal.service.online.OnlineEstimator` on buffer snapshots whenever new data was
+buffered and publishes each estimate on ``<ns>/<rig>/estimate``.
 Every bad input becomes a per-rig counter, a line in ``status.last_errors`` and,
 for queries, a ``reply_err`` carrying an ``evlcal.error/1`` document.
 """
@@ -101,6 +104,12 @@ class _Rig:
         self.lock = threading.Lock()
         self.reset_counters()
         self.thread: threading.Thread | None = None
+        # online refinement: the ingest thread sets `fresh`, the rig's online thread consumes it
+        self.fresh = threading.Event()
+        self.online_reset = False
+        self.online = None  # OnlineEstimator, created by the online thread
+        self.online_thread: threading.Thread | None = None
+        self.estimates = 0
 
     def reset_counters(self) -> None:
         self.received = {"event_packets": 0, "scan_packets": 0, "camera_info": 0, "bytes": 0}
@@ -123,14 +132,16 @@ class ServiceNode:
     path to its SQLite file.  ``engine``: see :data:`Engine`.  ``queue_bytes``: per-rig ingest
     queue bound; when it is full a subscriber callback waits up to ``queue_wait_s`` for room
     (back-pressure on BLOCK publishers) before dropping the packet as ``queue_overflow``.
-    ``max_payload``: largest accepted packet payload (bytes).
+    ``max_payload``: largest accepted packet payload (bytes).  ``online``: run the online
+    estimator per rig and publish ``evlcal.estimate/1``; ``online_params``: its
+    :class:`~evlcal.service.online.OnlineParams` fields (e.g. ``init``, a 4x4 start).
     """
 
     def __init__(self, session: zenoh.Session, *, namespace: str = "evlcal", rigs: str = "*",
                  store: Store | str | Path = ":memory:", engine: Engine | None = None,
                  limits: BufferLimits | None = None, queue_bytes: int = 512 * 1024 ** 2,
                  max_payload: int = 64 * 1024 ** 2, job_workers: int = 1, max_rigs: int = 64,
-                 queue_wait_s: float = 2.0):
+                 queue_wait_s: float = 2.0, online: bool = True, online_params: dict | None = None):
         ns = str(namespace).strip("/")
         if not ns or any(c in ns for c in "*$?#"):
             raise ServiceError(f"namespace {namespace!r} must be a plain key expression without wildcards")
@@ -159,6 +170,15 @@ class ServiceNode:
         self._job_threads = [threading.Thread(target=self._job_loop, name=f"evlcal-job-{i}", daemon=True)
                              for i in range(max(1, int(job_workers)))]
         self.unknown_rig_packets = 0
+        self.online = bool(online)
+        self.online_params = dict(online_params or {})
+        if self.online:
+            from .online import OnlineParams
+
+            try:
+                OnlineParams(**self.online_params)
+            except TypeError as exc:
+                raise ServiceError(f"online_params {sorted(self.online_params)}: {exc}") from None
 
     # ---- lifecycle ---------------------------------------------------------------------------
     def start(self) -> "ServiceNode":
@@ -196,8 +216,11 @@ class ServiceNode:
                 pass
         self._decls.clear()
         for rig in list(self._rigs.values()):
+            rig.fresh.set()  # wake the online thread
             if rig.thread is not None:
                 rig.thread.join(timeout=2.0)
+            if rig.online_thread is not None:
+                rig.online_thread.join(timeout=5.0)
         for t in self._job_threads:
             if t.is_alive():
                 t.join(timeout=0.5)
@@ -243,6 +266,10 @@ class ServiceNode:
                                             daemon=True)
                 self._rigs[name] = r
                 r.thread.start()
+                if self.online:
+                    r.online_thread = threading.Thread(target=self._online_loop, args=(r,),
+                                                       name=f"evlcal-online-{name}", daemon=True)
+                    r.online_thread.start()
             return r
 
     def rig_ids(self) -> list[str]:
@@ -313,6 +340,7 @@ class ServiceNode:
                 rig.reject("internal", f"{type(exc).__name__}: {exc}")
             finally:
                 rig.busy = False
+                rig.fresh.set()
 
     def _ingest(self, rig: _Rig, stream: str, data: bytes) -> None:
         with rig.lock:
@@ -399,7 +427,7 @@ class ServiceNode:
             "service": {"instance": self.instance, "namespace": self.namespace, "rigs": self.rig_patterns,
                         "started": self.started},
             "buffer": rig.buffer.summary(), "received": received, "rejected": rejected,
-            "queue": queued, "last_errors": errors,
+            "queue": queued, "last_errors": errors, "online": self._online_status(rig),
             "jobs": {"active": [job_doc(j) for j in active], "latest": latest["job_id"] if latest else None},
         }
 
@@ -410,6 +438,8 @@ class ServiceNode:
             rig.queued = 0
         before = rig.buffer.summary()
         rig.buffer.clear()
+        rig.online_reset = True  # the online thread starts a new estimator
+        rig.fresh.set()
         with rig.lock:
             rig.reset_counters()
         return {"schema": schema("reset"), "rig": rig.name,
@@ -533,6 +563,53 @@ class ServiceNode:
         self._publish_job(job_id)
 
     # ---- online estimates --------------------------------------------------------------------
+    _ONLINE_IDLE_S = 0.02  # at most this often a snapshot is taken while data keeps arriving
+
+    def _online_loop(self, rig: _Rig) -> None:
+        """Per-rig worker: on fresh data, step the online estimator on a snapshot, publish."""
+        from .online import OnlineEstimator
+
+        while not self._stop.is_set():
+            if not rig.fresh.wait(0.5):
+                continue
+            if self._stop.is_set():
+                return
+            rig.fresh.clear()
+            if rig.online_reset or rig.online is None:
+                rig.online_reset = False
+                rig.online = OnlineEstimator(dict(self.online_params))
+            est = rig.online
+            try:
+                docs = est.step(rig.buffer.snapshot())
+            except EvlcalError as exc:
+                est.error = str(exc)
+                log.info("rig %s: online estimator: %s", rig.name, exc)
+                docs = []
+            except Exception as exc:  # a bug: log it, keep serving (a fresh estimator next time)
+                log.exception("rig %s: online estimator failed", rig.name)
+                est.error = f"internal: {type(exc).__name__}: {exc}"
+                rig.online_reset = True
+                docs = []
+            for doc in docs:
+                if self._stop.is_set() or rig.online_reset:
+                    break
+                doc["rig"] = rig.name
+                try:
+                    self.publish_estimate(rig.name, doc)
+                    rig.estimates += 1
+                except Exception as exc:  # session closing
+                    log.info("rig %s: estimate not published (%s)", rig.name, exc)
+            self._stop.wait(self._ONLINE_IDLE_S)
+
+    def _online_status(self, rig: _Rig) -> dict | None:
+        est = rig.online
+        if not self.online:
+            return None
+        if est is None:
+            return {"stage": "waiting_data", "windows_integrated": 0, "published": rig.estimates, "error": ""}
+        return {"stage": est.stage, "windows_integrated": est.integrated, "windows_skipped": est.skipped,
+                "published": rig.estimates, "error": est.error[:500]}
+
     def publish_estimate(self, rig: str, doc: dict) -> None:
         """Publish an ``evlcal.estimate/1`` document on ``<ns>/<rig>/estimate`` (for the online engine)."""
         if doc.get("schema") != schema("estimate"):
