@@ -25,13 +25,20 @@ Pipeline of :func:`extract_edges`:
    turns the rule off.  Edge pixels within ``border_px`` of unobserved image regions are
    dropped (the border of the data is not an edge).
 5. **Lifting**: a reflectivity edge pixel becomes the centre of its foreground cluster;
-   a depth edge pixel the centre of its foreground points in the half-pixel band next to
-   the jump (the near side only: the far side is not where the image edge is).  Points
+   a depth edge pixel takes the bearing of its foreground points in the half-pixel band
+   next to the jump (the near side only: the far side is not where the image edge is)
+   and, with ``depth_edge_range="cluster"`` (default), the mean range of the pixel's whole
+   foreground cluster (``"band"``: the band's own centre, fewer points, noisier).  Points
    are moved along their ray onto the plane fitted to the (2 ``plane_half`` + 1)^2
-   window when it is planar (averages the range noise).  Where the LiDAR samples the
-   edge sparsely (the partner pixel across the edge is more than ``gap_factor`` fine
-   pixels away in angle, e.g. between the rings of a spinning LiDAR) the point goes to
-   the middle of the gap; ``localisation_m`` says how well each point is placed.
+   window when it is planar (averages the range noise; ``plane_depth_edges=False`` keeps
+   depth edges off it); with ``plane_same_side`` (default) a reflectivity edge's plane
+   is fitted to the pixels on its own side of the edge only (reflectivity nearer its
+   side's than the partner's), so an edge on a crease between two surfaces still has
+   one plane.  ``plane_max_rms_m`` also accepts windows whose plane RMS is below it
+   (off by default: it moved many depth edges onto wrong planes).  Where the LiDAR
+   samples the edge sparsely (the partner pixel across the edge is more than
+   ``gap_factor`` fine pixels away in angle, e.g. between the rings of a spinning
+   LiDAR) the point goes to the middle of the gap; ``localisation_m`` says how well each point is placed.
    Pixels without points (filled holes) are not lifted.
 6. **Direction, line projection and thinning**: each 3D edge point gets the principal
    direction (PCA) of the same-type edge points of a 7x7 image window within a 3D radius
@@ -40,7 +47,9 @@ Pipeline of :func:`extract_edges`:
    neighbourhood is a line (linearity >= ``line_min_linearity``) is moved onto that local
    line (centroid + principal direction) when the move is at most ``line_max_move_rel``
    times its range: this averages the range noise of the neighbours along the edge (on
-   the simulator's Avia scenes precision 0.81 -> 0.84-0.87).  The cloud is thinned on a voxel grid of
+   the simulator's Avia scenes precision 0.81 -> 0.85-0.88 with the other lifting changes).  ``line_drop_outliers``
+   drops line-like points farther than the cap from their line instead (more precise,
+   less coverage; off by default).  The cloud is thinned on a voxel grid of
    ``spacing_m`` (one kept point per voxel, the one nearest the voxel's centroid) to an
    even density.
 
@@ -509,15 +518,22 @@ def _crease_strength(X: np.ndarray, ok: np.ndarray, smooth: int = 2, offset: int
 
 def _refine_on_planes(pos: np.ndarray, uv: np.ndarray, cen: np.ndarray, weight: np.ndarray,
                       depth: np.ndarray, half: int, rel_tol: float, min_tol: float,
-                      max_flatness: float = 0.05, min_cos: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+                      max_flatness: float = 0.05, min_cos: float = 0.1, max_rms: float | None = None,
+                      side: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """Move each edge point along its LiDAR ray onto the plane of its surface.
 
     The plane is fitted (weighted PCA) to the foreground centres of the (2 half + 1)^2
     pixel window whose depth is within ``max(min_tol, rel_tol * r)`` of the edge pixel's;
     it is used when the window is planar (smallest eigenvalue < ``max_flatness`` of the
     sum) and the ray is not grazing (|cos| >= ``min_cos``).  This averages the range
-    noise of ~(2 half + 1)^2 pixels instead of the few points of one pixel.  Returns the
-    new positions and a mask of the points moved.
+    noise of ~(2 half + 1)^2 pixels instead of the few points of one pixel.  With
+    ``max_rms`` (m) the window is also planar when the RMS distance of its centres from
+    the plane is below it (the relative test alone rejects windows whose range noise is
+    large against their size).  ``side`` ``(image, own, other)``: only window pixels whose
+    ``image`` value is nearer ``own`` (per point) than ``other`` are used - the surface on
+    the point's side of a reflectivity edge (one plane also where the edge is a crease).
+    Returns the new positions and a mask of the points moved.
     """
     H, W = depth.shape
     n = pos.shape[0]
@@ -533,7 +549,11 @@ def _refine_on_planes(pos: np.ndarray, uv: np.ndarray, cen: np.ndarray, weight: 
             inb = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
             yy, xx = np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)
             f = yy * W + xx
-            w = np.where(inb & (np.abs(depth[yy, xx] - d0) <= tol), weight[f], 0.0)
+            use = inb & (np.abs(depth[yy, xx] - d0) <= tol)
+            if side is not None:
+                val = side[0][yy, xx]
+                use &= np.abs(val - side[1]) < np.abs(val - side[2])
+            w = np.where(use, weight[f], 0.0)
             q = cen[f] - ref
             sw += w
             s1 += q * w[:, None]
@@ -544,6 +564,8 @@ def _refine_on_planes(pos: np.ndarray, uv: np.ndarray, cen: np.ndarray, weight: 
     evals, evecs = np.linalg.eigh(C)
     normal = evecs[:, :, 0]
     flat = evals[:, 0] <= max_flatness * np.maximum(evals.sum(1), 1e-18)
+    if max_rms is not None:
+        flat |= evals[:, 0] <= max_rms ** 2
     ok &= flat & (evals[:, 1] > 0)
     r = np.linalg.norm(pos, axis=1)
     b = pos / np.maximum(r, 1e-12)[:, None]
@@ -637,6 +659,9 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   neighbour_rel: float = 0.15, cluster_steps: int = 3, plane_half: int = 2,
                   plane_flatness: float = 0.01, boundary_band_px: float = 0.5,
                   line_iterations: int = 1, line_min_linearity: float = 0.5, line_max_move_rel: float = 0.01,
+                  line_drop_outliers: bool = False, depth_edge_range: str = "cluster",
+                  plane_max_rms_m: float | None = None, plane_same_side: bool = True,
+                  plane_depth_edges: bool = True,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
 
@@ -663,6 +688,8 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         raise EdgeError(f"priority_window must be an odd integer >= 1, got {priority_window}")
     if depth_edge_ratio <= 0:
         raise EdgeError(f"depth_edge_ratio must be positive, got {depth_edge_ratio}")
+    if depth_edge_range not in ("band", "cluster"):
+        raise EdgeError(f"depth_edge_range must be 'band' or 'cluster', got {depth_edge_range!r}")
     if line_iterations < 0 or line_max_move_rel < 0:
         raise EdgeError(f"line_iterations and line_max_move_rel must be >= 0, got {line_iterations} "
                         f"and {line_max_move_rel}")
@@ -865,9 +892,27 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         pts = xyz[sf[ids[outer]]]
         pos[:ys_d.size] = np.stack([np.bincount(owner[outer], weights=pts[:, k], minlength=fd.size)
                                     for k in range(3)], 1) / no[:, None]
+        if depth_edge_range == "cluster":
+            # the band's bearing, the range of the whole foreground cluster (more points, less noise)
+            bd = pos[:ys_d.size] / np.maximum(np.linalg.norm(pos[:ys_d.size], axis=1), 1e-9)[:, None]
+            pos[:ys_d.size] = bd * depth_flat[fd, None]
     if plane_half > 0 and pos.shape[0]:
+        side = None
+        if plane_same_side:
+            # reflectivity edges: the plane of the pixel's own side (the partner's is the other)
+            nr = ys_r.size
+            own = np.zeros(pos.shape[0], np.float32)
+            other = np.full(pos.shape[0], np.inf, np.float32)
+            oy, ox = np.clip(ys_r - sgn * qy, 0, H - 1), np.clip(xs_r - sgn * qx, 0, W - 1)
+            own[pos.shape[0] - nr:] = r8[oy, ox]
+            other[pos.shape[0] - nr:] = r8[np.clip(ys_r + sgn * qy, 0, H - 1), np.clip(xs_r + sgn * qx, 0, W - 1)]
+            side = (r8.astype(np.float32), own, other)
+        pos_before = pos
         pos, _ = _refine_on_planes(pos, uv, cen, cnt, depth_flat.reshape(H, W), plane_half,
-                                   depth_tol_rel * 2.5, depth_tol_m, max_flatness=plane_flatness)
+                                        depth_tol_rel * 2.5, depth_tol_m, max_flatness=plane_flatness,
+                                        max_rms=plane_max_rms_m, side=side)
+        if not plane_depth_edges:
+            pos[:ys_d.size + ys_c.size] = pos_before[:ys_d.size + ys_c.size]
     rng_e = np.linalg.norm(pos, axis=1)
     pflat = np.clip(py, 0, H - 1) * W + np.clip(px, 0, W - 1)
     p_ok = (py >= 0) & (py < H) & (px >= 0) & (px < W) & observed_flat[pflat]
@@ -904,7 +949,10 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
             on_line = keep & (nn >= min_neighbours + 1) & (linearity >= line_min_linearity)
             q = pos - centre
             proj = centre + np.einsum("ij,ij->i", q, direction)[:, None] * direction
-            on_line &= np.linalg.norm(proj - pos, axis=1) <= line_max_move_rel * rng_e
+            far = np.linalg.norm(proj - pos, axis=1) > line_max_move_rel * rng_e
+            if line_drop_outliers:
+                keep &= ~(on_line & far)     # off its own edge line by more than the cap: an outlier
+            on_line &= ~far
             pos = np.where(on_line[:, None], proj, pos)
             rng_e = np.linalg.norm(pos, axis=1)
         pos, etype, direction, strength, linearity, rng_e, localisation = (

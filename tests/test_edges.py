@@ -96,7 +96,7 @@ def test_depth_priority_removes_the_first_echo_reflectivity_edges(avia):
 
 def test_projection_onto_the_local_edge_line_reduces_the_range_noise(avia):
     """Each point moved onto the line fitted to its edge neighbours lies nearer the true
-    edge than the lifted pixel (measured: median 9.6 -> 6.2 mm, within 2 cm 85 -> 93 %)."""
+    edge than the lifted pixel (measured: median 9.5 -> 6.1 mm, within 2 cm 86 -> 94 %)."""
     xyz, refl, info, sc, res = avia
     raw = extract_edges(xyz, refl, info, line_iterations=0)
     d_raw, _ = min_segment_distance(raw.edges.positions, sc.segments)
@@ -205,6 +205,7 @@ def test_median_fill_with_a_large_kernel_runs_on_uint8(avia):
     (dict(resolution_deg=-0.2), "resolution_deg.*-0.2"),
     (dict(spacing_m=-0.01), "spacing_m.*-0.01"),
     (dict(line_iterations=-1), "line_iterations.*-1"),
+    (dict(depth_edge_range="median"), "depth_edge_range.*median"),
 ])
 def test_bad_parameters_are_clear_errors(avia, kwargs, match):
     xyz, refl, info, *_ = avia
@@ -340,14 +341,15 @@ def _sim_scores(sim, res, div):
     return precision, coverage
 
 
-# Regression floors measured on 2026-12-13 (seed 0, 1 s static stage = 240 k / 328 k points,
-# with the edge-line projection, line_iterations=1):
-#   avia office 0.842 / 0.562, lab 0.865 / 0.634  (before it: 0.812 / 0.600, 0.805 / 0.659)
-#   spinning32 office 0.469 / 0.190, lab 0.440 / 0.151  (before: 0.412 / 0.180, 0.402 / 0.160)
+# Regression floors measured on 2026-12-13 (seed 0, 1 s static stage = 240 k / 328 k points;
+# precision / coverage), before -> after the depth-edge cluster range, same-side planes for
+# reflectivity edges and the projection onto the local edge line:
+#   avia office 0.812 / 0.600 -> 0.849 / 0.569, lab 0.805 / 0.659 -> 0.885 / 0.645
+#   spinning32 office 0.412 / 0.180 -> 0.474 / 0.195, lab 0.402 / 0.160 -> 0.452 / 0.160
 # The issue's targets (90 % precision / 70 % coverage) are NOT met at 1 s.  spinning32: its
 # 1.46 deg ring spacing places an edge between rings only to +-0.73 deg (2-7 cm at 2-6 m) and
 # samples vertical edges once per ring, so the 2 cm discs cover little of their length.
-_FLOORS = {"avia": (0.82, 0.55), "spinning32": (0.42, 0.13)}
+_FLOORS = {"avia": (0.83, 0.55), "spinning32": (0.44, 0.15)}
 
 
 @pytest.mark.e2e
