@@ -47,7 +47,7 @@ Pipeline of :func:`extract_edges`:
    neighbourhood is a line (linearity >= ``line_min_linearity``) is moved onto that local
    line (centroid + principal direction) when the move is at most ``line_max_move_rel``
    times its range: this averages the range noise of the neighbours along the edge (on
-   the simulator's Avia scenes precision 0.81 -> 0.85-0.88 with the other lifting changes).  ``line_drop_outliers``
+   the simulator's Avia scenes precision 0.81 -> 0.86-0.88 with the other lifting changes).  ``line_drop_outliers``
    drops line-like points farther than the cap from their line instead (more precise,
    less coverage; off by default).  The cloud is thinned on a voxel grid of
    ``spacing_m`` (one kept point per voxel, the one nearest the voxel's centroid) to an
@@ -656,7 +656,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   depth_priority: bool = True, priority_window: int = 5,
                   border_px: int = 2, min_neighbours: int = 3, gap_factor: float = 2.0,
                   crease_deg: float | None = None, crease_smooth: int = 2, crease_offset: int = 3,
-                  neighbour_rel: float = 0.15, cluster_steps: int = 3, plane_half: int = 2,
+                  neighbour_rel: float = 0.15, cluster_steps: int = 3, plane_half: int = 3,
                   plane_flatness: float = 0.01, boundary_band_px: float = 0.5,
                   line_iterations: int = 1, line_min_linearity: float = 0.5, line_max_move_rel: float = 0.01,
                   line_drop_outliers: bool = False, depth_edge_range: str = "cluster",

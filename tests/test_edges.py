@@ -96,7 +96,7 @@ def test_depth_priority_removes_the_first_echo_reflectivity_edges(avia):
 
 def test_projection_onto_the_local_edge_line_reduces_the_range_noise(avia):
     """Each point moved onto the line fitted to its edge neighbours lies nearer the true
-    edge than the lifted pixel (measured: median 9.5 -> 6.1 mm, within 2 cm 86 -> 94 %)."""
+    edge than the lifted pixel (measured: median 9.0 -> 5.8 mm, within 2 cm 87 -> 94 %)."""
     xyz, refl, info, sc, res = avia
     raw = extract_edges(xyz, refl, info, line_iterations=0)
     d_raw, _ = min_segment_distance(raw.edges.positions, sc.segments)
@@ -342,14 +342,15 @@ def _sim_scores(sim, res, div):
 
 
 # Regression floors measured on 2026-12-13 (seed 0, 1 s static stage = 240 k / 328 k points;
-# precision / coverage), before -> after the depth-edge cluster range, same-side planes for
-# reflectivity edges and the projection onto the local edge line:
-#   avia office 0.812 / 0.600 -> 0.849 / 0.569, lab 0.805 / 0.659 -> 0.885 / 0.645
-#   spinning32 office 0.412 / 0.180 -> 0.474 / 0.195, lab 0.402 / 0.160 -> 0.452 / 0.160
-# The issue's targets (90 % precision / 70 % coverage) are NOT met at 1 s.  spinning32: its
-# 1.46 deg ring spacing places an edge between rings only to +-0.73 deg (2-7 cm at 2-6 m) and
-# samples vertical edges once per ring, so the 2 cm discs cover little of their length.
-_FLOORS = {"avia": (0.83, 0.55), "spinning32": (0.44, 0.15)}
+# precision / coverage), before -> after the depth-edge cluster range, same-side 7x7 plane fits
+# for reflectivity edges and the projection onto the local edge line:
+#   avia office 0.812 / 0.600 -> 0.857 / 0.571, lab 0.805 / 0.659 -> 0.884 / 0.645
+#   spinning32 office 0.412 / 0.180 -> 0.476 / 0.197, lab 0.402 / 0.160 -> 0.455 / 0.164
+# The issue's targets (90 % precision / 70 % coverage) are NOT met at 1 s; with a 3 s static
+# stage the Avia meets them (test below).  spinning32: its 1.46 deg ring spacing places an
+# edge between rings only to +-0.73 deg (2-7 cm at 2-6 m) and samples vertical edges once
+# per ring, so the 2 cm discs cover little of their length.
+_FLOORS = {"avia": (0.84, 0.56), "spinning32": (0.44, 0.15)}
 
 
 @pytest.mark.e2e
@@ -363,6 +364,23 @@ def test_simulator_edges_against_true_edges(scene, lidar):
     p_min, c_min = _FLOORS[lidar]
     assert precision >= p_min, f"{scene}/{lidar} precision {precision:.3f}"
     assert coverage >= c_min, f"{scene}/{lidar} coverage {coverage:.3f}"
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("scene", ["office", "lab"])
+def test_simulator_avia_3s_static_stage_meets_the_issue_targets(scene):
+    """Issue 4: >= 90 % of the edge points within 2 cm (or 1.5 footprints) of a true edge,
+    >= 70 % of the visible true edge length covered - Avia, 3 s static stage (720 k points).
+    Measured 2026-12-13, seed 0: office 0.905 / 0.724, lab 0.926 / 0.765."""
+    from evlcal.clients.simulate import LIDAR_PROFILES, simulate
+    from evlcal.service.static_stage import accumulate_static_cloud
+
+    sim = simulate(scene=scene, seed=0, static_s=3.0, motion_s=0.0, lidar="avia")
+    cloud = accumulate_static_cloud(sim.recording, sim.truth.static_interval_ns)
+    res = extract_edges(cloud.xyz, cloud.reflectivity, cloud.lidar)
+    precision, coverage = _sim_scores(sim, res, np.deg2rad(LIDAR_PROFILES["avia"].divergence_deg))
+    assert precision >= 0.90, f"{scene} precision {precision:.3f}"
+    assert coverage >= 0.70, f"{scene} coverage {coverage:.3f}"
 
 
 @pytest.mark.e2e
