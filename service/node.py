@@ -109,6 +109,7 @@ class _Rig:
         self.online_reset = False
         self.online = None  # OnlineEstimator, created by the online thread
         self.online_thread: threading.Thread | None = None
+        self.online_busy = False
         self.estimates = 0
 
     def reset_counters(self) -> None:
@@ -579,6 +580,7 @@ class ServiceNode:
                 rig.online_reset = False
                 rig.online = OnlineEstimator(dict(self.online_params))
             est = rig.online
+            rig.online_busy = True
             try:
                 docs = est.step(rig.buffer.snapshot())
             except EvlcalError as exc:
@@ -599,6 +601,7 @@ class ServiceNode:
                     rig.estimates += 1
                 except Exception as exc:  # session closing
                     log.info("rig %s: estimate not published (%s)", rig.name, exc)
+            rig.online_busy = False
             self._stop.wait(self._ONLINE_IDLE_S)
 
     def _online_status(self, rig: _Rig) -> dict | None:
@@ -606,9 +609,10 @@ class ServiceNode:
         if not self.online:
             return None
         if est is None:
-            return {"stage": "waiting_data", "windows_integrated": 0, "published": rig.estimates, "error": ""}
+            return {"stage": "waiting_data", "windows_integrated": 0, "windows_skipped": 0,
+                    "published": rig.estimates, "busy": rig.online_busy or rig.fresh.is_set(), "error": ""}
         return {"stage": est.stage, "windows_integrated": est.integrated, "windows_skipped": est.skipped,
-                "published": rig.estimates, "error": est.error[:500]}
+                "published": rig.estimates, "busy": rig.online_busy or rig.fresh.is_set(), "error": est.error[:500]}
 
     def publish_estimate(self, rig: str, doc: dict) -> None:
         """Publish an ``evlcal.estimate/1`` document on ``<ns>/<rig>/estimate`` (for the online engine)."""

@@ -53,7 +53,8 @@ class OnlineParams:
     ``init``: 4x4 start ``T_lidar_camera`` (default the nominal); ``warmup_windows``: localised
     windows before the hand-eye rotation / pivot and the first graph update; ``min_rotated_deg``:
     a window counts for the hand-eye rotation when the camera turned this far since the
-    static stage; ``reassociate_windows``: recent windows re-associated after each new one;
+    static stage; ``min_axis_spread_deg``: the hand-eye rotation waits until the turned windows'
+    rotation vectors span a second axis by this much (second singular value, deg); ``reassociate_windows``: recent windows re-associated after each new one;
     ``ok_windows``: windows integrated before the status may be "ok"; after that it is
     "ill_conditioned" when the graph's observability report says so.
     """
@@ -64,6 +65,7 @@ class OnlineParams:
     motion_lead_s: float = 0.3
     warmup_windows: int = 6
     min_rotated_deg: float = 2.0
+    min_axis_spread_deg: float = 4.0  # rotation about a second axis before the hand-eye rotation
     reassociate_windows: int = 6
     gates_px: tuple = (12.0, 6.0, 4.0, 3.0)
     gate_every: int = 2  # windows integrated per gate step
@@ -220,6 +222,17 @@ class OnlineEstimator:
         if len(turned) < 3:
             self.error = f"warming up: only {len(turned)} windows turned > {self.p.min_rotated_deg} deg"
             return False
+        # the hand-eye rotation needs rotations about two axes at least: the second singular
+        # value of the stacked camera rotation vectors (rad) measures the second axis
+        from .registration import _so3_log
+
+        sv = np.linalg.svd(np.array([_so3_log(s.R_cam) for s in turned]), compute_uv=False)
+        spread = float(np.degrees(sv[1])) if sv.size > 1 else 0.0
+        self.diag["warmup_axis_spread_deg"] = spread
+        if spread < self.p.min_axis_spread_deg:
+            self.error = (f"warming up: the camera turned about one axis only so far (second axis "
+                          f"{spread:.2f} deg < {self.p.min_axis_spread_deg} deg)")
+            return False
         X = self.X0.copy()
         try:
             X[:3, :3] = hand_eye_rotation(np.array([s.L[:3, :3] for s in turned]), np.array([s.R_cam for s in turned]))
@@ -251,6 +264,7 @@ class OnlineEstimator:
                               self.p.association_m, use_holdout=False)
 
     def _integrate(self, s: _WindowState) -> bool:
+        """Add window ``s`` to the graph, re-associate the recent windows, update the estimate."""
         from evlcal.factors.graph import Window
 
         if not s.pose.ok:
@@ -269,17 +283,22 @@ class OnlineEstimator:
         recent = [w for w in self.states if w.k in self.graph.windows and w.k != s.k][-self.p.reassociate_windows:]
         assoc = self._associate(recent)
         extra, self.graph.extra_updates = self.graph.extra_updates, 0  # relinearise once after all swaps
+        try:
+            self._reassociate(recent, assoc)
+        finally:
+            self.graph.extra_updates = extra
+        if recent:
+            self.graph.update(extra)
+        self.X = self.graph.estimate()
+        return True
+
+    def _reassociate(self, recent: list, assoc: dict) -> None:
         for w in recent:
             a = assoc.get(w.k)
             if a is None or len(a) < 10:
                 self.graph.replace_association(w.k, np.empty((0, 3)), np.empty((0, 2)), np.empty((0, 2)))
             else:
                 self.graph.replace_association(w.k, w.edge_positions[a.index], a.c, a.n)
-        self.graph.extra_updates = extra
-        if recent:
-            self.graph.update(extra)
-        self.X = self.graph.estimate()
-        return True
 
     def _document(self, s: _WindowState, t_seen: float) -> dict:
         import gtsam

@@ -90,13 +90,13 @@ def test_replay_publishes_converging_estimates(sim_office):
             rig.wait_for_service()
             watch = rig.watch(timeout=5.0)
             replay(rec, rig, rate=1.0, progress=False)
-            # until the online thread has published everything it will (stable for 3 s)
-            deadline, last, since = time.monotonic() + 60, -1, time.monotonic()
+            # until the online thread is idle and has published everything it will
+            deadline, last, since = time.monotonic() + 80, -1, time.monotonic()
             while time.monotonic() < deadline:
-                n = rig.status()["online"]["published"]
-                if n != last:
-                    last, since = n, time.monotonic()
-                elif n > 0 and time.monotonic() - since > 3.0:
+                on = rig.status()["online"]
+                if on["published"] != last or on["busy"]:
+                    last, since = on["published"], time.monotonic()
+                elif time.monotonic() - since > 1.0:
                     break
                 time.sleep(0.2)
             watch.count = last
