@@ -54,7 +54,8 @@ class OnlineParams:
     windows before the hand-eye rotation / pivot and the first graph update; ``min_rotated_deg``:
     a window counts for the hand-eye rotation when the camera turned this far since the
     static stage; ``min_axis_spread_deg``: the hand-eye rotation waits until the turned windows'
-    rotation vectors span a second axis by this much (second singular value, deg); ``reassociate_windows``: recent windows re-associated after each new one;
+    rotation vectors span a second axis by this much (second singular value, deg), or
+    until ``3 * warmup_windows`` windows are localised; ``reassociate_windows``: recent windows re-associated after each new one;
     ``ok_windows``: windows integrated before the status may be "ok"; after that it is
     "ill_conditioned" when the graph's observability report says so.
     """
@@ -65,7 +66,7 @@ class OnlineParams:
     motion_lead_s: float = 0.3
     warmup_windows: int = 6
     min_rotated_deg: float = 2.0
-    min_axis_spread_deg: float = 4.0  # rotation about a second axis before the hand-eye rotation
+    min_axis_spread_deg: float = 3.0  # rotation about a second axis before the hand-eye rotation
     reassociate_windows: int = 6
     gates_px: tuple = (12.0, 6.0, 4.0, 3.0)
     gate_every: int = 2  # windows integrated per gate step
@@ -229,7 +230,7 @@ class OnlineEstimator:
         sv = np.linalg.svd(np.array([_so3_log(s.R_cam) for s in turned]), compute_uv=False)
         spread = float(np.degrees(sv[1])) if sv.size > 1 else 0.0
         self.diag["warmup_axis_spread_deg"] = spread
-        if spread < self.p.min_axis_spread_deg:
+        if spread < self.p.min_axis_spread_deg and len(ok) < 3 * self.p.warmup_windows:
             self.error = (f"warming up: the camera turned about one axis only so far (second axis "
                           f"{spread:.2f} deg < {self.p.min_axis_spread_deg} deg)")
             return False
