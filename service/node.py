@@ -22,7 +22,8 @@ data), then drop and count; a per-rig ingest thread decodes and buffers.
 Calibrations run in worker threads; the queryable replies with the job id.
 Online refinement (``online=True``): a per-rig worker thread runs
 :class:`~evlcal.service.online.OnlineEstimator` on buffer snapshots whenever new data was
-buffered and publishes each estimate on ``<ns>/<rig>/estimate``.
+buffered and publishes each estimate on ``<ns>/<rig>/estimate`` (paused while a calibration
+job of the same rig runs: both are CPU-bound).
 Every bad input becomes a per-rig counter, a line in ``status.last_errors`` and,
 for queries, a ``reply_err`` carrying an ``evlcal.error/1`` document.
 """
@@ -575,6 +576,9 @@ class ServiceNode:
                 continue
             if self._stop.is_set():
                 return
+            if rig.name in self._running_jobs.values():  # a batch calibration of this rig has the CPU
+                self._stop.wait(0.2)
+                continue
             rig.fresh.clear()
             if rig.online_reset or rig.online is None:
                 rig.online_reset = False
