@@ -119,3 +119,32 @@ def test_replay_publishes_converging_estimates(sim_office):
     assert docs[-1]["status"] == "ok"
     # the covariance shrinks as windows are integrated
     assert np.trace(docs[-1]["covariance"]) < np.trace(docs[0]["covariance"])
+
+
+def test_service_reports_the_online_stage_and_reset_restarts_it():
+    """Data without a static stage: status says the online estimator waits for one (and why);
+    reset gives the rig a new estimator; online=False reports null."""
+    rec = make_recording(seed=5, seconds=0.6, rate=20_000)
+    with loopback_service() as (node, cli):
+        rig = Rig(cli, "r")
+        try:
+            rig.wait_for_service()
+            replay(rec, rig, rate=None, progress=False)
+            assert wait_until(lambda: (rig.status()["online"] or {}).get("stage") == "waiting_static"
+                              and not rig.status()["online"]["busy"], timeout=20)
+            on = rig.status()["online"]
+            assert on["published"] == 0 and on["windows_integrated"] == 0 and "static" in on["error"]
+            old = node.rig("r").online
+            rig.reset()
+            replay(rec, rig, rate=None, progress=False)
+            assert wait_until(lambda: node.rig("r").online is not old
+                              and rig.status()["online"]["stage"] == "waiting_static", timeout=20)
+        finally:
+            rig.close()
+    with loopback_service(online=False) as (node, cli):
+        rig = Rig(cli, "r")
+        try:
+            rig.wait_for_service()
+            assert rig.status()["online"] is None
+        finally:
+            rig.close()
