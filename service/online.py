@@ -66,7 +66,7 @@ class OnlineParams:
     motion_lead_s: float = 0.3
     warmup_windows: int = 6
     min_rotated_deg: float = 2.0
-    min_axis_spread_deg: float = 3.0  # rotation about a second axis before the hand-eye rotation
+    min_axis_spread_deg: float = 6.0  # rotation about a second axis before the hand-eye rotation
     reassociate_windows: int = 6
     gates_px: tuple = (12.0, 6.0, 4.0, 3.0)
     gate_every: int = 2  # windows integrated per gate step
