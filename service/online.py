@@ -14,7 +14,8 @@ Stages (the batch calibrator's, :mod:`evlcal.service.calibrator`, run incrementa
    sides of the scan): contrast maximisation (chained from the previous omega), the
    rotation track grown, the scan deskewed and registered by GICP (chained from the
    previous window's pose);
-3. warm-up: after ``warmup_windows`` localised windows, the hand-eye rotation and the
+3. warm-up: after ``warmup_windows`` localised windows that turned about two axes
+   (``min_axis_spread_deg``), the hand-eye rotation and the
    rotation pivot (translation) from the motion, the warm-up windows re-localised with it;
    the :class:`~evlcal.factors.graph.IncrementalCalibrationGraph` starts at that extrinsic;
 4. every window: associated with the current estimate and added (point-to-edge, GICP pose
