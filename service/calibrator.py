@@ -497,7 +497,7 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
             diff = sorted(k for k in want if want[k] != prepared.key[k])
             raise CalibrationError(f"prepared data was made with other parameters ({', '.join(diff)})")
     se, edges, smap, occ = prepared.static, prepared.edges, prepared.smap, prepared.occluders
-    plan, motions, track, R_abs = prepared.plan, prepared.motions, prepared.track, prepared.R_abs
+    motions, track, R_abs = prepared.motions, prepared.track, prepared.R_abs
     timings = dict(prepared.timings)
     diag: dict = {k: dict(v) for k, v in prepared.diag.items()}
     states = []

@@ -883,7 +883,6 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         slot[fd] = np.arange(fd.size)
         ids = np.flatnonzero(slot[pf] >= 0)          # foreground points of the edge pixels
         owner = slot[pf[ids]]
-        nk = np.bincount(owner, minlength=fd.size)
         sproj = (uf[ids] - xs_d[owner]) * ddx[owner] + (vf[ids] - ys_d[owner]) * ddy[owner]
         smax = np.full(fd.size, -np.inf, np.float32)
         np.maximum.at(smax, owner, sproj.astype(np.float32))

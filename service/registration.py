@@ -326,17 +326,6 @@ def _backend(config: RegistrationConfig) -> str:
         return "open3d"
 
 
-def _adjoint(T: np.ndarray) -> np.ndarray:
-    """Adjoint of a pose in [rot, trans] order: Exp(Ad d) T = T Exp(d)."""
-    R, t = T[:3, :3], T[:3, 3]
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    A = np.zeros((6, 6))
-    A[:3, :3] = R
-    A[3:, 3:] = R
-    A[3:, :3] = tx @ R
-    return A
-
-
 class StaticMap:
     """The static cloud P_s, preprocessed ONCE for registration (voxel downsampling,
     per-point covariances, kd-tree).  ``xyz`` (N,3) metres in ``lidar0``."""

@@ -9,7 +9,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from cmax_synth import SyntheticRotation, davis_camera, rodrigues
+from cmax_synth import SyntheticRotation, davis_camera
 from evlcal.clients.cli import main
 from evlcal.service.cmax import (CmaxConfig, ContrastMaximizer, WindowObjective, estimate_motion,
                                  rotation_coefficients, warp_normalized)

@@ -18,8 +18,8 @@ from evlcal.service.buffers import BufferedRecording, BufferLimits, Rejected, Ri
 from evlcal.service.errors import CalibrationError, ServiceError
 from evlcal.service.io import wire
 from evlcal.service.node import ServiceNode, rig_key_exprs
-from evlcal.service.protocol import CALIBRATE_PARAMETERS, camera_info_doc, dumps
-from evlcal.service.recording import EventArray, LidarPoints
+from evlcal.service.protocol import CALIBRATE_PARAMETERS, dumps
+from evlcal.service.recording import EventArray
 from evlcal.service.store import Store
 
 from zenoh_helpers import (CAMERA, LIDAR, digest, digest_engine, free_port, make_recording, session_pair,
