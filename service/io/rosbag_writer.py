@@ -247,6 +247,22 @@ def _sensor(recording: Recording) -> tuple[int, int]:
     return (cam.width, cam.height) if cam else (0, 0)
 
 
+def _write_all(w, b, events_type, recording: Recording, events_topic: str, camera_info_topic: str,
+               lidar_topic: str, event_packet_ns: int) -> None:
+    """Open the rosbags writer ``w`` (ROS 1 or 2: the same calls), add the connections, write every
+    message in time order, close it."""
+    w.open()
+    try:
+        conns = {"events": w.add_connection(events_topic, events_type, typestore=b.store),
+                 "lidar": w.add_connection(lidar_topic, b.lidar_type(), typestore=b.store)}
+        if recording.camera is not None:
+            conns["camera_info"] = w.add_connection(camera_info_topic, rm.CAMERA_INFO_TYPE, typestore=b.store)
+        for tm, _, _, role, raw in _messages(recording, b, event_packet_ns, recording.camera is not None):
+            w.write(conns[role], int(tm), raw)
+    finally:
+        w.close()
+
+
 def write_ros1_bag(path, recording: Recording, *, events_topic: str = "/dvs/events",
                    camera_info_topic: str = "/dvs/camera_info", lidar_topic: str = "/livox/lidar",
                    events_type: str = "dvs_msgs/msg/EventArray", lidar_layout: str = "livox_pointcloud2",
@@ -265,16 +281,7 @@ def write_ros1_bag(path, recording: Recording, *, events_topic: str = "/dvs/even
     w = Writer(p)
     if compression:
         w.set_compression({"lz4": Writer.CompressionFormat.LZ4, "bz2": Writer.CompressionFormat.BZ2}[compression])
-    w.open()
-    try:
-        conns = {"events": w.add_connection(events_topic, et, typestore=b.store),
-                 "lidar": w.add_connection(lidar_topic, b.lidar_type(), typestore=b.store)}
-        if recording.camera is not None:
-            conns["camera_info"] = w.add_connection(camera_info_topic, rm.CAMERA_INFO_TYPE, typestore=b.store)
-        for tm, _, _, role, raw in _messages(recording, b, event_packet_ns, recording.camera is not None):
-            w.write(conns[role], int(tm), raw)
-    finally:
-        w.close()
+    _write_all(w, b, et, recording, events_topic, camera_info_topic, lidar_topic, event_packet_ns)
     return p
 
 
@@ -296,14 +303,5 @@ def write_ros2_bag(path, recording: Recording, *, storage: str = "sqlite3", even
     b = _Builder(2, et, lidar_layout, event_encoding, _sensor(recording))
     plugin = StoragePlugin.SQLITE3 if storage == "sqlite3" else StoragePlugin.MCAP
     w = Writer(p, version=9, storage_plugin=plugin)
-    w.open()
-    try:
-        conns = {"events": w.add_connection(events_topic, et, typestore=b.store),
-                 "lidar": w.add_connection(lidar_topic, b.lidar_type(), typestore=b.store)}
-        if recording.camera is not None:
-            conns["camera_info"] = w.add_connection(camera_info_topic, rm.CAMERA_INFO_TYPE, typestore=b.store)
-        for tm, _, _, role, raw in _messages(recording, b, event_packet_ns, recording.camera is not None):
-            w.write(conns[role], int(tm), raw)
-    finally:
-        w.close()
+    _write_all(w, b, et, recording, events_topic, camera_info_topic, lidar_topic, event_packet_ns)
     return p
