@@ -375,9 +375,17 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
     sol = None
     for r in range(cfg.max_rounds):
         gate = float(cfg.gates_px[min(r, len(cfg.gates_px) - 1)])
-        assoc = _associate_all(states, edges, occ, K, cam, X, gate, cfg.association_m, use_holdout=False,
-                               lag_px=cfg.event_lag_px)
-        sol, n_rows = _solve_round(states, assoc, K, X, cfg, staged=(r == 0))
+        while True:
+            assoc = _associate_all(states, edges, occ, K, cam, X, gate, cfg.association_m, use_holdout=False,
+                                   lag_px=cfg.event_lag_px)
+            try:
+                sol, n_rows = _solve_round(states, assoc, K, X, cfg, staged=(r == 0))
+                break
+            except CalibrationError:
+                # a start far off finds no edges inside the first gate: widen it (up to 4x) before giving up
+                if r > 0 or gate >= 4 * float(cfg.gates_px[0]):
+                    raise
+                gate *= 2.0
         X_new = sol.T_lidar_camera
         d_deg, d_m = _delta(X, X_new)
         rounds.append({"round": r, "gate_px": gate, "correspondences": n_rows, "moved_deg": d_deg, "moved_m": d_m,
@@ -556,13 +564,21 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
             starts.insert(0 if cfg.init is None else len(starts), ("motion_translation", Xm))
             diag["motion_translation"] = {"pivot_lidar_m": c.tolist(),
                                           "moved_m": float(np.linalg.norm(c - X_start[:3, 3]))}
-    tried = []
-    for name, X_init in starts[: max(1, cfg.starts)]:
+    tried, start_errors = [], []
+    n_starts = min(len(starts), max(1, cfg.starts))
+    for i_start, (name, X_init) in enumerate(starts[:n_starts]):
         st = [replace(s_) for s_ in states]
-        X_fin, sol_i, rounds_i = _refine(recording, smap, st, track, edges, occ, K, cam, X_init, cfg, half_ns,
-                                         prepared.motion_interval[0], progress, len(tried), min(len(starts), max(1, cfg.starts)))
+        try:
+            X_fin, sol_i, rounds_i = _refine(recording, smap, st, track, edges, occ, K, cam, X_init, cfg, half_ns,
+                                             prepared.motion_interval[0], progress, i_start, n_starts)
+        except CalibrationError as exc:  # this start found nothing to fit; another one may
+            start_errors.append({"start": name, "error": str(exc)})
+            continue
         cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m, cfg.event_lag_px)
         tried.append({"start": name, "X": X_fin, "sol": sol_i, "rounds": rounds_i, "states": st, "holdout": cost})
+    if not tried:
+        raise CalibrationError("; ".join(f"start {e['start']}: {e['error']}" for e in start_errors))
+    diag["start_errors"] = start_errors
     diag["starts"] = [{"start": c_["start"], "holdout_cost": c_["holdout"][0], "ppre_px": float(c_["sol"].reprojection.ppre_px),
                        "T_lidar_camera": c_["X"].tolist()} for c_ in tried]
     best = min(tried, key=lambda c_: c_["holdout"][0] if np.isfinite(c_["holdout"][0]) else np.inf)
