@@ -220,42 +220,34 @@ def _read_struct_array(buf, base: int, count: int, fields, layout: _Layout, endi
         arr = np.ndarray((count,), dt, buffer=buf, offset=base + layout.tail_starts[0], strides=(layout.stride,))
         return {n: arr[n] for n in want}
     out = {n: np.empty(count, code) for n, code, _ in fields if n in want}
-    nh = min(len(layout.head), count)
-    for i in range(nh):
-        dt = _dtype(fields, layout.head_fields[i], endian)
-        one = np.ndarray((1,), dt, buffer=buf, offset=base + layout.head[i])
+    for view, sl in _struct_views(buf, base, count, fields, layout, endian):
         for n in want:
-            out[n][i] = one[n][0]
-    rest = count - nh
-    for q in range(layout.period):
-        cq = (rest - q + layout.period - 1) // layout.period if rest > q else 0
-        if not cq:
-            continue
-        dt = _dtype(fields, layout.tail_fields[q], endian)
-        arr = np.ndarray((cq,), dt, buffer=buf, offset=base + layout.tail_starts[q],
-                         strides=(layout.stride * layout.period,))
-        for n in want:
-            out[n][nh + q::layout.period] = arr[n]
+            out[n][sl] = view[n]
     return out
 
 
-def _write_struct_array(buf, base: int, count: int, fields, layout: _Layout, endian: str, columns: dict) -> None:
+def _struct_views(buf, base: int, count: int, fields, layout: _Layout, endian: str):
+    """(structured view into ``buf``, element slice) pairs covering ``count`` elements: one
+    per head element (alignment not yet periodic), then one strided view per phase."""
     nh = min(len(layout.head), count)
     for i in range(nh):
         dt = _dtype(fields, layout.head_fields[i], endian)
-        one = np.ndarray((1,), dt, buffer=buf, offset=base + layout.head[i])
-        for n in columns:
-            one[n][0] = columns[n][i]
+        yield np.ndarray((1,), dt, buffer=buf, offset=base + layout.head[i]), slice(i, i + 1)
     rest = count - nh
     for q in range(layout.period):
         cq = (rest - q + layout.period - 1) // layout.period if rest > q else 0
         if not cq:
             continue
         dt = _dtype(fields, layout.tail_fields[q], endian)
-        step = layout.stride * layout.period
-        arr = np.ndarray((cq,), dt, buffer=buf, offset=base + layout.tail_starts[q], strides=(step,))
+        view = np.ndarray((cq,), dt, buffer=buf, offset=base + layout.tail_starts[q],
+                          strides=(layout.stride * layout.period,))
+        yield view, slice(nh + q, None, layout.period)
+
+
+def _write_struct_array(buf, base: int, count: int, fields, layout: _Layout, endian: str, columns: dict) -> None:
+    for view, sl in _struct_views(buf, base, count, fields, layout, endian):
         for n, v in columns.items():
-            arr[n] = v[nh + q::layout.period]
+            view[n] = v[sl]
 
 
 # ---- scalar cursor / packer -----------------------------------------------------------------
