@@ -10,6 +10,7 @@ from evlcal.service.camera import CameraModel
 from evlcal.service.errors import ReaderError
 from evlcal.service.io import detect_format, open_recording
 from evlcal.service.io.dsec import DsecRecording
+from readcount import CountingDataset
 
 T_OFFSET_US = 1_650_000_000_123_456  # DSEC stores a large epoch offset in µs
 W, H = 640, 480
@@ -129,21 +130,9 @@ def test_window_reads_only_its_part(dsec_file):
     """A 100 ms window of a 3 s file reads a small fraction of the events (instrumented dataset reads)."""
     path, cols = dsec_file
 
-    class Counting:
-        def __init__(self, ds, log):
-            self.ds, self.log = ds, log
-
-        def __getitem__(self, key):
-            out = self.ds[key]
-            self.log.append(np.size(out))
-            return out
-
-        def __getattr__(self, name):
-            return getattr(self.ds, name)
-
     with DsecRecording(path, camera=CAM) as rec:
         log: list[int] = []
-        rec._ev = {k: Counting(v, log) for k, v in rec._ev.items()}
+        rec._ev = {k: CountingDataset(v, log) for k, v in rec._ev.items()}
         t0 = (T_OFFSET_US + 1_500_000) * 1000
         ev = rec.events(t0, t0 + 100_000_000)
         assert len(ev) > 1000

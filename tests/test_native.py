@@ -12,6 +12,7 @@ from evlcal.service.io import detect_format, native, open_recording
 from evlcal.service.io.native import (FORMAT_NAME, FORMAT_VERSION, INDEX_STEP_NS, NativeRecording, NativeWriter,
                                       is_native, write_native)
 from evlcal.service.recording import EventArray, LidarInfo, LidarPoints, MemoryRecording
+from readcount import CountingDataset
 
 CAM = CameraModel(346, 260, 255.3, 254.1, 172.4, 129.6, "plumb_bob", (-0.35, 0.15, 1.2e-3, -6e-4, -0.02))
 LIDAR = LidarInfo(name="livox_avia", kind="solid_state", deskewable=True, fov_deg=(70.4, 77.2))
@@ -183,21 +184,9 @@ def test_window_reads_only_its_part(tmp_path):
     path = tmp_path / "long.h5"
     write_native(path, MemoryRecording(ev, camera=CAM))
 
-    class Counting:
-        def __init__(self, ds, log):
-            self.ds, self.log = ds, log
-
-        def __getitem__(self, key):
-            out = self.ds[key]
-            self.log.append(np.size(out))
-            return out
-
-        def __getattr__(self, name):
-            return getattr(self.ds, name)
-
     with NativeRecording(path) as rec:
         log: list[int] = []
-        rec._ev = {k: Counting(v, log) for k, v in rec._ev.items()}
+        rec._ev = {k: CountingDataset(v, log) for k, v in rec._ev.items()}
         t0 = T0 + 6_000_000_000
         got = rec.events(t0, t0 + 100_000_000)
         m = (ev.t >= t0) & (ev.t < t0 + 100_000_000)
