@@ -34,7 +34,8 @@ from typing import Callable
 
 import numpy as np
 
-from .association import AssociationConfig, associate
+from .estimation import (WindowState, associate_windows, json_safe, omega_information, pivot_from_motion,
+                         rotation_angle_deg)
 from .errors import CalibrationError, EvlcalError
 from .recording import Recording
 
@@ -165,45 +166,9 @@ class CalibrationResult:
 
 # --------------------------------------------------------------------------- helpers
 
-def _json_safe(o):
-    """Recursively: numpy to Python, non-finite floats to None (JSON has no NaN)."""
-    if isinstance(o, dict):
-        return {str(k): _json_safe(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_json_safe(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return _json_safe(o.tolist())
-    if isinstance(o, np.generic):
-        o = o.item()
-    if isinstance(o, float) and not np.isfinite(o):
-        return None
-    return o
-
-
-def _rot_deg(R: np.ndarray) -> float:
-    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    return float(np.degrees(np.arccos(c)))
-
-
 def _delta(X_a: np.ndarray, X_b: np.ndarray) -> tuple[float, float]:
     D = np.linalg.inv(X_a) @ X_b
-    return _rot_deg(D[:3, :3]), float(np.linalg.norm(D[:3, 3]))
-
-
-def _omega_information(motion, cfg: CalibrateParams) -> np.ndarray:
-    """3x3 information of a CMax angular velocity: the shape of the contrast curvature,
-    scaled so its mean standard deviation is ``max(abs, rel |omega|)`` (calibrated on the
-    simulator; the raw curvature has arbitrary units)."""
-    Hn = -np.asarray(motion.curvature, np.float64)
-    Hn = 0.5 * (Hn + Hn.T)
-    ev, V = np.linalg.eigh(Hn)
-    sigma = max(cfg.omega_abs_sigma, cfg.omega_rel_sigma * float(np.linalg.norm(motion.omega)))
-    if not np.all(np.isfinite(ev)) or ev[-1] <= 0:
-        return np.eye(3) / sigma**2
-    ev = np.maximum(ev, 1e-3 * ev[-1])
-    cov_shape = V @ np.diag(1.0 / ev) @ V.T
-    scale = sigma**2 / (np.trace(cov_shape) / 3.0)
-    return np.linalg.inv(cov_shape * scale)
+    return rotation_angle_deg(D[:3, :3]), float(np.linalg.norm(D[:3, 3]))
 
 
 class _Progress:
@@ -216,19 +181,6 @@ class _Progress:
 
 
 # --------------------------------------------------------------------------- stages
-
-@dataclass
-class _WindowState:
-    k: int
-    t_k: int
-    motion: object
-    edge_px: np.ndarray
-    R_cam: np.ndarray  # R_cam0_camk (integrated CMax rotation)
-    pose: object = None  # registration.LidarPose
-    L: np.ndarray | None = None  # current estimate of T_lidar0_lidark
-    holdout: bool = False
-    edge_positions: np.ndarray | None = field(default=None, repr=False)  # the edge cloud (shared)
-
 
 def _motion_stage(rec: Recording, cfg: CalibrateParams, t_static_end: int, progress: _Progress):
     from .cmax import ContrastMaximizer
@@ -289,23 +241,11 @@ def _localise(rec, smap, states, track, X, half_ns, t_static_end, redo_all=True)
         s.L = pose.T_lidar0_lidark.copy()
 
 
-def _associate_all(states, edges, occluders, K, cam, X, gate, m, use_holdout, lag_px=0.0):
-    out = {}
-    cfg = AssociationConfig(m=m, gate_px=gate)
-    for s in states:
-        if s.holdout != use_holdout or s.L is None or (s.pose is not None and not s.pose.ok):
-            continue
-        a = associate(edges.positions, edges.direction, s.edge_px, K, cam.width, cam.height, s.L, X, cfg,
-                      occluders_lidar0=occluders, omega=s.motion.omega, lag_px=lag_px)
-        out[s.k] = a
-    return out
-
-
 def _holdout_cost(states, edges, occluders, K, cam, X, gate, m, lag_px=0.0) -> tuple[float, float, int]:
     """Held-out score at X: mean of min(|d|, gate) over in-view edge points, unmatched
     points counting as the gate (so losing matches cannot look like a better fit);
     and the plain PPRE of the matched ones."""
-    assoc = _associate_all(states, edges, occluders, K, cam, X, gate, m, use_holdout=True, lag_px=lag_px)
+    assoc = associate_windows(states, edges, occluders, K, cam, X, gate, m, use_holdout=True, lag_px=lag_px)
     tot, n, res = 0.0, 0, []
     for a in assoc.values():
         in_view = a.counts.get("in_view", 0) - a.counts.get("hidden", 0)
@@ -332,7 +272,7 @@ def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool):
         kw = {}
         if cfg.joint:
             kw = dict(lidar_information=s.pose.information, omega=s.motion.omega,
-                      omega_information=_omega_information(s.motion, cfg), camera_rotation=s.R_cam)
+                      omega_information=omega_information(s.motion, cfg.omega_abs_sigma, cfg.omega_rel_sigma), camera_rotation=s.R_cam)
         g.add_window(Window(index=s.k, t_ns=s.t_k, points=edges_pts, centroids=a.c, normals=a.n,
                             lidar_pose=s.L, **kw))
         n_rows += len(a)
@@ -343,31 +283,6 @@ def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool):
     return sol, n_rows
 
 
-def _pivot_from_motion(states) -> np.ndarray | None:
-    """LiDAR-frame position of the rotation pivot from the GICP poses alone.
-
-    When the rig rotates about a point ``c`` (LiDAR frame), ``L_k`` maps it to itself:
-    ``R_Lk c + t_Lk = c``, i.e. ``(I - R_Lk) c = t_Lk``, linear least squares over the
-    windows.  For hand-held rotation centred on the event camera (the paper's protocol)
-    ``c`` is the camera centre ``t_X`` within the pivot offset - a start for the
-    translation that no edge association needs.  None when the rotations do not
-    determine it (fewer than two axes, or < 5 deg in all)."""
-    rows, rhs = [], []
-    for s in states:
-        if s.pose is None or not s.pose.ok:
-            continue
-        R, t = s.L[:3, :3], s.L[:3, 3]
-        rows.append(np.eye(3) - R)
-        rhs.append(t)
-    if len(rows) < 3:
-        return None
-    A, b = np.concatenate(rows), np.concatenate(rhs)
-    sv = np.linalg.svd(A, compute_uv=False)
-    if sv[-1] < np.radians(5.0):
-        return None
-    return np.linalg.lstsq(A, b, rcond=None)[0]
-
-
 def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns, t_ref, progress, i_start, n_starts):
     """The outer loop from one start: associate (gate shrinking), solve, re-deskew, until X settles."""
     X_deskew = X.copy()
@@ -376,7 +291,7 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
     for r in range(cfg.max_rounds):
         gate = float(cfg.gates_px[min(r, len(cfg.gates_px) - 1)])
         while True:
-            assoc = _associate_all(states, edges, occ, K, cam, X, gate, cfg.association_m, use_holdout=False,
+            assoc = associate_windows(states, edges, occ, K, cam, X, gate, cfg.association_m, use_holdout=False,
                                    lag_px=cfg.event_lag_px)
             try:
                 sol, n_rows = _solve_round(states, assoc, K, X, cfg, staged=(r == 0))
@@ -510,7 +425,7 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     diag: dict = {k: dict(v) for k, v in prepared.diag.items()}
     states = []
     for i, (mo, R) in enumerate(zip(motions, R_abs)):
-        st = _WindowState(i, int(mo.t_k), mo, mo.edges.uv if mo.edges is not None else np.empty((0, 2)), R)
+        st = WindowState(i, int(mo.t_k), mo, mo.edges.uv if mo.edges is not None else np.empty((0, 2)), R)
         st.holdout = cfg.holdout_every > 0 and (i % cfg.holdout_every) == cfg.holdout_every // 2
         st.edge_positions = edges.positions
         states.append(st)
@@ -526,7 +441,7 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     if cfg.motion_rotation:
         from evlcal.factors.rotation import hand_eye_rotation
 
-        ok = [s for s in states if s.pose.ok and _rot_deg(s.R_cam) > 2.0]
+        ok = [s for s in states if s.pose.ok and rotation_angle_deg(s.R_cam) > 2.0]
         if len(ok) >= 3:
             try:
                 R_X = hand_eye_rotation(np.array([s.L[:3, :3] for s in ok]), np.array([s.R_cam for s in ok]))
@@ -556,7 +471,7 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     hold_start = _holdout_cost(states, edges, occ, K, cam, X_start, gate_final, cfg.association_m, cfg.event_lag_px)
     starts = [("start", X_start)]
     if cfg.motion_translation:
-        c = _pivot_from_motion(states)
+        c = pivot_from_motion(states)
         if c is not None and np.linalg.norm(c - X_start[:3, 3]) > 0.02:
             Xm = X_start.copy()
             Xm[:3, 3] = c
@@ -650,7 +565,7 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
             "params": cfg.to_dict(),
         },
     }
-    doc = _json_safe(doc)
+    doc = json_safe(doc)
     progress(1.0, f"done: {status}")
     del info
     return CalibrationResult(doc, X_out, cov, status, {"states": states, "edges": edges, "static": se,

@@ -36,8 +36,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .calibrator import (CalibrateParams, _associate_all, _json_safe, _omega_information, _pivot_from_motion,
-                         _rot_deg, _WindowState, nominal_extrinsic)
+from .calibrator import CalibrateParams, nominal_extrinsic
+from .estimation import (WindowState, associate_windows, json_safe, omega_information, pivot_from_motion,
+                         rotation_angle_deg)
 from .errors import CalibrationError, EvlcalError
 from .recording import Recording
 
@@ -106,7 +107,7 @@ class OnlineEstimator:
         self.track = None
         self._next_tk = None  # centre of the next window to run CMax on
         self._omega = None
-        self.states: list[_WindowState] = []  # localised windows (graph candidates)
+        self.states: list[WindowState] = []  # localised windows (graph candidates)
         self._pending: list = []  # CMax results not yet localised (waiting for track support)
         self.graph = None
         self.integrated = 0
@@ -178,7 +179,7 @@ class OnlineEstimator:
         times = np.array([m.t_k for m in self.motions], np.int64)
         self.track = RotationTrack(times, np.array([m.omega for m in self.motions]))
 
-    def _localise_pending(self, rec: Recording, final: bool) -> list[_WindowState]:
+    def _localise_pending(self, rec: Recording, final: bool) -> list[WindowState]:
         """Localise the pending windows that the track supports past their LiDAR half window."""
         from .registration import _conjugate, localise_window
 
@@ -204,7 +205,7 @@ class OnlineEstimator:
             else:
                 init = prev.L @ _conjugate(self.X, self.track.relative(prev.t_k, np.array([t_k]))[0])
             pose = localise_window(rec, self.smap, t_k, _HALF_NS, self.track, self.X, init)
-            st = _WindowState(len(self.states), t_k, mo, mo.edges.uv if mo.edges is not None else np.empty((0, 2)), R)
+            st = WindowState(len(self.states), t_k, mo, mo.edges.uv if mo.edges is not None else np.empty((0, 2)), R)
             st.pose, st.L = pose, pose.T_lidar0_lidark.copy()
             st.edge_positions = self.edges.positions
             self.states.append(st)
@@ -220,7 +221,7 @@ class OnlineEstimator:
         ok = [s for s in self.states if s.pose.ok]
         if len(ok) < self.p.warmup_windows:
             return False
-        turned = [s for s in ok if _rot_deg(s.R_cam) > self.p.min_rotated_deg]
+        turned = [s for s in ok if rotation_angle_deg(s.R_cam) > self.p.min_rotated_deg]
         if len(turned) < 3:
             self.error = f"warming up: only {len(turned)} windows turned > {self.p.min_rotated_deg} deg"
             return False
@@ -241,12 +242,12 @@ class OnlineEstimator:
         except (EvlcalError, ValueError) as exc:
             self.error = f"warming up: hand-eye rotation not determined yet ({exc})"
             return False
-        self.diag["motion_rotation"] = {"pairs": len(turned), "moved_deg": _rot_deg(self.X0[:3, :3].T @ X[:3, :3])}
+        self.diag["motion_rotation"] = {"pairs": len(turned), "moved_deg": rotation_angle_deg(self.X0[:3, :3].T @ X[:3, :3])}
         poses = localise_windows(rec, self.smap, [s.t_k for s in self.states], _HALF_NS, self.track, X,
                                  t_static_end=self.m0)
         for s, pose in zip(self.states, poses):
             s.pose, s.L = pose, pose.T_lidar0_lidark.copy()
-        c = _pivot_from_motion(self.states)
+        c = pivot_from_motion(self.states)
         if c is not None and self.p.init is None:
             X[:3, 3] = c
             self.diag["motion_translation"] = {"pivot_lidar_m": c.tolist()}
@@ -262,10 +263,10 @@ class OnlineEstimator:
         return float(g[min(self.integrated // max(1, self.p.gate_every), len(g) - 1)])
 
     def _associate(self, states: list) -> dict:
-        return _associate_all(states, self.edges, self.occ, self.cam.K, self.cam, self.X, self._gate(),
+        return associate_windows(states, self.edges, self.occ, self.cam.K, self.cam, self.X, self._gate(),
                               self.p.association_m, use_holdout=False)
 
-    def _integrate(self, s: _WindowState) -> bool:
+    def _integrate(self, s: WindowState) -> bool:
         """Add window ``s`` to the graph, re-associate the recent windows, update the estimate."""
         from evlcal.factors.graph import Window
 
@@ -278,7 +279,7 @@ class OnlineEstimator:
             pts, c, n = s.edge_positions[a.index], a.c, a.n
         self.graph.add_window(Window(index=s.k, t_ns=s.t_k, points=pts, centroids=c, normals=n, lidar_pose=s.L,
                                      lidar_information=s.pose.information, omega=s.motion.omega,
-                                     omega_information=_omega_information(s.motion, self.p.calib),
+                                     omega_information=omega_information(s.motion, self.p.calib.omega_abs_sigma, self.p.calib.omega_rel_sigma),
                                      camera_rotation=s.R_cam))
         self.integrated += 1
         self.X = self.graph.estimate()
@@ -302,7 +303,7 @@ class OnlineEstimator:
             else:
                 self.graph.replace_association(w.k, w.edge_positions[a.index], a.c, a.n)
 
-    def _document(self, s: _WindowState, t_seen: float) -> dict:
+    def _document(self, s: WindowState, t_seen: float) -> dict:
         import gtsam
 
         marg = np.asarray(self.graph.covariance(), np.float64)
@@ -327,7 +328,7 @@ class OnlineEstimator:
         else:
             status = "ok"
         q = gtsam.Rot3(self.X[:3, :3]).toQuaternion()
-        return _json_safe({
+        return json_safe({
             "schema": ESTIMATE_SCHEMA,
             "T_lidar_camera": self.X.tolist(),
             "quaternion_wxyz": [q.w(), q.x(), q.y(), q.z()],
