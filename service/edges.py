@@ -7,7 +7,8 @@ Pipeline of :func:`extract_edges`:
    +z), a spherical azimuth/elevation image for spinning ones or any field of view
    wider than ``max_pinhole_half_angle_deg``.  The resolution defaults to a value
    derived from the point density (about ``points_per_pixel`` points per pixel; for a
-   spinning LiDAR one ring per row).
+   spinning LiDAR one ring per row and one firing azimuth per column, each ring and
+   column on a pixel centre, the seam between two columns).
 2. **Depth and reflectivity images**: per pixel, the *foreground cluster* - from the
    nearest point, the run of ranges without a gap larger than
    ``max(depth_tol_m, depth_tol_rel * r)`` (grown ``cluster_steps`` times, so a surface
@@ -38,8 +39,14 @@ Pipeline of :func:`extract_edges`:
    (off by default: it moved many depth edges onto wrong planes).  Where the LiDAR
    samples the edge sparsely (the partner pixel across the edge is more than
    ``gap_factor`` fine pixels away in angle, e.g. between the rings of a spinning
-   LiDAR) the point goes to the middle of the gap; ``localisation_m`` says how well each point is placed.
-   Pixels without points (filled holes) are not lifted.
+   LiDAR) the edge lies on one of the rays between the two bearings: a plane is fitted
+   to each side (the pixels behind the edge pixel and behind its partner, a window about
+   square in angle, depth within ``gap_rel_tol``); where the planes differ by > 10 deg
+   and meet inside the gap (a crease sampled sparsely: the wall-ceiling corner between
+   two rings) the point is their intersection, otherwise (an occluding contour, a
+   texture edge: it can be anywhere in the gap) the middle of the gap on the plane of
+   the edge pixel's side.  ``localisation_m`` says how well each point is placed (half
+   the gap, or half a pixel).  Pixels without points (filled holes) are not lifted.
 6. **Direction, line projection and thinning**: each 3D edge point gets the principal
    direction (PCA) of the same-type edge points of a 7x7 image window within a 3D radius
    (range relative, ``neighbour_rel``); points with fewer than ``min_neighbours`` such
@@ -49,7 +56,12 @@ Pipeline of :func:`extract_edges`:
    times its range: this averages the range noise of the neighbours along the edge (on
    the simulator's Avia scenes precision 0.81 -> 0.86-0.88 with the other lifting changes).  ``line_drop_outliers``
    drops line-like points farther than the cap from their line instead (more precise,
-   less coverage; off by default).  The cloud is thinned on a voxel grid of
+   less coverage; off by default).  When the image rows are rings (a spherical image
+   whose rows are more than ``gap_factor`` columns apart, ``bridge_rows``), an edge that
+   crosses the rings is sampled once per ring: each point is linked to the same-type
+   point of the next row that continues its edge line (within ``bridge_max_gaps`` ring
+   gaps, both directions agreeing to 25 deg) and the segment between them is filled at
+   the thinning spacing.  The cloud is thinned on a voxel grid of
    ``spacing_m`` (one kept point per voxel, the one nearest the voxel's centroid) to an
    even density.
 
@@ -230,7 +242,12 @@ def _ring_spacing(el: np.ndarray) -> float | None:
     centres = np.array([np.average(idx[s:e], weights=hist[idx[s:e]]) for s, e in zip(starts, stops)])
     if centres.size < 4:
         return None
-    return float(np.median(np.diff(centres)) * b)
+    dc = np.diff(centres)
+    med = float(np.median(dc))
+    if np.all(np.abs(dc - med) < 0.1 * med):
+        # evenly spaced rings: the mean spacing (the bins quantise the median to 0.02 deg)
+        return float((centres[-1] - centres[0]) / (centres.size - 1) * b)
+    return med * b
 
 
 def choose_image_model(xyz: np.ndarray, lidar: LidarInfo | None = None, *,
@@ -324,19 +341,29 @@ def choose_image_model(xyz: np.ndarray, lidar: LidarInfo | None = None, *,
             ua = np.unique(np.round(az[near], 5))
             gap = float(np.median(np.diff(ua))) if ua.size > 10 else eff
             res_az = max(gap, eff * points_per_pixel)
+            if occ.all() and ua.size > 10 and res_az == gap:
+                # all around: put the seam half-way between two columns of azimuths
+                phase = float(np.angle(np.mean(np.exp(2j * np.pi * ua / gap)))) * gap / (2 * np.pi)
+                turn = phase + 0.5 * gap - np.pi
+                c, sn = np.cos(turn), np.sin(turn)
+                R = np.array([[c, sn, 0.0], [-sn, c, 0.0], [0.0, 0.0, 1.0]]) @ R
+                q = s @ R.T
+                az = np.arctan2(q[:, 1], q[:, 0])
         else:
             area = _occupied_area(az, el)
             res_az = res_el = float(np.sqrt(area / n_total * points_per_pixel))
     az_hi, az_lo = np.percentile(az, [99.99, 0.01])
     el_hi, el_lo = np.percentile(el, [99.99, 0.01])
-    W = int(np.ceil((az_hi - az_lo) / res_az)) + 1
-    H = int(np.ceil((el_hi - el_lo) / res_el)) + 1
+    W = int(np.ceil((az_hi - az_lo) / res_az - 1e-3)) + 1
+    H = int(np.ceil((el_hi - el_lo) / res_el - 1e-3)) + 1
     if W * H > max_pixels:
         k = np.sqrt(W * H / max_pixels)
         res_az, res_el = res_az * k, res_el * k
-        W = int(np.ceil((az_hi - az_lo) / res_az)) + 1
-        H = int(np.ceil((el_hi - el_lo) / res_el)) + 1
-    return VirtualImageModel("spherical", W, H, R, az0=float(az_hi + 0.5 * res_az), el0=float(el_hi + 0.5 * res_el),
+        W = int(np.ceil((az_hi - az_lo) / res_az - 1e-3)) + 1
+        H = int(np.ceil((el_hi - el_lo) / res_el - 1e-3)) + 1
+    # pixel centres on the outermost samples: the rings and columns of a spinning LiDAR then
+    # fall on pixel centres, not on the boundaries between rows (where rounding splits them)
+    return VirtualImageModel("spherical", W, H, R, az0=float(az_hi), el0=float(el_hi),
                              res_az=float(res_az), res_el=float(res_el))
 
 
@@ -579,6 +606,103 @@ def _refine_on_planes(pos: np.ndarray, uv: np.ndarray, cen: np.ndarray, weight: 
     return out, ok
 
 
+def _side_planes(ref: np.ndarray, uv: np.ndarray, toward: np.ndarray, cen: np.ndarray, weight: np.ndarray,
+                 depth: np.ndarray, half: tuple[int, int], rel_tol: float, min_tol: float,
+                 pixel_rad: tuple[float, float] = (1.0, 1.0), max_rms: float = 0.02, passes: int = 2
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plane of the surface on one side of an edge, fitted to the pixels behind it.
+
+    For every pixel ``uv`` (N,2) (reference depth ``depth`` there, 3D reference point
+    ``ref`` (N,3)), the window of half size ``half`` = (rows, columns) is restricted to
+    the half-plane *away* from the image direction ``toward`` (N,2, (dx, dy)): offsets
+    o with ``o . toward <= 0``, both measured in angle (``pixel_rad`` = the pixel's
+    horizontal and vertical size: one column and one ring of a spinning LiDAR differ).  Pixels whose depth is within ``max(min_tol, rel_tol * d)``
+    of the reference are fitted (weighted PCA of the foreground centres); a second pass
+    keeps only the pixels within the tolerance / 2 of the first plane.  Returns
+    ``(normal (N,3), point on the plane (N,3), ok (N,))`` - ``ok`` where the fit is a
+    plane: the window spans two directions (middle eigenvalue > 2 % of the largest) and
+    the smallest eigenvalue is below 1 % of the sum or ``max_rms`` (m) squared.
+    """
+    H, W = depth.shape
+    n = uv.shape[0]
+    hy, hx = half
+    d0 = depth[uv[:, 1], uv[:, 0]]
+    tx, ty = toward[:, 0] * pixel_rad[0] ** 2, toward[:, 1] * pixel_rad[1] ** 2
+    tol = np.maximum(min_tol, rel_tol * d0)
+    normal = np.zeros((n, 3))
+    point = ref.copy()
+    ok = np.ones(n, bool)
+    for it in range(passes):
+        sw = np.zeros(n)
+        s1 = np.zeros((n, 3))
+        s2 = np.zeros((n, 3, 3))
+        for dy in range(-hy, hy + 1):
+            for dx in range(-hx, hx + 1):
+                yy, xx = uv[:, 1] + dy, uv[:, 0] + dx
+                use = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W) & (dx * tx + dy * ty <= 0)
+                yy, xx = np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)
+                f = yy * W + xx
+                use &= np.abs(depth[yy, xx] - d0) <= tol
+                q = cen[f] - ref
+                if it > 0:
+                    use &= np.abs(np.einsum("ij,ij->i", cen[f] - point, normal)) <= 0.5 * tol
+                w = np.where(use, weight[f], 0.0)
+                sw += w
+                s1 += q * w[:, None]
+                s2 += np.einsum("ni,nj->nij", q, q) * w[:, None, None]
+        m = s1 / np.maximum(sw, 1e-12)[:, None]
+        C = s2 / np.maximum(sw, 1e-12)[:, None, None] - np.einsum("ni,nj->nij", m, m)
+        evals, evecs = np.linalg.eigh(C)
+        normal = evecs[:, :, 0]
+        point = ref + m
+        ok = (sw > 0) & (evals[:, 1] > 0.02 * np.maximum(evals[:, 2], 1e-18)) & \
+             (evals[:, 0] <= np.maximum(0.01 * evals.sum(1), max_rms ** 2))
+    return normal, point, ok
+
+
+def _place_in_gaps(pos: np.ndarray, b_e: np.ndarray, b_p: np.ndarray, uv_e: np.ndarray, uv_p: np.ndarray,
+                   cen: np.ndarray, weight: np.ndarray, depth: np.ndarray, half: tuple[int, int],
+                   rel_tol: float, min_tol: float, pixel_rad: tuple[float, float] = (1.0, 1.0),
+                   min_angle_deg: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    """Place edge points whose partner across the edge is a sampling gap away (e.g. the next
+    ring of a spinning LiDAR): the edge lies on one of the rays ``b(s) = b_e + s (b_p - b_e)``,
+    0 <= s <= 1, between the edge pixel's bearing ``b_e`` and its partner's ``b_p``.
+
+    The surface on each side is a plane fitted to the pixels behind it (:func:`_side_planes`).
+    Where the two planes differ by more than ``min_angle_deg`` and meet inside the gap (a
+    crease: the surfaces are continuous, only the sampling is sparse) the point is their
+    intersection along ``b(s)``; otherwise (an occluding contour, a texture edge) the edge
+    can lie anywhere in the gap and the point is the middle of the gap (``s = 1/2``) on
+    the plane of the edge pixel's side (for a depth edge the near side), or at the edge
+    pixel's range without a plane.  Returns the new positions and a mask of the points
+    placed on a crease.
+    """
+    n = pos.shape[0]
+    rng = np.linalg.norm(pos, axis=1)
+    toward = (uv_p - uv_e).astype(float)
+    nA, xA, okA = _side_planes(pos, uv_e, toward, cen, weight, depth, half, rel_tol, min_tol, pixel_rad)
+    ref_p = b_p * depth[uv_p[:, 1], uv_p[:, 0], None]
+    nB, xB, okB = _side_planes(ref_p, uv_p, -toward, cen, weight, depth, half, rel_tol, min_tol, pixel_rad)
+    cA = np.einsum("ij,ij->i", nA, xA)
+    cB = np.einsum("ij,ij->i", nB, xB)
+    db = b_p - b_e
+    # crease: (nA / cA - nB / cB) . b(s) = 0 with both planes in front of the sensor
+    with np.errstate(divide="ignore", invalid="ignore"):
+        wv = nA / cA[:, None] - nB / cB[:, None]
+        s = -np.einsum("ij,ij->i", wv, b_e) / np.einsum("ij,ij->i", wv, db)
+    cos_ab = np.abs(np.einsum("ij,ij->i", nA, nB))
+    crease = okA & okB & (cos_ab < np.cos(np.deg2rad(min_angle_deg))) & np.isfinite(s) & (s >= 0) & (s <= 1)
+    s = np.where(crease, s, 0.5)
+    bs = b_e + s[:, None] * db
+    bs /= np.linalg.norm(bs, axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = cA / np.einsum("ij,ij->i", nA, bs)
+    good = okA & np.isfinite(t) & (t > 0) & (np.abs(t - rng) <= np.maximum(min_tol, 2 * rel_tol * rng))
+    crease &= good
+    t = np.where(good, t, rng)
+    return bs * t[:, None], crease
+
+
 def _shift3(a: np.ndarray, dy: int, dx: int) -> np.ndarray:
     """``_shift`` for (H,W,3) arrays, zero outside."""
     return np.stack([_shift(a[..., k], dy, dx, 0.0) for k in range(a.shape[2])], -1)
@@ -629,6 +753,52 @@ def _edge_directions(uv: np.ndarray, pos: np.ndarray, etype: np.ndarray, shape: 
     return direction, linearity, cnt
 
 
+def _bridge_rows(uv: np.ndarray, pos: np.ndarray, etype: np.ndarray, direction: np.ndarray, shape: tuple[int, int],
+                 max_len: np.ndarray, spacing: float, half_cols: int, min_cos: float = 0.9
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Links between edge points of consecutive image rows that lie on one 3D edge line.
+
+    For a LiDAR whose rows are its rings, an edge that crosses the rings is sampled once
+    per ring; the points in between are interpolated along the straight 3D segment
+    joining the crossings of consecutive rings.  A point in row v is linked to the
+    same-type point in row v + 1 (within ``half_cols`` columns) nearest to it in 3D,
+    provided the segment is shorter than ``max_len`` (per point, m) and agrees with
+    both points' edge directions (``|cos| >= min_cos``).  Returns ``(i, j, fraction,
+    positions)`` of the inserted points: every ``spacing`` m strictly between ``pos[i]``
+    and ``pos[j]``.
+    """
+    H, W = shape
+    n = pos.shape[0]
+    idx_img = np.full((H + 1, W + 2 * half_cols), -1, np.int64)
+    idx_img[uv[:, 1], uv[:, 0] + half_cols] = np.arange(n)
+    best = np.full(n, -1, np.int64)
+    best_d = np.full(n, np.inf)
+    for dx in range(-half_cols, half_cols + 1):
+        j = idx_img[uv[:, 1] + 1, uv[:, 0] + half_cols + dx]
+        ok = j >= 0
+        jj = np.where(ok, j, 0)
+        q = pos[jj] - pos
+        d = np.linalg.norm(q, axis=1)
+        qn = q / np.maximum(d, 1e-12)[:, None]
+        ok &= (etype[jj] == etype) & (d <= max_len) & (d < best_d)
+        ok &= (np.abs(np.einsum("ij,ij->i", qn, direction)) >= min_cos)
+        ok &= (np.abs(np.einsum("ij,ij->i", qn, direction[jj])) >= min_cos)
+        best = np.where(ok, jj, best)
+        best_d = np.where(ok, d, best_d)
+    i = np.flatnonzero(best >= 0)
+    j = best[i]
+    k = np.floor(best_d[i] / spacing).astype(np.int64)          # insert k - 1 points (k >= 2)
+    k = np.where(k >= 2, k, 0)
+    ii = np.repeat(i, np.maximum(k - 1, 0))
+    jj = np.repeat(j, np.maximum(k - 1, 0))
+    kk = np.repeat(k, np.maximum(k - 1, 0)).astype(float)
+    start = np.repeat(np.cumsum(np.maximum(k - 1, 0)) - np.maximum(k - 1, 0), np.maximum(k - 1, 0))
+    step = (np.arange(ii.size) - start + 1).astype(float)
+    frac = step / np.maximum(kk, 1.0)
+    new = pos[ii] + frac[:, None] * (pos[jj] - pos[ii])
+    return ii, jj, frac, new
+
+
 def _thin(pos: np.ndarray, spacing: float) -> np.ndarray:
     """Indices of one point per voxel of ``spacing`` m: the one nearest the voxel centroid."""
     if pos.shape[0] == 0:
@@ -654,7 +824,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   depth_edge_ratio: float = 0.05, depth_canny: tuple[float, float] | None = None,
                   reflectivity_canny: tuple[float, float] = (20.0, 40.0),
                   depth_priority: bool = True, priority_window: int = 5,
-                  border_px: int = 2, min_neighbours: int = 3, gap_factor: float = 2.0,
+                  border_px: int = 2, min_neighbours: int = 3, gap_factor: float = 2.0, gap_rel_tol: float = 0.1,
                   crease_deg: float | None = None, crease_smooth: int = 2, crease_offset: int = 3,
                   neighbour_rel: float = 0.15, cluster_steps: int = 3, plane_half: int = 3,
                   plane_flatness: float = 0.01, boundary_band_px: float = 0.5,
@@ -662,6 +832,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   line_drop_outliers: bool = False, depth_edge_range: str = "cluster",
                   plane_max_rms_m: float | None = None, plane_same_side: bool = True,
                   plane_depth_edges: bool = True,
+                  bridge_rows: bool = True, bridge_max_gaps: float = 2.5,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
 
@@ -671,6 +842,9 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     defaults to the values a relative step of ``depth_edge_ratio`` produces;
     ``reflectivity_canny`` in 8-bit reflectivity Sobel units.  ``spacing_m`` the
     thinning voxel (default: the finer pixel side at the median edge range).
+    ``gap_rel_tol``
+    the relative depth window of the side planes in a sampling gap; ``bridge_rows`` /
+    ``bridge_max_gaps`` fill edges that cross the rows of a ring image (see the module doc).
     """
     import time
 
@@ -690,6 +864,8 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         raise EdgeError(f"depth_edge_ratio must be positive, got {depth_edge_ratio}")
     if depth_edge_range not in ("band", "cluster"):
         raise EdgeError(f"depth_edge_range must be 'band' or 'cluster', got {depth_edge_range!r}")
+    if bridge_max_gaps <= 0 or gap_rel_tol <= 0:
+        raise EdgeError(f"bridge_max_gaps and gap_rel_tol must be positive, got {bridge_max_gaps} and {gap_rel_tol}")
     if line_iterations < 0 or line_max_move_rel < 0:
         raise EdgeError(f"line_iterations and line_max_move_rel must be >= 0, got {line_iterations} "
                         f"and {line_max_move_rel}")
@@ -922,9 +1098,16 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     # edge lies somewhere in the gap, take its middle, at the edge pixel's range
     fine = float(min(model.resolution_rad))
     mid = p_ok & (gap > gap_factor * fine)
-    bm = b_e[mid] + b_p[mid]
-    pos[mid] = bm / np.linalg.norm(bm, axis=1, keepdims=True) * rng_e[mid, None]
-    localisation = 0.5 * np.where(mid, gap, fine) * rng_e
+    on_crease = np.zeros(pos.shape[0], bool)
+    if mid.any():
+        ra, re = model.resolution_rad
+        gh = (plane_half, int(np.ceil(plane_half * max(1.0, re / ra))))      # about square in angle
+        uv_p = np.stack([np.clip(px, 0, W - 1), np.clip(py, 0, H - 1)], 1).astype(np.int64)
+        pos[mid], on_crease[mid] = _place_in_gaps(pos[mid], b_e[mid], b_p[mid], uv[mid], uv_p[mid], cen, cnt,
+                                                  depth_flat.reshape(H, W), gh, gap_rel_tol, depth_tol_m,
+                                                  (ra, re))
+        rng_e = np.linalg.norm(pos, axis=1)
+    localisation = 0.5 * np.where(mid & ~on_crease, gap, fine) * rng_e
     etype = np.concatenate([np.full(ys_d.size + ys_c.size, DEPTH_EDGE, np.int8),
                             np.full(ys_r.size, REFLECTIVITY_EDGE, np.int8)])
     strength = np.concatenate([d_strength[ys_d, xs_d], c_strength[ys_c, xs_c] if ys_c.size else [],
@@ -962,6 +1145,25 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         spacing_m = float(min(model.resolution_rad) * np.median(rng_e)) if rng_e.size else 0.02
     if spacing_m <= 0:
         raise EdgeError(f"spacing_m must be positive, got {spacing_m}")
+    ra, re = model.resolution_rad
+    n_bridged = 0
+    if bridge_rows and re > gap_factor * ra and pos.shape[0]:
+        # rows are rings (a sampling gap apart): fill the edges that cross them
+        uv_k = uv[keep]
+        max_len = bridge_max_gaps * re * rng_e
+        hc = int(np.ceil(bridge_max_gaps * re / ra))
+        ii, jj, frac, new = _bridge_rows(uv_k, pos, etype, direction, (H, W), max_len, spacing_m, hc)
+        if ii.size:
+            seg = pos[jj] - pos[ii]
+            dnew = seg / np.maximum(np.linalg.norm(seg, axis=1), 1e-12)[:, None]
+            pos = np.concatenate([pos, new])
+            etype = np.concatenate([etype, etype[ii]])
+            direction = np.concatenate([direction, dnew])
+            strength = np.concatenate([strength, np.minimum(strength[ii], strength[jj])])
+            linearity = np.concatenate([linearity, np.minimum(linearity[ii], linearity[jj])])
+            localisation = np.concatenate([localisation, np.maximum(localisation[ii], localisation[jj])])
+            rng_e = np.linalg.norm(pos, axis=1)
+            n_bridged = int(ii.size)
     sel = _thin(pos, spacing_m)
     edges = EdgeCloud(pos[sel].astype(np.float64), etype[sel], direction[sel].astype(np.float64),
                       strength[sel].astype(np.float32), linearity[sel].astype(np.float32),
@@ -976,8 +1178,8 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   min_neighbours=min_neighbours, gap_factor=gap_factor, crease_deg=crease_deg,
                   crease_smooth=crease_smooth, crease_offset=crease_offset, line_iterations=line_iterations,
                   line_min_linearity=line_min_linearity, line_max_move_rel=line_max_move_rel,
-                  spacing_m=float(spacing_m),
-                  n_points=int(xyz.shape[0]))
+                  spacing_m=float(spacing_m), bridge_rows=bridge_rows, bridge_max_gaps=bridge_max_gaps,
+                  gap_rel_tol=gap_rel_tol, bridged_points=n_bridged, n_points=int(xyz.shape[0]))
     return EdgeResult(edges=edges, model=model, depth=depth_img, reflectivity=refl_img, observed=observed,
                       depth_edges=d_edges | c_edges, reflectivity_edges=r_edges, reflectivity_edges_raw=r_raw,
                       params=params, timings_s=tm)
