@@ -30,6 +30,7 @@ for queries, a ``reply_err`` carrying an ``evlcal.error/1`` document.
 
 from __future__ import annotations
 
+import bisect
 import fnmatch
 import logging
 import threading
@@ -91,6 +92,47 @@ def rig_key_exprs(rigs: str) -> list[str]:
     return out
 
 
+class _Arrivals:
+    """When data reached the service: per stream, the latest data time (ns) of each accepted
+    packet (a running maximum) with the wall time its subscriber callback received it.
+    :meth:`received_at` answers "when did both streams first reach data time t?" - the
+    receipt of a window's last needed packet, the start of the online latency."""
+
+    _KEEP = 200_000  # packets per stream (1 ms event packets: 200 s)
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.clear()
+
+    def clear(self) -> None:
+        with self._lock:
+            self._t = {"events": [], "lidar": []}
+            self._wall = {"events": [], "lidar": []}
+
+    def record(self, stream: str, t_ns: int, wall: float | None) -> None:
+        if wall is None:
+            return
+        with self._lock:
+            ts, ws = self._t[stream], self._wall[stream]
+            ts.append(max(int(t_ns), ts[-1]) if ts else int(t_ns))
+            ws.append(float(wall))
+            if len(ts) > 2 * self._KEEP:
+                del ts[:self._KEEP], ws[:self._KEEP]
+
+    def received_at(self, t_ns: int) -> float | None:
+        """Wall time (s) of the packet after which both streams had reached ``t_ns``; None
+        when a stream has not reached it (or its packets are no longer remembered)."""
+        out = None
+        with self._lock:
+            for stream in ("events", "lidar"):
+                ts = self._t[stream]
+                i = bisect.bisect_left(ts, int(t_ns))
+                if i >= len(ts):
+                    return None
+                out = max(out or 0.0, self._wall[stream][i])
+        return out
+
+
 class _Rig:
     """State of one rig: buffer, counters, ingest queue and thread."""
 
@@ -112,6 +154,8 @@ class _Rig:
         self.online_thread: threading.Thread | None = None
         self.online_busy = False
         self.estimates = 0
+        self.arrivals = _Arrivals()
+        self.latencies: deque = deque(maxlen=1000)  # service latency (s) of the last estimates
 
     def reset_counters(self) -> None:
         self.received = {"event_packets": 0, "scan_packets": 0, "camera_info": 0, "bytes": 0}
@@ -315,7 +359,7 @@ class ServiceNode:
                     break
                 rig.cond.wait(left)
             if not overflow:
-                rig.queue.append((stream, data))
+                rig.queue.append((stream, data, time.time()))
                 rig.queued += size
                 rig.cond.notify_all()
         if overflow:
@@ -329,12 +373,12 @@ class ServiceNode:
                     rig.cond.wait(0.5)
                 if self._stop.is_set():
                     return
-                stream, data = rig.queue.popleft()
+                stream, data, t_recv = rig.queue.popleft()
                 rig.queued -= len(data)
                 rig.busy = True
                 rig.cond.notify_all()  # room for a waiting subscriber callback
             try:
-                self._ingest(rig, stream, data)
+                self._ingest(rig, stream, data, t_recv)
             except EvlcalError as exc:
                 rig.reject(getattr(exc, "reason", type(exc).__name__), str(exc))
             except Exception as exc:  # a bug, not bad input: keep serving
@@ -344,7 +388,7 @@ class ServiceNode:
                 rig.busy = False
                 rig.fresh.set()
 
-    def _ingest(self, rig: _Rig, stream: str, data: bytes) -> None:
+    def _ingest(self, rig: _Rig, stream: str, data: bytes, t_recv: float | None = None) -> None:
         with rig.lock:
             rig.received["bytes"] += len(data)
         if stream == "camera_info":
@@ -366,10 +410,14 @@ class ServiceNode:
             if not isinstance(pkt, wire.EventPacket):
                 raise Rejected("wrong_kind", f"a scan packet (kind 2) arrived on {self.key(rig.name, 'events')}")
             rig.buffer.add_events(pkt.events, pkt.header.seq)
+            if len(pkt.events):
+                rig.arrivals.record("events", int(pkt.events.t[-1]), t_recv)
         else:
             if not isinstance(pkt, wire.ScanPacket):
                 raise Rejected("wrong_kind", f"an event packet (kind 1) arrived on {self.key(rig.name, 'lidar')}")
             rig.buffer.add_scan(pkt.points, pkt.stamp, pkt.header.seq)
+            if len(pkt.points):
+                rig.arrivals.record("lidar", int(pkt.points.t.max()), t_recv)
 
     def wait_idle(self, rig: str, timeout: float = 10.0) -> bool:
         """Block until the rig's ingest queue is empty and nothing is being ingested (what zenoh
@@ -440,6 +488,8 @@ class ServiceNode:
             rig.queued = 0
         before = rig.buffer.summary()
         rig.buffer.clear()
+        rig.arrivals.clear()
+        rig.latencies.clear()
         rig.online_reset = True  # the online thread starts a new estimator
         rig.fresh.set()
         with rig.lock:
@@ -568,9 +618,18 @@ class ServiceNode:
     _ONLINE_IDLE_S = 0.02  # at most this often a snapshot is taken while data keeps arriving
 
     def _online_loop(self, rig: _Rig) -> None:
-        """Per-rig worker: on fresh data, step the online estimator on a snapshot, publish."""
-        from .online import OnlineEstimator
+        """Per-rig worker: on fresh data, step the online estimator on a snapshot, publish.
 
+        Each document's ``latency_s`` becomes the service latency: wall time from the receipt
+        (subscriber callback) of the window's last needed packet - the one after which both
+        streams had reached the document's ``t_ns`` - to its publication; ``received_unix_s``
+        is that receipt time."""
+        from .online import OnlineEstimator, preload
+
+        try:
+            preload()  # ~1 s of imports, before the first window rather than in it
+        except Exception as exc:  # an optional backend missing: the estimator says so later
+            log.info("rig %s: online preload: %s", rig.name, exc)
         while not self._stop.is_set():
             if not rig.fresh.wait(0.5):
                 continue
@@ -600,9 +659,16 @@ class ServiceNode:
                 if self._stop.is_set() or rig.online_reset:
                     break
                 doc["rig"] = rig.name
+                received = rig.arrivals.received_at(int(doc["t_ns"]))
+                now = time.time()
+                doc["received_unix_s"] = received
+                if received is not None:
+                    doc["latency_s"] = max(0.0, now - received)
+                doc["published_unix_s"] = now
                 try:
                     self.publish_estimate(rig.name, doc)
                     rig.estimates += 1
+                    rig.latencies.append(doc["latency_s"])
                 except Exception as exc:  # session closing
                     log.info("rig %s: estimate not published (%s)", rig.name, exc)
             rig.online_busy = False
@@ -614,9 +680,13 @@ class ServiceNode:
             return None
         if est is None:
             return {"stage": "waiting_data", "windows_integrated": 0, "windows_skipped": 0,
-                    "published": rig.estimates, "busy": rig.online_busy or rig.fresh.is_set(), "error": ""}
+                    "published": rig.estimates, "busy": rig.online_busy or rig.fresh.is_set(), "error": "",
+                    "latency_s": None}
+        lat = sorted(rig.latencies)
         return {"stage": est.stage, "windows_integrated": est.integrated, "windows_skipped": est.skipped,
-                "published": rig.estimates, "busy": rig.online_busy or rig.fresh.is_set(), "error": est.error[:500]}
+                "published": rig.estimates, "busy": rig.online_busy or rig.fresh.is_set(), "error": est.error[:500],
+                "latency_s": ({"last": rig.latencies[-1], "median": lat[len(lat) // 2],
+                               "max": lat[-1], "n": len(lat)} if lat else None)}
 
     def publish_estimate(self, rig: str, doc: dict) -> None:
         """Publish an ``evlcal.estimate/1`` document on ``<ns>/<rig>/estimate`` (for the online engine)."""

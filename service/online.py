@@ -2,31 +2,41 @@
 
     est = OnlineEstimator(params)
     for doc in est.step(buffer.snapshot()):   # call again whenever more data is buffered
-        publish(doc)                          # evlcal.estimate/1, one per integrated window
+        publish(doc)                          # evlcal.estimate/1
 
 Stages (the batch calibrator's, :mod:`evlcal.service.calibrator`, run incrementally):
 
 1. once the static stage is seen (``static_stage.find_static_interval`` succeeds and at
    least ``motion_lead_s`` of data follows it): the static cloud, edge cloud, registration
    map and the event-window duration, ONCE;
-2. each new window (complete when its event window and the LiDAR half window around its
-   centre are buffered, plus one window spacing so the rotation track is supported on both
-   sides of the scan): contrast maximisation (chained from the previous omega), the
-   rotation track grown, the scan deskewed and registered by GICP (chained from the
-   previous window's pose);
-3. warm-up: after ``warmup_windows`` localised windows that turned about two axes
-   (``min_axis_spread_deg``), the hand-eye rotation and the
-   rotation pivot (translation) from the motion, the warm-up windows re-localised with it;
-   the :class:`~evlcal.factors.graph.IncrementalCalibrationGraph` starts at that extrinsic;
-4. every window: associated with the current estimate and added (point-to-edge, GICP pose
-   prior, hand-eye, between factors), the last ``reassociate_windows`` windows
-   re-associated with ``replace_association`` (the gate shrinks along ``gates_px`` as
-   windows accumulate), and one document published.
+2. the rotation track: contrast maximisation on EVERY window (50 ms spacing) whose events
+   and the LiDAR half window around its centre are buffered, on a time-uniform subsample of
+   at most ``track_events`` events (~30 k: the angular velocity as accurate as from all
+   ~60 k, 2-3x cheaper), chained from the previous omega; the deskew needs the track dense;
+3. per step, only the NEWEST ``max_backlog`` complete windows (default 1) are localised and
+   integrated; the windows in between keep their track sample only and are counted as left
+   out (``windows_skipped``).  So every published estimate is about the freshest data, and
+   the cost of a step no longer grows with how far behind the worker is.  A localised
+   window's scan is deskewed along the track and registered by GICP, started from the last
+   localised pose times the track's rotation since then (the track is dense, so gaps between
+   localised windows do not matter);
+4. warm-up: after ``warmup_windows`` localised windows that turned about two axes
+   (``min_axis_spread_deg``), the hand-eye rotation and the rotation pivot (translation)
+   from the motion; the warm-up windows are re-localised with it in that step (no document),
+   and in the NEXT step the :class:`~evlcal.factors.graph.IncrementalCalibrationGraph`
+   starts at that extrinsic with all of them plus the newest window added at once (one
+   document), so no step does the whole warm-up;
+5. each later step: the newest window associated with the current estimate and added
+   (point-to-edge, GICP pose prior, hand-eye, between factors), the last
+   ``reassociate_windows`` windows re-associated with ``replace_association`` (the gate
+   shrinks along ``gates_px`` as windows accumulate), one document published.
 
 Frames and units as the calibrator: ``X = T_lidar_camera``, ``L_k = T_lidar0_lidark``,
 ``R_k = R_cam0_camk``, int64 ns, rad inside, covariance [rot(3) rad, trans(3) m], right
-perturbation.  ``latency_s`` in a document is wall time from the :meth:`OnlineEstimator.step`
-call whose snapshot first held the window complete to the document being ready.
+perturbation.  ``compute_s`` in a document is wall time from the start of the
+:meth:`OnlineEstimator.step` that published it to the document being ready; ``latency_s``
+is the same here, and the service (``node.py``) replaces it by the wall time from the
+receipt of the window's last needed packet to publication (``docs/service.md``).
 """
 
 from __future__ import annotations
@@ -42,10 +52,41 @@ from .estimation import (WindowState, associate_windows, json_safe, omega_inform
 from .errors import CalibrationError, EvlcalError
 from .recording import Recording
 
-__all__ = ["ESTIMATE_SCHEMA", "OnlineParams", "OnlineEstimator"]
+__all__ = ["ESTIMATE_SCHEMA", "OnlineParams", "OnlineEstimator", "preload"]
 
 ESTIMATE_SCHEMA = "evlcal.estimate/1"
 _HALF_NS = 50_000_000  # LiDAR half window around a window centre (as the batch calibrator)
+_SKIP, _TRACK, _SUPPORT, _TARGET = 0, 1, 2, 3  # roles of a new window (OnlineEstimator._roles)
+
+
+def preload() -> None:
+    """Import the heavy modules of the estimator (gtsam, open3d, small_gicp, OpenCV): ~1 s the
+    first time, which would otherwise fall into the first steps."""
+    import importlib
+
+    for name in ("gtsam", "evlcal.factors.graph", "evlcal.service.cmax", "evlcal.service.edges",
+                 "evlcal.service.registration", "evlcal.service.static_stage", "open3d", "small_gicp"):
+        try:
+            importlib.import_module(name)
+        except ImportError:  # an optional backend
+            pass
+
+
+def _conjugate(X: np.ndarray, R_c: np.ndarray) -> np.ndarray:
+    """LiDAR motion of a camera rotation about the camera centre: ``X [R_c 0; 0 1] X^-1``."""
+    T = np.eye(4)
+    T[:3, :3] = R_c
+    return X @ T @ np.linalg.inv(X)
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """SO(3) log (rad) of a 3x3 rotation."""
+    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    th = float(np.arccos(c))
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if th < 1e-9:
+        return 0.5 * v
+    return th / (2.0 * np.sin(th)) * v
 
 
 @dataclass
@@ -57,29 +98,51 @@ class OnlineParams:
     a window counts for the hand-eye rotation when the camera turned this far since the
     static stage; ``min_axis_spread_deg``: the hand-eye rotation waits until the turned windows'
     rotation vectors span a second axis by this much (second singular value, deg), or
-    until ``3 * warmup_windows`` windows are localised; ``reassociate_windows``: recent windows re-associated after each new one;
-    ``ok_windows``: windows integrated before the status may be "ok"; after that it is
-    "ill_conditioned" when the graph's observability report says so.
+    until ``3 * warmup_windows`` windows are localised; ``reassociate_windows``: recent windows
+    re-associated after each new one; ``ok_windows``: windows integrated before the status may
+    be "ok"; after that it is "ill_conditioned" when the graph's observability report says so.
+    ``max_backlog``: complete windows localised per step, newest first (the others are left
+    out and counted; None: all of them, in order - the worker then falls behind on a slow
+    machine); ``track_quick``: the track's windows (those only sampled for the rotation track)
+    by the quick contrast maximisation (BFGS on a subsample of ``track_events`` events at full
+    resolution, no curvature); ``window_events``: at most this many events (time-uniform
+    stride, ``CmaxConfig.max_events``) for the full solve of the windows localised and their
+    predecessor; ``max_track_windows``: contrast maximisations per step at most once
+    integrating (the oldest new windows thinned evenly, the newest kept);
+    ``registration``: :class:`~evlcal.service.registration.RegistrationConfig` fields.
     """
 
     init: list | None = None
     window_spacing_ns: int = 50_000_000
     window_duration_ns: int | None = None
     motion_lead_s: float = 0.3
-    warmup_windows: int = 6
+    warmup_windows: int = 4
     min_rotated_deg: float = 2.0
     min_axis_spread_deg: float = 6.0  # rotation about a second axis before the hand-eye rotation
-    reassociate_windows: int = 6
+    reassociate_windows: int = 3
     gates_px: tuple = (12.0, 6.0, 4.0, 3.0)
-    gate_every: int = 2  # windows integrated per gate step
-    ok_windows: int = 10
+    gate_every: int = 1  # windows integrated per gate step
+    ok_windows: int = 6
     sigma_px: float = 1.0
     hand_eye_sigma_rad: float = 2e-3
     association_m: int = 10
-    extra_updates: int = 3
+    extra_updates: int = 2
     retry_static_ns: int = 200_000_000  # data time between attempts at the static stage
-    max_backlog: int | None = 2  # windows waiting for GICP + graph; older ones are left out (None: keep all)
+    max_backlog: int | None = 1
+    track_quick: bool = True
+    window_quick: bool = True  # the localised windows and their support quick as well (edges from its image)
+    track_events: int = 16_000
+    window_events: int = 50_000
+    warmup_backlog: int | None = 3  # the same during the warm-up (no document is published then)
+    warmup_stride: int = 3  # windows between those localised in one warm-up step
+    warmup_quick: bool = False  # during the warm-up every window's CMax in full (the rotation since the static stage)
+    warmup_pairs: str = "absolute"  # hand-eye pairs: "absolute" (since the static stage) or "relative" (consecutive)
+    pair_max_s: float = 0.6  # hand-eye rotation pairs: consecutive localised windows at most this far apart
+    max_track_windows: int | None = 16  # CMax solves per step at most (older new windows thinned)
+    max_between_dt_s: float = 0.075  # graph rotation-between factors only for adjacent windows
+    track_keep_s: float = 2.0  # once integrating, the track keeps this much history (bounded cost)
     wait_track_support: bool = False  # localise a window only once CMax covers its LiDAR half window
+    registration: dict = field(default_factory=dict)
     calib: CalibrateParams = field(default_factory=CalibrateParams)  # omega noise model
 
 
@@ -88,7 +151,8 @@ class OnlineEstimator:
 
     Not thread-safe: one worker thread calls :meth:`step`.  ``stage`` is "waiting_static",
     "warming_up" or "integrating"; ``error`` the last problem (a string) when a step could not
-    proceed (the estimator keeps its state and retries with more data).
+    proceed (the estimator keeps its state and retries with more data).  ``skipped``: complete
+    windows left out (track sample only); ``timings``: seconds of the last step per part.
     """
 
     def __init__(self, params: OnlineParams | dict | None = None):
@@ -103,16 +167,21 @@ class OnlineEstimator:
         self.static = self.edges = self.smap = self.occ = None
         self.m0 = None
         self.duration_ns = None
-        self.motions: list = []  # converged CMax results, in time order
+        self.motions: list = []  # converged CMax results (the track's samples), in time order
         self.track = None
         self._next_tk = None  # centre of the next window to run CMax on
         self._omega = None
         self.states: list[WindowState] = []  # localised windows (graph candidates)
-        self._pending: list = []  # CMax results not yet localised (waiting for track support)
+        self._pending: list = []  # CMax results of windows to localise
+        self._warm_ready = False  # hand-eye rotation found, warm-up windows re-localised
         self.graph = None
         self.integrated = 0
+        self._gate_step = 0  # windows integrated, for the gate schedule
         self.skipped = 0
+        self.steps = 0
         self._tried_at = None
+        self._last_R = None  # (t_k, R_cam0_camk) of the last localised window (absolute rotation chain)
+        self.timings: dict = {}
         self.diag: dict = {}
 
     # ------------------------------------------------------------------ stage 1
@@ -133,8 +202,12 @@ class OnlineEstimator:
         edges = se.result.edges
         if len(edges) < 50:
             raise CalibrationError(f"only {len(edges)} edge points in the static cloud; the scene has too few edges")
+        try:
+            cfg = RegistrationConfig(**dict(self.p.registration))
+        except TypeError as exc:
+            raise CalibrationError(f"online parameter 'registration' = {self.p.registration!r}: {exc}") from None
         self.static, self.edges = se, edges
-        self.smap = StaticMap(se.cloud.xyz, RegistrationConfig())
+        self.smap = StaticMap(se.cloud.xyz, cfg)
         self.occ = map_points(self.smap)
         self.m0 = int(se.interval.t1_ns)
         if self.p.window_duration_ns:
@@ -149,56 +222,136 @@ class OnlineEstimator:
         return True
 
     # ------------------------------------------------------------------ stage 2
-    def _cmax_new(self, rec: Recording, end_ns: int) -> None:
-        """CMax on every window whose events and LiDAR half window are buffered."""
-        from .cmax import ContrastMaximizer
+    def _solvers(self, camera):
+        from .cmax import CmaxConfig, ContrastMaximizer
 
-        if not hasattr(self, "_cm"):
-            self._cm = ContrastMaximizer(rec.camera)
+        if not hasattr(self, "_cm_track"):
+            self._cm_window = ContrastMaximizer(camera, CmaxConfig(max_events=int(self.p.window_events)))
+            self._cm_track = (ContrastMaximizer(camera, CmaxConfig(coarse_events=int(self.p.track_events),
+                                                                   subsample_scale=1))
+                              if self.p.track_quick else self._cm_window)
+        return self._cm_track, self._cm_window
+
+    def _cmax_new(self, rec: Recording, end_ns: int) -> None:
+        """CMax on every window whose events and LiDAR half window are buffered; the newest
+        (``max_backlog``, or ``warmup_backlog`` while warming up) become pending (to be
+        localised), the others are left out.  Those and the window just before them (the
+        deskew's support) are solved in full, the others quickly (the track only)."""
         half = self.duration_ns // 2
         need = max(half, _HALF_NS)
-        while self._next_tk + need <= end_ns:
+        n_new = max(0, (int(end_ns) - need - int(self._next_tk)) // int(self.p.window_spacing_ns) + 1)
+        if n_new == 0:
+            return
+        track, window = self._solvers(rec.camera)
+        role = self._roles(n_new)
+        for i in range(n_new):
             t_k = int(self._next_tk)
             t0, t1 = t_k - half, t_k - half + self.duration_ns
             self._next_tk += self.p.window_spacing_ns
+            target = role[i] == _TARGET
+            if role[i] == _SKIP:  # behind the data: a thinner track here (a gap the deskew term knows)
+                self.skipped += 1
+                continue
             ev = rec.events(t0, t1)
             if len(ev) < 100:
                 self._omega = None
+                self.skipped += 1
                 continue
-            res = self._cm.solve(ev, t_k, self._omega, t0=t0, t1=t1, with_edges=True)
+            guess = self._omega
+            if guess is not None and len(self.motions) >= 2:  # extrapolate (hand-held motion is smooth)
+                a, b = self.motions[-2], self.motions[-1]
+                dt = (b.t_k - a.t_k) * 1e-9
+                if 0 < dt <= 0.25 and b.t_k == t_k - self.p.window_spacing_ns:
+                    guess = b.omega + (b.omega - a.omega) * ((t_k - b.t_k) * 1e-9 / dt)
+            warm_full = not self._integrating() and not self.p.warmup_quick
+            if (role[i] == _TRACK or self.p.window_quick) and not warm_full:
+                solver, quick = track, bool(self.p.track_quick)
+            else:
+                solver, quick = window, False
+            res = solver.solve(ev, t_k, guess, t0=t0, t1=t1, with_edges=target, quick=quick)
+            if not res.optimised and guess is not None:  # a failed warm start: once from the coarse grid
+                res = solver.solve(ev, t_k, None, t0=t0, t1=t1, with_edges=target, quick=quick)
+            if target and res.edges is None and res.converged:  # a quick solve stops before the image
+                res.edges = window.edge_pixels(window.images(ev, t_k, res.omega)[1])
             if res.converged and np.all(np.isfinite(res.omega)):
                 self._omega = res.omega
                 self.motions.append(res)
-                self._pending.append(res)
+                if target:
+                    self._pending.append(res)
+                else:
+                    self.skipped += 1
             else:
                 self._omega = None
+                self.skipped += 1
+
+    def _integrating(self) -> bool:
+        """Integrating, or about to (the warm-up's hand-eye step is done): windows are then
+        chosen and solved as when integrating."""
+        return self.stage == "integrating" or self._warm_ready
+
+    def _roles(self, n_new: int) -> np.ndarray:
+        """Role of each of ``n_new`` new windows (oldest first): _TARGET (to localise: the newest
+        ``max_backlog`` once integrating; while warming up ``warmup_backlog`` spread
+        ``warmup_stride`` windows apart, for rotation about more axes), _SUPPORT (just before
+        a target: solved in full for the deskew), _TRACK (quick, the rotation track only) or
+        _SKIP (once integrating, beyond ``max_track_windows`` solves in a step: the oldest
+        thinned evenly, so a step's cost stays bounded)."""
+        role = np.full(n_new, _TRACK, np.int8)
+        if self._integrating():
+            backlog, stride = self.p.max_backlog, 1
+        else:
+            backlog, stride = self.p.warmup_backlog, max(1, int(self.p.warmup_stride))
+        if backlog is None:
+            role[:] = _TARGET
+            return role
+        tg = np.arange(n_new - 1, -1, -stride)[:max(1, int(backlog))]
+        role[tg] = _TARGET
+        sup = tg - 1
+        sup = sup[(sup >= 0)]
+        role[sup[role[sup] != _TARGET]] = _SUPPORT
+        cap = self.p.max_track_windows
+        if self._integrating() and cap is not None:
+            older = np.nonzero(role == _TRACK)[0]
+            room = int(cap) - int(np.count_nonzero(role != _TRACK))
+            if older.size > max(room, 0):
+                role[older] = _SKIP
+                if room > 0:
+                    role[older[np.unique(np.round(np.linspace(0, older.size - 1, room)).astype(int))]] = _TRACK
+        return role
 
     def _grow_track(self) -> None:
         from .registration import RotationTrack
 
+        if self.stage == "integrating" and self._last_R is not None and self.p.track_keep_s:
+            # bounded history: the oldest time still needed is the last localised window
+            t_keep = min(int(self._last_R[0]), int(self.motions[-1].t_k)) - int(self.p.track_keep_s * 1e9)
+            i = next((j for j, m in enumerate(self.motions) if m.t_k >= t_keep), len(self.motions) - 1)
+            del self.motions[:i]
         times = np.array([m.t_k for m in self.motions], np.int64)
         self.track = RotationTrack(times, np.array([m.omega for m in self.motions]))
 
+    def _R_cam(self, t_k: int) -> np.ndarray:
+        """R_cam0_camk: along the track from the static stage's end, or chained from the last
+        localised window once the track's history is trimmed."""
+        if self._last_R is None:
+            return self.track.relative(self.m0, np.array([t_k]))[0]
+        t_prev, R_prev = self._last_R
+        return R_prev @ self.track.relative(int(t_prev), np.array([t_k]))[0]
+
     def _localise_pending(self, rec: Recording, final: bool) -> list[WindowState]:
-        """Localise the pending windows that the track supports past their LiDAR half window."""
-        from .registration import _conjugate, localise_window
+        """Localise the pending windows (the track supports them past their LiDAR half window
+        when ``wait_track_support``)."""
+        from .registration import localise_window
 
         out = []
         last_t = int(self.motions[-1].t_k) if self.motions else None
-        # behind the data: only the newest windows go to the graph (CMax still ran on every
-        # window - the rotation track stays dense, so the GICP chaining is unaffected); never
-        # during the warm-up, which needs the windows since the static stage
-        if self.p.max_backlog is not None and self.stage == "integrating" and len(self._pending) > self.p.max_backlog:
-            n = len(self._pending) - int(self.p.max_backlog)
-            del self._pending[:n]
-            self.skipped += n
         while self._pending:
             mo = self._pending[0]
             if self.p.wait_track_support and not final and (last_t is None or last_t < mo.t_k + _HALF_NS):
                 break
             self._pending.pop(0)
             t_k = int(mo.t_k)
-            R = self.track.relative(self.m0, np.array([t_k]))[0]
+            R = self._R_cam(t_k)
             prev = next((s for s in reversed(self.states) if s.pose is not None and s.pose.ok), None)
             if prev is None:
                 init = _conjugate(self.X, R)
@@ -209,27 +362,42 @@ class OnlineEstimator:
             st.pose, st.L = pose, pose.T_lidar0_lidark.copy()
             st.edge_positions = self.edges.positions
             self.states.append(st)
+            self._last_R = (t_k, R)
             out.append(st)
         return out
 
-    # ------------------------------------------------------------------ stage 3
-    def _warm_up(self, rec: Recording) -> bool:
-        from evlcal.factors.graph import GraphOptions, IncrementalCalibrationGraph
+    # ------------------------------------------------------------------ stage 4
+    def _hand_eye(self, rec: Recording) -> bool:
+        """Hand-eye rotation + pivot from the localised warm-up windows, which are then
+        re-localised with it.  True when done (the graph starts in the next step)."""
         from evlcal.factors.rotation import hand_eye_rotation
-        from .registration import localise_windows
+        from .registration import localise_window
 
         ok = [s for s in self.states if s.pose.ok]
         if len(ok) < self.p.warmup_windows:
+            self.error = f"warming up: {len(ok)} of {self.p.warmup_windows} windows localised"
             return False
-        turned = [s for s in ok if rotation_angle_deg(s.R_cam) > self.p.min_rotated_deg]
-        if len(turned) < 3:
-            self.error = f"warming up: only {len(turned)} windows turned > {self.p.min_rotated_deg} deg"
+        # rotation pairs: consecutive localised windows at most pair_max_s apart, the camera's
+        # rotation between them along the track (locally: the track's drift since the static
+        # stage does not enter), the LiDAR's from the two GICP poses
+        RL, RC = [], []
+        if self.p.warmup_pairs == "absolute":
+            for a in ok:
+                if rotation_angle_deg(a.R_cam) > self.p.min_rotated_deg:
+                    RL.append(a.L[:3, :3])
+                    RC.append(a.R_cam)
+        for a, b in zip(ok, ok[1:]):
+            if self.p.warmup_pairs == "relative" and 0 < (b.t_k - a.t_k) * 1e-9 <= self.p.pair_max_s:
+                Rc = self.track.relative(int(a.t_k), np.array([int(b.t_k)]))[0]
+                if rotation_angle_deg(Rc) > self.p.min_rotated_deg:
+                    RL.append(a.L[:3, :3].T @ b.L[:3, :3])
+                    RC.append(Rc)
+        if len(RC) < 3:
+            self.error = f"warming up: only {len(RC)} window pairs turned > {self.p.min_rotated_deg} deg"
             return False
         # the hand-eye rotation needs rotations about two axes at least: the second singular
         # value of the stacked camera rotation vectors (rad) measures the second axis
-        from .registration import _so3_log
-
-        sv = np.linalg.svd(np.array([_so3_log(s.R_cam) for s in turned]), compute_uv=False)
+        sv = np.linalg.svd(np.array([_rotvec(r) for r in RC]), compute_uv=False)
         spread = float(np.degrees(sv[1])) if sv.size > 1 else 0.0
         self.diag["warmup_axis_spread_deg"] = spread
         if spread < self.p.min_axis_spread_deg and len(ok) < 3 * self.p.warmup_windows:
@@ -238,61 +406,113 @@ class OnlineEstimator:
             return False
         X = self.X0.copy()
         try:
-            X[:3, :3] = hand_eye_rotation(np.array([s.L[:3, :3] for s in turned]), np.array([s.R_cam for s in turned]))
+            X[:3, :3] = hand_eye_rotation(np.array(RL), np.array(RC))
         except (EvlcalError, ValueError) as exc:
             self.error = f"warming up: hand-eye rotation not determined yet ({exc})"
             return False
-        self.diag["motion_rotation"] = {"pairs": len(turned), "moved_deg": rotation_angle_deg(self.X0[:3, :3].T @ X[:3, :3])}
-        poses = localise_windows(rec, self.smap, [s.t_k for s in self.states], _HALF_NS, self.track, X,
-                                 t_static_end=self.m0)
-        for s, pose in zip(self.states, poses):
+        self.diag["motion_rotation"] = {"pairs": len(RC), "moved_deg": rotation_angle_deg(self.X0[:3, :3].T @ X[:3, :3])}
+        # re-localise (deskew with the new extrinsic), each started from its current pose
+        for s in self.states:
+            init = s.L if s.pose.ok else _conjugate(X, s.R_cam)
+            pose = localise_window(rec, self.smap, s.t_k, _HALF_NS, self.track, X, init)
             s.pose, s.L = pose, pose.T_lidar0_lidark.copy()
         c = pivot_from_motion(self.states)
         if c is not None and self.p.init is None:
             X[:3, 3] = c
             self.diag["motion_translation"] = {"pivot_lidar_m": c.tolist()}
         self.X = X
-        opts = GraphOptions(sigma_px=self.p.sigma_px, hand_eye_sigma_rad=self.p.hand_eye_sigma_rad)
-        self.graph = IncrementalCalibrationGraph(self.cam.K, X, opts, extra_updates=self.p.extra_updates)
-        self.stage = "integrating"
+        self._warm_ready = True
+        self.error = ""
         return True
 
-    # ------------------------------------------------------------------ stage 4
+    def _start_graph(self) -> None:
+        from evlcal.factors.graph import GraphOptions, IncrementalCalibrationGraph
+
+        # the between factor's measurement is a two-omega trapezoid, wrong over a gap of left-out
+        # windows: only between adjacent windows
+        opts = GraphOptions(sigma_px=self.p.sigma_px, hand_eye_sigma_rad=self.p.hand_eye_sigma_rad,
+                            max_between_dt_s=self.p.max_between_dt_s)
+        self.graph = IncrementalCalibrationGraph(self.cam.K, self.X, opts, extra_updates=self.p.extra_updates)
+        self.stage = "integrating"
+
+    # ------------------------------------------------------------------ stage 5
     def _gate(self) -> float:
         g = self.p.gates_px
-        return float(g[min(self.integrated // max(1, self.p.gate_every), len(g) - 1)])
+        return float(g[min(self._gate_step // max(1, self.p.gate_every), len(g) - 1)])
 
-    def _associate(self, states: list) -> dict:
-        return associate_windows(states, self.edges, self.occ, self.cam.K, self.cam, self.X, self._gate(),
-                              self.p.association_m, use_holdout=False)
+    def _associate(self, states: list, gate: float | None = None) -> dict:
+        return associate_windows(states, self.edges, self.occ, self.cam.K, self.cam, self.X,
+                                 self._gate() if gate is None else float(gate), self.p.association_m,
+                                 use_holdout=False)
 
-    def _integrate(self, s: WindowState) -> bool:
-        """Add window ``s`` to the graph, re-associate the recent windows, update the estimate."""
+    def _add(self, s: WindowState, gate: float | None = None) -> bool:
+        """Associate window ``s`` at the current estimate and add it to the graph (no extra
+        relinearisation)."""
         from evlcal.factors.graph import Window
 
         if not s.pose.ok:
             return False
-        a = self._associate([s]).get(s.k)
+        a = self._associate([s], gate).get(s.k)
         if a is None or len(a) < 10:
             pts, c, n = np.empty((0, 3)), np.empty((0, 2)), np.empty((0, 2))
         else:
             pts, c, n = s.edge_positions[a.index], a.c, a.n
-        self.graph.add_window(Window(index=s.k, t_ns=s.t_k, points=pts, centroids=c, normals=n, lidar_pose=s.L,
-                                     lidar_information=s.pose.information, omega=s.motion.omega,
-                                     omega_information=omega_information(s.motion, self.p.calib.omega_abs_sigma, self.p.calib.omega_rel_sigma),
-                                     camera_rotation=s.R_cam))
+        # the camera rotation (R_k, hand-eye and between factors) only next to the previous
+        # window: across left-out windows nothing measures R_k, the hand-eye factor would be inert
+        prev_t = self.graph._last_t if self.graph.windows else None
+        adjacent = prev_t is not None and 0 < (s.t_k - prev_t) * 1e-9 <= self.p.max_between_dt_s
+        rot = {}
+        if (adjacent or self.p.max_backlog is None) and np.all(np.isfinite(s.motion.curvature)):
+            rot = dict(omega=s.motion.omega, camera_rotation=s.R_cam,
+                       omega_information=omega_information(s.motion, self.p.calib.omega_abs_sigma,
+                                                           self.p.calib.omega_rel_sigma))
+        extra, self.graph.extra_updates = self.graph.extra_updates, 0
+        try:
+            self.graph.add_window(Window(index=s.k, t_ns=s.t_k, points=pts, centroids=c, normals=n, lidar_pose=s.L,
+                                         lidar_information=s.pose.information, **rot))
+        finally:
+            self.graph.extra_updates = extra
         self.integrated += 1
+        self._gate_step += 1
         self.X = self.graph.estimate()
-        recent = [w for w in self.states if w.k in self.graph.windows and w.k != s.k][-self.p.reassociate_windows:]
+        return True
+
+    def _integrate(self, new: list) -> bool:
+        """Add the windows ``new`` (in time order), re-associate the recent ones, update."""
+        added = [s for s in new if self._add(s)]
+        if not added:
+            return False
+        recent = [w for w in self.states if w.k in self.graph.windows][-self.p.reassociate_windows:]
         assoc = self._associate(recent)
         extra, self.graph.extra_updates = self.graph.extra_updates, 0  # relinearise once after all swaps
         try:
             self._reassociate(recent, assoc)
         finally:
             self.graph.extra_updates = extra
-        if recent:
-            self.graph.update(extra)
+        self.graph.update(max(1, extra))
         self.X = self.graph.estimate()
+        return True
+
+    def _integrate_warmup(self, states: list) -> bool:
+        """The warm-up windows at once: added with associations at the widest gate, then
+        re-associated at each narrower gate of ``gates_px`` in turn (the batch calibrator's
+        outer loop on a few windows), one relinearisation per gate."""
+        gates = [float(g) for g in self.p.gates_px]
+        extra = self.graph.extra_updates
+        added = [s for s in states if self._add(s, gates[0])]
+        if not added:
+            return False
+        self.graph.update(max(1, extra))
+        self.X = self.graph.estimate()
+        self.graph.extra_updates = 0
+        try:
+            for g in gates[1:]:
+                self._reassociate(added, self._associate(added, g))
+                self.graph.update(max(1, extra))
+                self.X = self.graph.estimate()
+        finally:
+            self.graph.extra_updates = extra
+        self._gate_step = len(gates) * max(1, self.p.gate_every)  # the narrowest gate from now on
         return True
 
     def _reassociate(self, recent: list, assoc: dict) -> None:
@@ -328,6 +548,7 @@ class OnlineEstimator:
         else:
             status = "ok"
         q = gtsam.Rot3(self.X[:3, :3]).toQuaternion()
+        dt = time.monotonic() - t_seen
         return json_safe({
             "schema": ESTIMATE_SCHEMA,
             "T_lidar_camera": self.X.tolist(),
@@ -341,21 +562,24 @@ class OnlineEstimator:
             "windows_integrated": int(self.integrated),
             "windows_skipped": int(self.skipped),
             "window": int(s.k),
-            "t_ns": int(s.t_k + _HALF_NS),
+            "t_ns": int(s.t_k + max(self.duration_ns // 2, _HALF_NS)),
             "t_window_ns": int(s.t_k),
             "gate_px": self._gate(),
             "ppre_px": ppre,
             "status": status,
             "weak_directions": weak,
-            "latency_s": time.monotonic() - t_seen,
+            "latency_s": dt,
+            "compute_s": dt,
             "published_unix_s": time.time(),
         })
 
     # ------------------------------------------------------------------ driver
     def step(self, rec: Recording, *, final: bool = False) -> list[dict]:
-        """Advance with the buffered ``rec`` (a snapshot); returns the new estimate documents.
-        ``final``: no more data will come (localise the windows still waiting for track support)."""
+        """Advance with the buffered ``rec`` (a snapshot); returns the new estimate documents
+        (at most one per step, about the newest window integrated).  ``final``: no more data
+        will come (localise the windows still waiting for track support)."""
         t_seen = time.monotonic()
+        tm = {}
         self.cam = rec.camera
         if self.cam is None:
             self.error = "no camera_info yet"
@@ -367,26 +591,37 @@ class OnlineEstimator:
             self._tried_at = hi
             if not self._prepare(rec):
                 return []
-        end = self._data_end(rec)
-        self._cmax_new(rec, end)
+            tm["static"] = time.monotonic() - t_seen
+        self.steps += 1
+        t = time.monotonic()
+        self._cmax_new(rec, self._data_end(rec))
+        tm["cmax"] = time.monotonic() - t
         if not self.motions:
+            self.timings = tm
             return []
         self._grow_track()
+        t = time.monotonic()
         new = self._localise_pending(rec, final)
+        tm["localise"] = time.monotonic() - t
         docs = []
-        if self.stage == "warming_up":
-            if not self._warm_up(rec):
-                return []
-            new = list(self.states)  # integrate everything seen during warm-up
-        for s in new:
-            try:
-                if self._integrate(s):
-                    docs.append(self._document(s, t_seen))
-                    self.error = ""
-            except EvlcalError as exc:
-                self.error = f"window {s.k}: {exc}"
-            except ValueError as exc:  # FactorInputError
-                self.error = f"window {s.k}: {exc}"
+        t = time.monotonic()
+        warm_start = False
+        try:
+            if self.stage == "warming_up":
+                if not self._warm_ready:
+                    self._hand_eye(rec)  # re-localises: this step publishes nothing
+                    new = []
+                else:
+                    self._start_graph()
+                    new = list(self.states)  # all windows seen during the warm-up
+                    warm_start = True
+            if self.stage == "integrating" and new and (self._integrate_warmup(new) if warm_start else self._integrate(new)):
+                docs.append(self._document(new[-1], t_seen))
+                self.error = ""
+        except (EvlcalError, ValueError) as exc:  # ValueError: FactorInputError
+            self.error = f"window {new[-1].k if new else '?'}: {exc}"
+        tm["graph"] = time.monotonic() - t
+        self.timings = tm
         return docs
 
     @staticmethod

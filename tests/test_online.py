@@ -13,6 +13,7 @@ import pytest
 from evlcal.clients.remote import loopback_service
 from evlcal.clients.replay import replay
 from evlcal.clients.sdk import Rig
+from evlcal.service.calibrator import nominal_extrinsic
 from evlcal.service.errors import ServiceError
 from evlcal.service.online import ESTIMATE_SCHEMA, OnlineEstimator
 from evlcal.service.recording import CroppedRecording
@@ -77,19 +78,110 @@ def test_unknown_online_parameter_is_a_service_error():
         s.close()
 
 
-@pytest.mark.e2e
-def test_replay_publishes_converging_estimates(sim_office):
-    """The simulator recording replayed at real time through an in-process service: one
-    estimate per integrated window, documents valid, the last within 0.5 deg / 3 cm of the
-    truth and closer than the first."""
+LONG = dict(scene="office", seed=0, static_s=1.0, motion_s=3.0, lidar="avia")
+
+
+@pytest.fixture(scope="module")
+def sim_office_long(request):
+    """The office recording with 3 s of motion (the online estimator integrates one window per
+    step, so it needs more motion than ``sim_office`` to publish several estimates)."""
+    from evlcal.clients.simulate.cache import cached_simulation
+
+    return cached_simulation(request.config.cache.mkdir("evlcal-sim"), **LONG)
+
+
+def test_roles_keep_the_newest_window_and_bound_the_work():
+    """Integrating: the newest window is localised, the one before it is its deskew support,
+    at most max_track_windows solves (the older ones thinned evenly); warming up: a few
+    targets spread apart, nothing thinned."""
+    from evlcal.service.online import _SKIP, _SUPPORT, _TARGET, _TRACK
+
+    est = OnlineEstimator({"max_backlog": 1, "max_track_windows": 5, "warmup_backlog": 3, "warmup_stride": 3})
+    est.stage = "integrating"
+    r = est._roles(12)
+    assert r[11] == _TARGET and r[10] == _SUPPORT and np.count_nonzero(r == _TARGET) == 1
+    assert np.count_nonzero(r != _SKIP) == 5 and np.count_nonzero(r == _TRACK) == 3
+    assert r[0] == _TRACK and r[9] == _TRACK  # thinned evenly over the older windows
+    assert list(est._roles(3)) == [_TRACK, _SUPPORT, _TARGET]  # few new windows: none left out
+    est.stage = "warming_up"
+    r = est._roles(12)
+    assert list(np.nonzero(r == _TARGET)[0]) == [5, 8, 11] and list(np.nonzero(r == _SUPPORT)[0]) == [4, 7, 10]
+    assert not np.any(r == _SKIP)
+    est.p.max_backlog = None  # keep all: every window localised
+    est.stage = "integrating"
+    assert np.all(est._roles(4) == _TARGET)
+
+
+def test_arrivals_give_the_receipt_of_the_last_needed_packet():
+    """The service's latency starts at the packet after which BOTH streams reached t."""
+    from evlcal.service.node import _Arrivals
+
+    a = _Arrivals()
+    for i in range(10):  # events every 10 ms of data, received at wall 100 + i
+        a.record("events", (i + 1) * 10, 100.0 + i)
+    a.record("lidar", 50, 103.5)
+    a.record("lidar", 100, 109.5)
+    assert a.received_at(30) == 103.5  # events reached 30 at 102, LiDAR only at 103.5
+    assert a.received_at(60) == 109.5  # LiDAR reached 60 with its second scan
+    assert a.received_at(20) == 103.5
+    assert a.received_at(101) is None  # neither stream there yet
+    a.record("events", 5, 111.0)  # a later packet with older data does not move the maximum back
+    assert a.received_at(100) == 109.5
+    a.clear()
+    assert a.received_at(10) is None
+
+
+def test_each_step_integrates_the_newest_complete_window(sim_office):
+    """Stepping on 0.3 s more data at a time (a worker slower than the data): every document
+    is about the newest complete window of its step, every other window is left out and
+    counted, the warm-up spans steps (documents only once it is done), and the estimate
+    converges towards the truth from the nominal start."""
     rec = sim_office.recording
     X_true = sim_office.truth.T_lidar_camera
+    lo, hi = rec.time_range()
+    est = OnlineEstimator()
+    r_nom, t_nom = _err(est.X0, X_true)
+    docs, warm_steps = [], 0
+    t = lo + int(1.3e9)
+    while t <= hi + int(0.3e9):
+        c = CroppedRecording(rec, None, min(t, hi + 1))
+        out = est.step(c)
+        end = est._data_end(c)
+        if est.stage == "warming_up":
+            warm_steps += 1
+            assert out == []
+        for d in out:
+            _check_document(d)
+            # the newest window whose data (t_ns) is buffered: the next one's is not
+            assert d["t_ns"] <= end < d["t_ns"] + est.p.window_spacing_ns, (d["t_ns"], end)
+        assert len(out) <= 1
+        docs += out
+        t += int(0.3e9)
+    assert warm_steps >= 2 and len(docs) >= 2, (warm_steps, len(docs), est.error)
+    n_windows = (est._next_tk - (est.m0 + est.duration_ns // 2)) // est.p.window_spacing_ns
+    assert est.skipped + len(est.states) == n_windows and est.skipped > len(est.states)
+    assert docs[-1]["windows_skipped"] == est.skipped
+    assert [d["windows_integrated"] for d in docs] == sorted({d["windows_integrated"] for d in docs})
+    r1, t1 = _err(docs[-1]["T_lidar_camera"], X_true)
+    assert r1 < 0.5 and t1 < 0.03, (r1, t1)
+    assert r1 < r_nom and t1 < t_nom
+
+
+@pytest.mark.e2e
+def test_replay_publishes_converging_estimates(sim_office_long):
+    """The 3 s-motion simulator recording replayed through an in-process service (at a quarter
+    of real time, so a loaded test machine still gets well past the warm-up; the latency at real
+    time is benchmarks/bench_online.py's business): estimates about ever newer
+    windows, documents valid, the service latency consistent with the receipt and publication
+    times, the last within 0.5 deg / 3 cm of the truth and closer than the start."""
+    rec = sim_office_long.recording
+    X_true = sim_office_long.truth.T_lidar_camera
     with loopback_service() as (node, cli):
         rig = Rig(cli, "sim")
         try:
             rig.wait_for_service()
             watch = rig.watch(timeout=5.0)
-            replay(rec, rig, rate=1.0, progress=False)
+            replay(rec, rig, rate=0.25, progress=False)
             # until the online thread is idle and has published everything it will
             deadline, last, since = time.monotonic() + 80, -1, time.monotonic()
             while time.monotonic() < deadline:
@@ -104,15 +196,22 @@ def test_replay_publishes_converging_estimates(sim_office):
             st = rig.status()
         finally:
             rig.close()
-    assert len(docs) >= 5, st["online"]
+    assert len(docs) >= 2, st["online"]
     for d in docs:
         _check_document(d)
         assert d["rig"] == "sim"
-    # one per integrated window, in order, none lost
-    assert [d["windows_integrated"] for d in docs] == list(range(1, len(docs) + 1))
-    assert st["online"]["published"] == len(docs) and st["online"]["windows_integrated"] == len(docs)
+        assert d["received_unix_s"] is not None
+        assert d["latency_s"] == pytest.approx(d["published_unix_s"] - d["received_unix_s"], abs=1e-6)
+    # ever newer windows, none lost; the windows in between left out and counted
+    ints = [d["windows_integrated"] for d in docs]
+    assert all(b > a for a, b in zip(ints, ints[1:]))
+    assert st["online"]["published"] == len(docs) and st["online"]["windows_integrated"] == ints[-1]
     assert all(b["t_window_ns"] > a["t_window_ns"] for a, b in zip(docs, docs[1:]))
-    r0, t0 = _err(docs[0]["T_lidar_camera"], X_true)
+    assert st["online"]["windows_skipped"] == docs[-1]["windows_skipped"] > 0
+    assert st["online"]["latency_s"]["n"] == len(docs)
+    # the first estimate already holds every warm-up window (integrated at once), so the
+    # convergence is measured from the start the service began at (the nominal extrinsic)
+    r0, t0 = _err(nominal_extrinsic(), X_true)
     r1, t1 = _err(docs[-1]["T_lidar_camera"], X_true)
     assert r1 < 0.5 and t1 < 0.03, (r1, t1)
     assert r1 < r0 and t1 < t0, ((r0, t0), (r1, t1))
