@@ -28,7 +28,7 @@ import numpy as np
 
 from .errors import CalibrationError
 
-__all__ = ["AssociationConfig", "Association", "camera_points", "project_pinhole", "zbuffer_visible",
+__all__ = ["AssociationConfig", "Association", "EventIndex", "camera_points", "project_pinhole", "zbuffer_visible",
            "image_flow", "associate"]
 
 
@@ -103,14 +103,35 @@ def zbuffer_visible(p_c: np.ndarray, occluders_c: np.ndarray, K: np.ndarray, wid
     return p_c[:, 2] <= zref * (1.0 + cfg.zbuffer_tolerance) + 0.05
 
 
-def _knn(points2d: np.ndarray, queries2d: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    import open3d as o3d
+def _pad3(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(np.concatenate([a, np.zeros((a.shape[0], 1))], axis=1))
 
-    pad = lambda a: np.ascontiguousarray(np.concatenate([a, np.zeros((a.shape[0], 1))], axis=1))  # noqa: E731
-    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(pad(points2d)))
-    nns.knn_index()
-    idx, sq = nns.knn_search(o3d.core.Tensor(pad(queries2d)), k)
-    return idx.numpy().astype(np.int64).reshape(-1, k), np.sqrt(sq.numpy().astype(np.float64).reshape(-1, k))
+
+class EventIndex:
+    """kNN index over one window's edge event pixels ``px`` (M,2, undistorted pixels), built
+    once and queried every outer round (the pixels do not change; only the projections do).
+    :func:`associate` takes it in place of the pixel array."""
+
+    def __init__(self, px: np.ndarray):
+        import open3d as o3d
+
+        self.px = np.asarray(px, np.float64).reshape(-1, 2)
+        self._nns = None
+        if self.px.shape[0]:
+            self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(_pad3(self.px)))
+            self._nns.knn_index()
+
+    def __len__(self) -> int:
+        return int(self.px.shape[0])
+
+    def knn(self, queries2d: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Indices (Q,k) into ``px`` and distances (Q,k) px of the k nearest, nearest first."""
+        import open3d as o3d
+
+        if self._nns is None:
+            raise CalibrationError("kNN query on a window with no edge event pixels")
+        idx, sq = self._nns.knn_search(o3d.core.Tensor(_pad3(np.asarray(queries2d, np.float64))), k)
+        return idx.numpy().astype(np.int64).reshape(-1, k), np.sqrt(sq.numpy().astype(np.float64).reshape(-1, k))
 
 
 def image_flow(p_c: np.ndarray, omega: np.ndarray, K: np.ndarray, dt: float = 1e-3) -> np.ndarray:
@@ -122,12 +143,13 @@ def image_flow(p_c: np.ndarray, omega: np.ndarray, K: np.ndarray, dt: float = 1e
     return (project_pinhole(p_c @ R.T, K) - project_pinhole(p_c, K)) / dt
 
 
-def associate(edge_xyz: np.ndarray, edge_dir: np.ndarray | None, event_px: np.ndarray, K: np.ndarray,
+def associate(edge_xyz: np.ndarray, edge_dir: np.ndarray | None, event_px, K: np.ndarray,
               width: int, height: int, T_lidar0_lidark: np.ndarray, T_lidar_camera: np.ndarray,
               cfg: AssociationConfig | None = None, occluders_lidar0: np.ndarray | None = None, *,
               omega: np.ndarray | None = None, lag_px: float = 0.0) -> Association:
     """Associate edge points (``edge_xyz`` (N,3) in lidar0, unit ``edge_dir`` (N,3) or None)
-    with edge event pixels ``event_px`` (M,2, undistorted pixels of I_k).
+    with edge event pixels ``event_px`` (M,2, undistorted pixels of I_k), or an
+    :class:`EventIndex` of them (built once per window, reused over rounds).
 
     Event lag: an event fires only once the log intensity has changed by the contrast
     threshold, so the edge of the sharp event image trails the intensity edge along the
@@ -139,7 +161,8 @@ def associate(edge_xyz: np.ndarray, edge_dir: np.ndarray | None, event_px: np.nd
     if edge_xyz.ndim != 2 or edge_xyz.shape[1] != 3:
         raise CalibrationError(f"edge points must have shape (N, 3), got {edge_xyz.shape}")
     K = np.asarray(K, np.float64)
-    event_px = np.asarray(event_px, np.float64).reshape(-1, 2)
+    index = event_px if isinstance(event_px, EventIndex) else None
+    event_px = index.px if index is not None else np.asarray(event_px, np.float64).reshape(-1, 2)
     counts = {"edge_points": int(edge_xyz.shape[0])}
     empty = Association(np.empty(0, np.int64), np.empty((0, 2)), np.empty((0, 2)), np.empty((0, 2)),
                         np.empty(0), counts)
@@ -160,7 +183,7 @@ def associate(edge_xyz: np.ndarray, edge_dir: np.ndarray | None, event_px: np.nd
     idx = np.flatnonzero(keep)
     if not idx.size:
         return empty
-    nb, dist = _knn(event_px, u[idx], cfg.m)
+    nb, dist = (index if index is not None else EventIndex(event_px)).knn(u[idx], cfg.m)
     gate = dist[:, -1] <= cfg.gate_px
     counts["outside_gate"] = int((~gate).sum())
     idx, nb, uq = idx[gate], nb[gate], u[idx[gate]]

@@ -9,16 +9,20 @@ Stages (paper III-B..E, plus the joint graph):
 2. motion stage: event windows, contrast maximisation per window (omega_k, sharp
    image, edge event pixels), a rotation track from the omegas;
 3. LiDAR localisation: every window's scan deskewed along the rotation track with the
-   current extrinsic and registered to P_s by GICP (pose L_k + information);
+   current extrinsic and registered to P_s by GICP (pose L_k + information); with the
+   motion rotation (default) this first pass is rough (one wide-gate GICP pass, 10 cm
+   scan voxels): it only feeds step 4, the pivot and the first outer round;
 4. rotation first, from the motion: hand-eye rotation between the GICP and the CMax
-   rotations (closed form), then deskew/GICP redone with it;
-5. outer loop: associate edge points to event edges (the gate shrinks over rounds),
-   solve the factor graph (point-to-edge, GICP pose priors, hand-eye, rotation
-   between factors; staged rotation -> translation -> all in the first round), redo
-   deskew/GICP when the extrinsic moved more than a threshold, stop when the
-   extrinsic stops moving;
+   rotations (closed form);
+5. outer loop: associate edge points to event edges (12 px gate, then 3 px), solve the
+   factor graph (point-to-edge, GICP pose priors, hand-eye, rotation between factors;
+   staged rotation -> translation -> all in the first round), redo deskew/GICP after
+   the first round (from the current poses, narrow gate only) and whenever the extrinsic
+   moved more than a threshold, stop when the extrinsic stops moving (a round moving it
+   < 0.02 deg / 2 mm); a second start (the motion pivot, or the given start) runs only
+   when the first is doubtful (held-out PPRE above 0.6 px) or failed;
 6. held-out windows decide: a refinement whose held-out cost is worse than its start
-   is not returned;
+   (both scored on the final LiDAR poses) is not returned;
 7. covariance: the window-clustered sandwich estimate, never smaller than the graph's
    marginal, plus a floor for systematic error; observability report.
 
@@ -36,6 +40,7 @@ import numpy as np
 
 from .estimation import (WindowState, associate_windows, json_safe, omega_information, pivot_from_motion,
                          rotation_angle_deg)
+from .association import EventIndex
 from .errors import CalibrationError, EvlcalError
 from .recording import Recording
 
@@ -69,8 +74,15 @@ class CalibrateParams:
     translation start (the camera centre for rotation centred on the camera).
     ``joint``: the full graph (GICP priors with L_k free, hand-eye and between factors);
     False = the paper's pipeline (edge factors only, L_k fixed from GICP, no re-deskew).
-    ``starts``: extra starts rotated about the camera axes when the first one matches
-    poorly (the x-rotation / y-translation trade-off of large initial errors).
+    ``starts``: at most this many starts (the given/nominal one and the motion pivot);
+    a further start runs only while the best so far is doubtful: its held-out PPRE above
+    ``doubt_holdout_ppre_px`` (the x-rotation / y-translation trade-off of large initial
+    errors shows as a larger residual spread), or it failed.
+    ``gates_px``: the first round's gate (widened up to 4x when it finds no edges), then
+    the later rounds'; the last one repeats.  Intermediate gates (6, 4 px) were measured
+    to pull both starts 0.2 deg / 1.5 cm away before slowly coming back (office 3 s + 4 s),
+    so by default the second round goes straight to 3 px.  ``converge_deg``/``converge_m``:
+    the outer loop stops once a round at the last gate, with no re-deskew, moved X less.
     """
 
     init: list | None = None
@@ -80,16 +92,20 @@ class CalibrateParams:
     window_duration_ns: int | None = None  # None: chosen from the event rate (event_window.plan_windows)
     max_windows: int = 60
     holdout_every: int = 5
-    gates_px: tuple = (12.0, 6.0, 4.0, 3.0, 3.0)
+    gates_px: tuple = (12.0, 3.0)
     max_rounds: int = 8
     motion_rotation: bool = True
     motion_translation: bool = True
     joint: bool = True
     redeskew_deg: float = 0.2
     redeskew_m: float = 0.02
-    converge_deg: float = 0.002
-    converge_m: float = 0.0002
+    # rounds at the 3 px gate jitter by 0.010-0.015 deg / 0.7-1.3 mm (re-association; office
+    # 3 s + 4 s), and move by a third of the previous move before that: 0.02 deg / 2 mm leaves
+    # < 0.01 deg / 1 mm, a tenth / a quarter of the systematic floor below
+    converge_deg: float = 0.02
+    converge_m: float = 0.002
     starts: int = 3
+    doubt_holdout_ppre_px: float = 0.6  # converged runs 0.43-0.58 px held out; random matches ~0.75
     association_m: int = 10
     event_lag_px: float = 0.0  # event edges trail intensity edges along the flow (association.associate)
     min_edge_linearity: float = 0.0  # keep edge points whose local PCA is at least this line-like
@@ -226,16 +242,22 @@ def _motion_stage(rec: Recording, cfg: CalibrateParams, t_static_end: int, progr
     return plan, motions, track, R_abs, (m0, m1)
 
 
-def _localise(rec, smap, states, track, X, half_ns, t_static_end, redo_all=True):
+_ROUGH_VOXEL_M = 0.1  # scan voxels of the first, rough localisation pass
+
+
+def _localise(rec, smap, states, track, X, half_ns, t_static_end, redo_all=True, passes="all",
+              passes_initial="refine", scan_voxel_m=None):
     """Deskew + GICP of every window, chained (:func:`registration.localise_windows`);
-    ``redo_all=False`` starts the windows that are already localised from their estimates."""
+    ``redo_all=False`` starts the windows that are already localised from their estimates,
+    with the GICP passes ``passes_initial`` ("refine": only the narrow gate, the start being
+    a converged pose of the window); ``passes`` for the others."""
     from .registration import localise_windows
 
     initial = None
     if not redo_all:
         initial = [s.L if (s.L is not None and s.pose is not None and s.pose.ok) else None for s in states]
     poses = localise_windows(rec, smap, [s.t_k for s in states], half_ns, track, X, t_static_end=t_static_end,
-                             initial=initial)
+                             initial=initial, passes=passes, passes_initial=passes_initial, scan_voxel_m=scan_voxel_m)
     for s, pose in zip(states, poses):
         s.pose = pose
         s.L = pose.T_lidar0_lidark.copy()
@@ -262,7 +284,10 @@ def _holdout_cost(states, edges, occluders, K, cam, X, gate, m, lag_px=0.0) -> t
 def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool):
     from evlcal.factors.graph import CalibrationGraph, GraphOptions, Window
 
-    g = CalibrationGraph(K, GraphOptions(sigma_px=cfg.sigma_px, hand_eye_sigma_rad=cfg.hand_eye_sigma_rad))
+    # LM stops at a relative cost change of 1e-6 (the default 1e-10 spent half the iterations
+    # moving X by < 1e-4 deg; the outer loop re-associates anyway)
+    g = CalibrationGraph(K, GraphOptions(sigma_px=cfg.sigma_px, hand_eye_sigma_rad=cfg.hand_eye_sigma_rad,
+                                         relative_error_tol=1e-6))
     n_rows = 0
     for s in states:
         a = assoc.get(s.k)
@@ -283,9 +308,15 @@ def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool):
     return sol, n_rows
 
 
-def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns, t_ref, progress, i_start, n_starts):
-    """The outer loop from one start: associate (gate shrinking), solve, re-deskew, until X settles."""
-    X_deskew = X.copy()
+def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns, t_ref, progress, i_start, n_starts,
+            X_deskew=None, rough=False, timings=None):
+    """The outer loop from one start: associate (gate shrinking), solve, re-deskew, until X settles.
+
+    ``X_deskew``: the extrinsic the states' scans were deskewed with (default ``X``);
+    ``rough``: their poses are the first quick pass (wide gate, coarse voxels), so deskew/GICP
+    is redone after the first round whatever it moved.  ``timings`` accumulates
+    ``relocalisation_s``."""
+    X_deskew = X.copy() if X_deskew is None else np.asarray(X_deskew, np.float64).copy()
     rounds = []
     sol = None
     for r in range(cfg.max_rounds):
@@ -311,13 +342,21 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
                 if s.k in sol.lidar_poses:
                     s.L = np.asarray(sol.lidar_poses[s.k], np.float64)
             dd, dm = _delta(X_deskew, X)
-            if dd > cfg.redeskew_deg or dm > cfg.redeskew_m:
-                _localise(recording, smap, states, track, X, half_ns, t_ref, redo_all=False)
+            if dd > cfg.redeskew_deg or dm > cfg.redeskew_m or (rough and r == 0):
+                t_l = time.perf_counter()
+                # from the current poses: the narrow gate alone, unless the extrinsic rotation
+                # moved so far that the deskew changed more than it is sure to cover (at 3 rad/s
+                # a 5 deg change moves points 50 ms from t_k by ~1.3 cm per metre of range)
+                _localise(recording, smap, states, track, X, half_ns, t_ref, redo_all=False,
+                          passes_initial="refine" if dd <= 5.0 else "all")
+                if timings is not None:
+                    timings["relocalisation_s"] = timings.get("relocalisation_s", 0.0) + time.perf_counter() - t_l
                 X_deskew = X.copy()
                 rounds[-1]["redeskew"] = True
         progress(0.65 + 0.3 * (i_start + (r + 1) / cfg.max_rounds) / n_starts,
                  f"start {i_start + 1}/{n_starts} round {r + 1}: gate {gate:.1f} px, {n_rows} matches")
-        if r >= len(cfg.gates_px) - 1 and d_deg < cfg.converge_deg and d_m < cfg.converge_m:
+        if r >= len(cfg.gates_px) - 1 and not rounds[-1].get("redeskew") and d_deg < cfg.converge_deg \
+                and d_m < cfg.converge_m:
             break
     return X, sol, rounds
 
@@ -428,12 +467,22 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
         st = WindowState(i, int(mo.t_k), mo, mo.edges.uv if mo.edges is not None else np.empty((0, 2)), R)
         st.holdout = cfg.holdout_every > 0 and (i % cfg.holdout_every) == cfg.holdout_every // 2
         st.edge_positions = edges.positions
+        st.event_index = EventIndex(st.edge_px)  # shared by every start and round
         states.append(st)
 
     # 3. LiDAR localisation ---------------------------------------------------------
+    # With the motion rotation this first pass feeds the closed-form hand-eye rotation, the
+    # pivot and the first outer round only: one wide-gate GICP pass per window on 10 cm
+    # voxels; after the first round every window is deskewed again and refined (narrow gate,
+    # full resolution) from these poses.
     half_ns = 50_000_000
     t = time.perf_counter()
-    _localise(recording, smap, states, track, X0, half_ns, prepared.motion_interval[0])
+    t_ref = prepared.motion_interval[0]
+    rough = bool(cfg.motion_rotation)
+    if rough:
+        _localise(recording, smap, states, track, X0, half_ns, t_ref, passes="wide", scan_voxel_m=_ROUGH_VOXEL_M)
+    else:
+        _localise(recording, smap, states, track, X0, half_ns, t_ref)
     progress(0.6, "LiDAR scans deskewed and registered")
 
     # 4. rotation from the motion ---------------------------------------------------
@@ -446,8 +495,6 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
             try:
                 R_X = hand_eye_rotation(np.array([s.L[:3, :3] for s in ok]), np.array([s.R_cam for s in ok]))
                 X[:3, :3] = R_X
-                # deskew/GICP again with the new rotation
-                _localise(recording, smap, states, track, X, half_ns, prepared.motion_interval[0], redo_all=True)
                 diag["motion_rotation"] = {"pairs": len(ok), "moved_deg": _delta(X0, X)[0]}
             except EvlcalError as exc:
                 diag["motion_rotation"] = {"skipped": str(exc)}
@@ -468,7 +515,6 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     t = time.perf_counter()
     X_start = X.copy()
     gate_final = float(cfg.gates_px[-1])
-    hold_start = _holdout_cost(states, edges, occ, K, cam, X_start, gate_final, cfg.association_m, cfg.event_lag_px)
     starts = [("start", X_start)]
     if cfg.motion_translation:
         c = pivot_from_motion(states)
@@ -479,25 +525,36 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
             starts.insert(0 if cfg.init is None else len(starts), ("motion_translation", Xm))
             diag["motion_translation"] = {"pivot_lidar_m": c.tolist(),
                                           "moved_m": float(np.linalg.norm(c - X_start[:3, 3]))}
-    tried, start_errors = [], []
+    tried, start_errors, skipped = [], [], []
     n_starts = min(len(starts), max(1, cfg.starts))
     for i_start, (name, X_init) in enumerate(starts[:n_starts]):
+        if tried:
+            b = min(tried, key=lambda c_: c_["holdout"][0] if np.isfinite(c_["holdout"][0]) else np.inf)
+            if np.isfinite(b["holdout"][1]) and b["holdout"][1] <= cfg.doubt_holdout_ppre_px:
+                skipped.append(name)  # the best start so far is not doubtful: the others are not run
+                continue
         st = [replace(s_) for s_ in states]
         try:
             X_fin, sol_i, rounds_i = _refine(recording, smap, st, track, edges, occ, K, cam, X_init, cfg, half_ns,
-                                             prepared.motion_interval[0], progress, i_start, n_starts)
+                                             t_ref, progress, i_start, n_starts, X_deskew=X0, rough=rough,
+                                             timings=timings)
         except CalibrationError as exc:  # this start found nothing to fit; another one may
             start_errors.append({"start": name, "error": str(exc)})
             continue
         cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m, cfg.event_lag_px)
         tried.append({"start": name, "X": X_fin, "sol": sol_i, "rounds": rounds_i, "states": st, "holdout": cost})
+    diag["starts_skipped"] = skipped
     if not tried:
         raise CalibrationError("; ".join(f"start {e['start']}: {e['error']}" for e in start_errors))
     diag["start_errors"] = start_errors
-    diag["starts"] = [{"start": c_["start"], "holdout_cost": c_["holdout"][0], "ppre_px": float(c_["sol"].reprojection.ppre_px),
+    diag["starts"] = [{"start": c_["start"], "holdout_cost": c_["holdout"][0], "holdout_ppre_px": c_["holdout"][1],
+                       "ppre_px": float(c_["sol"].reprojection.ppre_px), "rounds": len(c_["rounds"]),
                        "T_lidar_camera": c_["X"].tolist()} for c_ in tried]
     best = min(tried, key=lambda c_: c_["holdout"][0] if np.isfinite(c_["holdout"][0]) else np.inf)
     X, sol, rounds, states, hold_end = best["X"], best["sol"], best["rounds"], best["states"], best["holdout"]
+    # the start scored on the same LiDAR poses as the end (the refined, re-deskewed ones), so
+    # only the extrinsic differs between the two costs
+    hold_start = _holdout_cost(states, edges, occ, K, cam, X_start, gate_final, cfg.association_m, cfg.event_lag_px)
     timings["estimation_s"] = time.perf_counter() - t
     rejected = bool(np.isfinite(hold_start[0]) and np.isfinite(hold_end[0]) and hold_end[0] > hold_start[0])
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .association import AssociationConfig, associate
+from .association import AssociationConfig, EventIndex, associate
 
 __all__ = ["WindowState", "associate_windows", "omega_information", "pivot_from_motion", "json_safe",
            "rotation_angle_deg"]
@@ -63,7 +63,8 @@ def omega_information(motion, abs_sigma: float, rel_sigma: float) -> np.ndarray:
 class WindowState:
     """One motion window k: CMax result ``motion`` (omega rad/s, camera frame), edge event
     pixels ``edge_px`` (N,2 raw px), ``R_cam`` = R_cam0_camk, LiDAR localisation ``pose`` and
-    its current ``L`` = T_lidar0_lidark; ``holdout`` windows are scored, never fitted."""
+    its current ``L`` = T_lidar0_lidark; ``holdout`` windows are scored, never fitted.
+    ``event_index``: the kNN index of ``edge_px``, built on first use by :func:`associate_windows`."""
 
     k: int
     t_k: int
@@ -74,6 +75,7 @@ class WindowState:
     L: np.ndarray | None = None  # current estimate of T_lidar0_lidark
     holdout: bool = False
     edge_positions: np.ndarray | None = field(default=None, repr=False)  # the edge cloud (shared)
+    event_index: object = field(default=None, repr=False, compare=False)  # association.EventIndex of edge_px
 
 
 def associate_windows(states, edges, occluders, K, cam, X, gate, m, use_holdout, lag_px=0.0):
@@ -85,7 +87,9 @@ def associate_windows(states, edges, occluders, K, cam, X, gate, m, use_holdout,
     for s in states:
         if s.holdout != use_holdout or s.L is None or (s.pose is not None and not s.pose.ok):
             continue
-        a = associate(edges.positions, edges.direction, s.edge_px, K, cam.width, cam.height, s.L, X, cfg,
+        if s.event_index is None or s.event_index.px.shape != np.shape(s.edge_px):
+            s.event_index = EventIndex(s.edge_px)
+        a = associate(edges.positions, edges.direction, s.event_index, K, cam.width, cam.height, s.L, X, cfg,
                       occluders_lidar0=occluders, omega=s.motion.omega, lag_px=lag_px)
         out[s.k] = a
     return out

@@ -559,13 +559,19 @@ def _information(cov: np.ndarray) -> np.ndarray:
     return _sym((V / w) @ V.T)
 
 
-def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: np.ndarray, t_k: int = 0
-                  ) -> LidarPose:
+def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: np.ndarray, t_k: int = 0,
+                  *, passes: str = "all", scan_voxel_m: float | None = None) -> LidarPose:
     """GICP of a deskewed scan (``lidark`` frame, (N,3)) against the static map.
 
     GICP runs with the wide gate ``max_correspondence_m`` (the basin), then again with each
     of the shrinking gates ``refine_correspondence_m``: points the map does not explain
     (surfaces outside the static stage's view, edges, mixed returns) otherwise pull the pose.
+    ``passes``: "all" (the above); "refine" when the start is already a converged pose of
+    this window (a re-deskew with a slightly changed extrinsic): the wide-gate pass is
+    skipped, the same optimum when the start lies inside the last gate, half the GICP time;
+    "wide" only the wide-gate pass (a rough pose, e.g. for a closed-form hand-eye start;
+    its covariance then comes from the wide gate's inliers).  ``scan_voxel_m`` overrides the
+    config's scan downsampling (coarser: faster and rougher, for such a first pass).
     The covariance is :func:`scan_covariance` of the inliers of the last gate (the same
     computation for both backends), times ``covariance_inflation``; ``information`` is its
     inverse.  :func:`localise_window` adds the deskew term.
@@ -577,10 +583,19 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
         return LidarPose(t_k, init.copy(), np.zeros((6, 6)), False, f"only {scan_xyz.shape[0]} points in the window",
                          num_points=int(scan_xyz.shape[0]))
     gates = (cfg.max_correspondence_m,) + tuple(float(g) for g in cfg.refine_correspondence_m)
+    if passes == "refine" and len(gates) > 1:
+        gates = gates[1:]
+    elif passes == "wide":
+        gates = gates[:1]
+    elif passes not in ("all", "refine"):
+        raise RegistrationError(f"GICP passes {passes!r} is not one of all, refine, wide")
+    voxel = float(cfg.scan_voxel_m if scan_voxel_m is None else scan_voxel_m)
+    if not voxel > 0:
+        raise RegistrationError(f"scan_voxel_m must be > 0, got {scan_voxel_m!r}")
     if map_.backend == "small_gicp":
         import small_gicp
 
-        src, _ = small_gicp.preprocess_points(scan_xyz, downsampling_resolution=cfg.scan_voxel_m,
+        src, _ = small_gicp.preprocess_points(scan_xyz, downsampling_resolution=voxel,
                                               num_neighbors=cfg.num_neighbors, num_threads=cfg.num_threads)
         T = init
         converged = True
@@ -596,7 +611,7 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
         import open3d as o3d
 
         reg = o3d.pipelines.registration
-        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan_xyz)).voxel_down_sample(cfg.scan_voxel_m)
+        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan_xyz)).voxel_down_sample(voxel)
         src.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(cfg.num_neighbors))
         T = init
         for gate in gates:
@@ -649,20 +664,20 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
 
 
 def localise_window(recording: Recording, map_: StaticMap, t_k: int, half_window_ns: int, omega,
-                    T_lidar_camera: np.ndarray, init_T_lidar0_lidark: np.ndarray, *, deskew_points: bool = True
-                    ) -> LidarPose:
+                    T_lidar_camera: np.ndarray, init_T_lidar0_lidark: np.ndarray, *, deskew_points: bool = True,
+                    passes: str = "all", scan_voxel_m: float | None = None) -> LidarPose:
     """Points of the window around ``t_k``, deskewed with ``omega`` (3,) rad/s or a
     :class:`RotationTrack` and the extrinsic, registered to the map.
 
     The pose covariance is the scan term of :func:`register_scan` plus the deskew term of
     :func:`deskew_covariance` (angular-velocity error ``omega_rel_sigma |omega| +
     omega_abs_sigma``; unmodelled LiDAR velocity ``deskew_lever_m |omega| +
-    deskew_velocity_mps``), times ``covariance_inflation``."""
+    deskew_velocity_mps``), times ``covariance_inflation``.  ``passes``, ``scan_voxel_m``: see :func:`register_scan`."""
     cfg = map_.config
     X = np.asarray(T_lidar_camera, np.float64)
     pts, h = window_points(recording, t_k, half_window_ns, cfg)
     xyz = deskew(pts, t_k, omega, X) if deskew_points else pts.xyz.astype(np.float64)
-    pose = register_scan(map_, xyz, init_T_lidar0_lidark, t_k)
+    pose = register_scan(map_, xyz, init_T_lidar0_lidark, t_k, passes=passes, scan_voxel_m=scan_voxel_m)
     pose.half_window_ns = h
     if deskew_points and pose.covariance is not None and np.all(np.isfinite(pose.covariance)) and len(pts) >= 10:
         w = omega.omega_at(np.array([t_k]))[0] if isinstance(omega, RotationTrack) else np.asarray(omega, np.float64)
@@ -692,7 +707,8 @@ def _conjugate(X: np.ndarray, R_c: np.ndarray) -> np.ndarray:
 
 def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_window_ns: int, track: RotationTrack,
                      T_lidar_camera: np.ndarray, *, t_static_end: int | None = None, deskew_points: bool = True,
-                     initial: list | None = None) -> list[LidarPose]:
+                     initial: list | None = None, passes: str = "all", passes_initial: str | None = None,
+                     scan_voxel_m: float | None = None) -> list[LidarPose]:
     """:func:`localise_window` for every window centre in ``times_ns`` (sorted), chained.
 
     The first window (and any after which no registration succeeded yet) starts from the
@@ -701,7 +717,10 @@ def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_windo
     later windows start from the previous successful pose times the camera rotation
     between the two centres, so the integration drift of the track does not accumulate.
     ``initial`` (one 4x4 or None per window) overrides the start of the windows it gives
-    (e.g. the current estimates when only the extrinsic used for deskewing changed).
+    (e.g. the current estimates when only the extrinsic used for deskewing changed);
+    ``passes`` (see :func:`register_scan`) for every window, ``passes_initial`` (default the
+    same) for those started from ``initial``: "refine" skips their wide-gate GICP pass;
+    ``scan_voxel_m`` as :func:`register_scan`.
     """
     X = np.asarray(T_lidar_camera, np.float64)
     times = np.asarray(times_ns, np.int64).reshape(-1)
@@ -711,13 +730,16 @@ def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_windo
     out: list[LidarPose] = []
     prev: LidarPose | None = None
     for i, t_k in enumerate(times):
+        how = passes
         if initial is not None and initial[i] is not None:
             init = np.asarray(initial[i], np.float64)
+            how = passes if passes_initial is None else passes_initial
         elif prev is None:
             init = _conjugate(X, track.relative(t_ref, np.array([t_k]))[0])
         else:
             init = prev.T_lidar0_lidark @ _conjugate(X, track.relative(prev.t_k, np.array([t_k]))[0])
-        pose = localise_window(recording, map_, int(t_k), half_window_ns, track, X, init, deskew_points=deskew_points)
+        pose = localise_window(recording, map_, int(t_k), half_window_ns, track, X, init, deskew_points=deskew_points,
+                               passes=how, scan_voxel_m=scan_voxel_m)
         out.append(pose)
         if pose.ok:
             prev = pose
