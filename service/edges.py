@@ -45,7 +45,10 @@ Pipeline of :func:`extract_edges`:
    and meet inside the gap (a crease sampled sparsely: the wall-ceiling corner between
    two rings) the point is their intersection, otherwise (an occluding contour, a
    texture edge: it can be anywhere in the gap) the middle of the gap on the plane of
-   the edge pixel's side.  ``localisation_m`` says how well each point is placed (half
+   the edge pixel's side.  In a ring image (``crease_check="ring"``) every edge point is
+   tested so: a crease crossed along a ring (a vertical room corner) is then the
+   intersection of its two walls, not the pixel next to it (on the analytic room's
+   corners within 2 cm 11 % -> 84 %; on the Avia's finer image it cost precision).  ``localisation_m`` says how well each point is placed (half
    the gap, or half a pixel).  Pixels without points (filled holes) are not lifted.
 6. **Direction, line projection and thinning**: each 3D edge point gets the principal
    direction (PCA) of the same-type edge points of a 7x7 image window within a 3D radius
@@ -340,11 +343,19 @@ def choose_image_model(xyz: np.ndarray, lidar: LidarInfo | None = None, *,
             near = np.abs(el - np.median(el)) < ring / 2
             ua = np.unique(np.round(az[near], 5))
             gap = float(np.median(np.diff(ua))) if ua.size > 10 else eff
+            if ua.size > 10:
+                # refine: the mean of the steps over their whole numbers of columns (the
+                # median alone is quantised by the rounding above)
+                dd = np.diff(ua)
+                kk = np.rint(dd / gap)
+                gap = float(np.sum(dd[kk >= 1]) / np.sum(kk[kk >= 1]))
+                if occ.all():
+                    gap = 2 * np.pi / round(2 * np.pi / gap)     # a whole number of columns per turn
             res_az = max(gap, eff * points_per_pixel)
             if occ.all() and ua.size > 10 and res_az == gap:
                 # all around: put the seam half-way between two columns of azimuths
                 phase = float(np.angle(np.mean(np.exp(2j * np.pi * ua / gap)))) * gap / (2 * np.pi)
-                turn = phase + 0.5 * gap - np.pi
+                turn = (phase - np.pi) % gap - 0.5 * gap        # the smallest such turn
                 c, sn = np.cos(turn), np.sin(turn)
                 R = np.array([[c, sn, 0.0], [-sn, c, 0.0], [0.0, 0.0, 1.0]]) @ R
                 q = s @ R.T
@@ -663,7 +674,8 @@ def _side_planes(ref: np.ndarray, uv: np.ndarray, toward: np.ndarray, cen: np.nd
 def _place_in_gaps(pos: np.ndarray, b_e: np.ndarray, b_p: np.ndarray, uv_e: np.ndarray, uv_p: np.ndarray,
                    cen: np.ndarray, weight: np.ndarray, depth: np.ndarray, half: tuple[int, int],
                    rel_tol: float, min_tol: float, pixel_rad: tuple[float, float] = (1.0, 1.0),
-                   min_angle_deg: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+                   min_angle_deg: float = 10.0, s_margin: float | np.ndarray = 0.0
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Place edge points whose partner across the edge is a sampling gap away (e.g. the next
     ring of a spinning LiDAR): the edge lies on one of the rays ``b(s) = b_e + s (b_p - b_e)``,
     0 <= s <= 1, between the edge pixel's bearing ``b_e`` and its partner's ``b_p``.
@@ -677,7 +689,6 @@ def _place_in_gaps(pos: np.ndarray, b_e: np.ndarray, b_p: np.ndarray, uv_e: np.n
     pixel's range without a plane.  Returns the new positions and a mask of the points
     placed on a crease.
     """
-    n = pos.shape[0]
     rng = np.linalg.norm(pos, axis=1)
     toward = (uv_p - uv_e).astype(float)
     nA, xA, okA = _side_planes(pos, uv_e, toward, cen, weight, depth, half, rel_tol, min_tol, pixel_rad)
@@ -691,7 +702,7 @@ def _place_in_gaps(pos: np.ndarray, b_e: np.ndarray, b_p: np.ndarray, uv_e: np.n
         wv = nA / cA[:, None] - nB / cB[:, None]
         s = -np.einsum("ij,ij->i", wv, b_e) / np.einsum("ij,ij->i", wv, db)
     cos_ab = np.abs(np.einsum("ij,ij->i", nA, nB))
-    crease = okA & okB & (cos_ab < np.cos(np.deg2rad(min_angle_deg))) & np.isfinite(s) & (s >= 0) & (s <= 1)
+    crease = okA & okB & (cos_ab < np.cos(np.deg2rad(min_angle_deg))) & np.isfinite(s) & (s >= -s_margin) & (s <= 1 + s_margin)
     s = np.where(crease, s, 0.5)
     bs = b_e + s[:, None] * db
     bs /= np.linalg.norm(bs, axis=1, keepdims=True)
@@ -832,7 +843,8 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   line_drop_outliers: bool = False, depth_edge_range: str = "cluster",
                   plane_max_rms_m: float | None = None, plane_same_side: bool = True,
                   plane_depth_edges: bool = True,
-                  bridge_rows: bool = True, bridge_max_gaps: float = 2.5,
+                  bridge_rows: bool = True, bridge_max_gaps: float = 1.5,
+                  crease_check: str = "ring", crease_margin: float = 1.0,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
 
@@ -843,7 +855,10 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     ``reflectivity_canny`` in 8-bit reflectivity Sobel units.  ``spacing_m`` the
     thinning voxel (default: the finer pixel side at the median edge range).
     ``gap_rel_tol``
-    the relative depth window of the side planes in a sampling gap; ``bridge_rows`` /
+    the relative depth window of the side planes in a sampling gap; ``crease_check``
+    where else the side planes are tried (``"ring"``: every edge point of a ring image,
+    ``"all"``, ``""``: sampling gaps only), intersections accepted up to ``crease_margin``
+    pixel gaps beyond the partner pixel; ``bridge_rows`` /
     ``bridge_max_gaps`` fill edges that cross the rows of a ring image (see the module doc).
     """
     import time
@@ -864,6 +879,8 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         raise EdgeError(f"depth_edge_ratio must be positive, got {depth_edge_ratio}")
     if depth_edge_range not in ("band", "cluster"):
         raise EdgeError(f"depth_edge_range must be 'band' or 'cluster', got {depth_edge_range!r}")
+    if crease_check not in ("", "ring", "all"):
+        raise EdgeError(f"crease_check must be '', 'ring' or 'all', got {crease_check!r}")
     if bridge_max_gaps <= 0 or gap_rel_tol <= 0:
         raise EdgeError(f"bridge_max_gaps and gap_rel_tol must be positive, got {bridge_max_gaps} and {gap_rel_tol}")
     if line_iterations < 0 or line_max_move_rel < 0:
@@ -1099,13 +1116,20 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     fine = float(min(model.resolution_rad))
     mid = p_ok & (gap > gap_factor * fine)
     on_crease = np.zeros(pos.shape[0], bool)
-    if mid.any():
-        ra, re = model.resolution_rad
+    ra, re = model.resolution_rad
+    test = mid.copy()
+    if (crease_check == "ring" and re > gap_factor * ra) or crease_check == "all":
+        test |= p_ok
+    if test.any():
         gh = (plane_half, int(np.ceil(plane_half * max(1.0, re / ra))))      # about square in angle
         uv_p = np.stack([np.clip(px, 0, W - 1), np.clip(py, 0, H - 1)], 1).astype(np.int64)
-        pos[mid], on_crease[mid] = _place_in_gaps(pos[mid], b_e[mid], b_p[mid], uv[mid], uv_p[mid], cen, cnt,
-                                                  depth_flat.reshape(H, W), gh, gap_rel_tol, depth_tol_m,
-                                                  (ra, re))
+        new_pos, crease_t = _place_in_gaps(pos[test], b_e[test], b_p[test], uv[test], uv_p[test], cen, cnt,
+                                           depth_flat.reshape(H, W), gh, gap_rel_tol, depth_tol_m,
+                                           (ra, re), s_margin=np.where(mid[test], 0.0, crease_margin))
+        use = mid[test] | crease_t
+        ti = np.flatnonzero(test)
+        pos[ti[use]] = new_pos[use]
+        on_crease[ti] = crease_t
         rng_e = np.linalg.norm(pos, axis=1)
     localisation = 0.5 * np.where(mid & ~on_crease, gap, fine) * rng_e
     etype = np.concatenate([np.full(ys_d.size + ys_c.size, DEPTH_EDGE, np.int8),
@@ -1179,7 +1203,8 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   crease_smooth=crease_smooth, crease_offset=crease_offset, line_iterations=line_iterations,
                   line_min_linearity=line_min_linearity, line_max_move_rel=line_max_move_rel,
                   spacing_m=float(spacing_m), bridge_rows=bridge_rows, bridge_max_gaps=bridge_max_gaps,
-                  gap_rel_tol=gap_rel_tol, bridged_points=n_bridged, n_points=int(xyz.shape[0]))
+                  gap_rel_tol=gap_rel_tol, crease_check=crease_check, crease_margin=crease_margin,
+                  bridged_points=n_bridged, creases_placed=int(on_crease.sum()), n_points=int(xyz.shape[0]))
     return EdgeResult(edges=edges, model=model, depth=depth_img, reflectivity=refl_img, observed=observed,
                       depth_edges=d_edges | c_edges, reflectivity_edges=r_edges, reflectivity_edges_raw=r_raw,
                       params=params, timings_s=tm)

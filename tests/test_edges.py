@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from edge_scene import (BOX_HI, BOX_LO, min_segment_distance, nearest_point_distance, sample_segments,
-                        static_points)
+                        spinning_directions, static_points)
 from evlcal.service.edges import (DEPTH_EDGE, REFLECTIVITY_EDGE, EdgeCloud, choose_image_model, extract_edges,
                                   read_edge_ply, render_edge_images, write_edge_ply)
 from evlcal.service.errors import EdgeError
@@ -156,6 +156,59 @@ def test_spinning_edges_lie_within_their_stated_localisation(spinning):
            (e.positions[:, 2] > BOX_LO[2] + 0.1) & (e.positions[:, 2] < BOX_HI[2] - 0.1)
     assert side.sum() >= 10
     assert np.mean(dist[side] < 0.02) >= 0.9
+
+
+def test_spinning_ring_image_puts_every_firing_direction_on_its_own_pixel_centre(spinning):
+    """One row per ring and one column per firing azimuth, each on a pixel centre (rings on
+    the row boundaries were split between two rows by rounding, mixing rings in one row)."""
+    m = spinning[4].model
+    d = spinning_directions(1) * 5.0                  # 1024 azimuths x 32 rings, -25..+15 deg
+    ring = np.arange(len(d)) % 32
+    u, v, ok = m.project(d)
+    assert ok.all()
+    assert np.abs(v - np.rint(v)).max() < 0.05 and np.abs(u - np.rint(u)).max() < 0.05
+    np.testing.assert_array_equal(np.rint(v), 31 - ring)     # top ring (+15 deg) in row 0
+    assert len(np.unique(np.rint(v) * m.width + np.rint(u))) == len(d)
+
+
+def _vertical(segs):
+    t = segs[:, 1] - segs[:, 0]
+    return np.abs(t[:, 2]) > 0.9 * np.linalg.norm(t, axis=1)
+
+
+def test_spinning_creases_crossed_along_a_ring_are_the_intersection_of_their_walls(spinning):
+    """The room's vertical corners (creases) seen by the spinning LiDAR: with the side-plane
+    test on every edge point of the ring image the points are where the two walls meet
+    (measured 0.84 within 2 cm), without it on the pixel beside the corner (0.11)."""
+    xyz, refl, info, sc, res = spinning
+    off = extract_edges(xyz, refl, info, crease_check="")
+    share = {}
+    for name, r in (("on", res), ("off", off)):
+        d, near = min_segment_distance(r.edges.positions, sc.segments)
+        corner = (sc.kinds[near] == "crease") & _vertical(sc.segments)[near]
+        assert corner.sum() >= 100
+        share[name] = float(np.mean(d[corner] < 0.02))
+    assert share["on"] >= 0.75 and share["off"] <= 0.3, share
+    assert res.params["creases_placed"] > 0
+
+
+def test_spinning_edges_that_cross_the_rings_are_filled_between_them(spinning):
+    """A vertical edge is sampled once per ring (1.3 deg apart): linked ring to ring and filled,
+    the 2 cm coverage of the analytic room's vertical edges goes 0.20 -> 0.57 (measured)
+    without losing precision."""
+    xyz, refl, info, sc, res = spinning
+    off = extract_edges(xyz, refl, info, bridge_rows=False)
+    samp, _ = sample_segments(sc.segments[_vertical(sc.segments)], 0.01)
+    u, v, ok = res.model.project(samp)
+    samp = samp[ok & (v > 0) & (v < res.model.height - 1)]
+    assert len(samp) > 1000
+    cov = {name: float(np.mean(nearest_point_distance(samp, r.edges.positions) < 0.02))
+           for name, r in (("on", res), ("off", off))}
+    assert cov["on"] >= 0.5 and cov["off"] <= 0.3, cov
+    prec = {name: float(np.mean(min_segment_distance(r.edges.positions, sc.segments)[0] < 0.02))
+            for name, r in (("on", res), ("off", off))}
+    assert prec["on"] >= prec["off"] - 0.02, prec
+    assert res.params["bridged_points"] > 100
 
 
 # ---------------------------------------------------------------- image model -------
@@ -328,29 +381,98 @@ def _sim_static(scene: str, lidar: str):
     return _SIM_CACHE[key]
 
 
-def _sim_scores(sim, res, div):
-    """(precision, coverage) against the simulator's true LiDAR-visible edges."""
+def _sampling_cell_rad(lidar: str, static_s: float) -> tuple[float, float]:
+    """The sensor's angular sampling cell (horizontal, vertical), radians, from its profile:
+    spinning - one firing azimuth (360 deg / columns) by one ring (vertical field of view /
+    (beams - 1)); solid state - the mean spacing of the static stage's points over the field
+    of view, sqrt(fov_h fov_v / (rate static_s)), both ways."""
+    from evlcal.clients.simulate import LIDAR_PROFILES
+
+    p = LIDAR_PROFILES[lidar]
+    if p.kind == "spinning":
+        return np.deg2rad(360.0 / p.columns), np.deg2rad(p.fov_deg[1] / (p.beams - 1))
+    a = np.deg2rad(np.sqrt(p.fov_deg[0] * p.fov_deg[1] / (p.rate_hz * static_s)))
+    return a, a
+
+
+def _cell_across(p, t, cell):
+    """Angular width (radians), across the edge of tangent ``t`` seen at ``p``, of one sampling
+    cell: |n_az| cell_az cos(el) + |n_el| cell_el, n the edge's normal in the (azimuth,
+    elevation) image.  Horizontal edges: one ring gap; vertical edges: one column."""
+    b = p / np.linalg.norm(p, axis=1, keepdims=True)
+    e_az = np.cross([0.0, 0.0, 1.0], b)
+    e_az /= np.maximum(np.linalg.norm(e_az, axis=1, keepdims=True), 1e-9)
+    e_el = np.cross(b, e_az)
+    ta, te = np.einsum("ij,ij->i", t, e_az), np.einsum("ij,ij->i", t, e_el)
+    nrm = np.hypot(ta, te) + 1e-12
+    cos_el = np.sqrt(np.maximum(1.0 - b[:, 2] ** 2, 0.0))
+    return np.abs(te) / nrm * cell[0] * cos_el + np.abs(ta) / nrm * cell[1]
+
+
+def _sim_scores(sim, res, lidar, static_s=1.0, sampling=False):
+    """(precision, coverage) against the simulator's true LiDAR-visible edges.
+
+    precision: share of the edge points within the tolerance of a true depth / reflectivity
+    edge; coverage: share of the visible true edge length (sampled every 1 cm, samples that
+    fall on the virtual image's data) within the tolerance of an edge point.  Tolerance at
+    a point p (range r) with the true edge's tangent t there:
+
+    * the issue's rule (``sampling=False``): max(2 cm, 1.5 beam footprints), a footprint
+      being the full beam divergence times r;
+    * with ``sampling=True`` also at least half the width across the edge of one sampling
+      cell of the sensor (:func:`_cell_across`, cells from :func:`_sampling_cell_rad`) times
+      r: a sensor at rest cannot tell where between two samples an edge lies.  Same rule for
+      both profiles; for the Avia (1 s: 0.15 deg cells) it never exceeds the issue's 2 cm /
+      footprint term, so its numbers are the same under both rules; for the spinning32 it
+      is half a ring gap (1.45 deg) across horizontal edges, half a column (0.35 deg)
+      across vertical ones.
+    """
+    from evlcal.clients.simulate import LIDAR_PROFILES
+
     truth = sim.truth
+    div = np.deg2rad(LIDAR_PROFILES[lidar].divergence_deg)
+    cell = _sampling_cell_rad(lidar, static_s)
     types = np.array(truth.edge_types)
     lid = np.isin(types, ["depth", "reflectivity"])        # "albedo" edges are invisible to a LiDAR
-    tol = lambda p: np.maximum(0.02, 1.5 * div * np.linalg.norm(p, axis=1))  # noqa: E731
-    dist, _ = min_segment_distance(res.edges.positions, truth.edges[lid])
-    precision = float(np.mean(dist < tol(res.edges.positions)))
-    coverage, n = _coverage(res, truth.edges[lid & truth.edge_visible], tol)
-    assert n > 1000
+
+    def tol(p, segs):
+        r = np.linalg.norm(p, axis=1)
+        t = np.maximum(0.02, 1.5 * div * r)
+        if sampling:
+            tan = segs[:, 1] - segs[:, 0]
+            tan /= np.linalg.norm(tan, axis=1, keepdims=True)
+            t = np.maximum(t, 0.5 * _cell_across(p, tan, cell) * r)
+        return t
+
+    P = res.edges.positions
+    segs = truth.edges[lid]
+    dist, near = min_segment_distance(P, segs)
+    precision = float(np.mean(dist < tol(P, segs[near])))
+    vis = truth.edges[lid & truth.edge_visible]
+    samp, idx = sample_segments(vis, 0.01)
+    u, v, ok = res.model.project(samp)
+    ui = np.clip(np.rint(u).astype(int), 0, res.model.width - 1)
+    vi = np.clip(np.rint(v).astype(int), 0, res.model.height - 1)
+    ok &= res.depth[vi, ui] > 0
+    samp, idx = samp[ok], idx[ok]
+    assert len(samp) > 1000
+    coverage = float(np.mean(nearest_point_distance(samp, P) < tol(samp, vis[idx])))
     return precision, coverage
 
 
-# Regression floors measured on 2026-12-13 (seed 0, 1 s static stage = 240 k / 328 k points;
-# precision / coverage), before -> after the depth-edge cluster range, same-side 7x7 plane fits
-# for reflectivity edges and the projection onto the local edge line:
-#   avia office 0.812 / 0.600 -> 0.857 / 0.571, lab 0.805 / 0.659 -> 0.884 / 0.645
-#   spinning32 office 0.412 / 0.180 -> 0.476 / 0.197, lab 0.402 / 0.160 -> 0.455 / 0.164
-# The issue's targets (90 % precision / 70 % coverage) are NOT met at 1 s; with a 3 s static
-# stage the Avia meets them (test below).  spinning32: its 1.46 deg ring spacing places an
-# edge between rings only to +-0.73 deg (2-7 cm at 2-6 m) and samples vertical edges once
-# per ring, so the 2 cm discs cover little of their length.
-_FLOORS = {"avia": (0.84, 0.56), "spinning32": (0.44, 0.15)}
+# Regression floors, seed 0, 1 s static stage (240 k Avia / 328 k spinning32 points), precision /
+# coverage.  History: avia office 0.812 / 0.600 -> 0.857 / 0.571, lab 0.805 / 0.659 -> 0.884 / 0.645
+# (cluster range, same-side plane fits, line projection); spinning32 office 0.412 / 0.180 ->
+# 0.476 / 0.197 (issue rule).  2026-12-13, after the ring-image fixes (rings were split between
+# rows), side-plane placement in sampling gaps, crease intersections in the ring image and
+# filling edges between rings, measured (issue rule | sampling rule):
+#   avia       office 0.856 / 0.571 | same,   lab 0.883 / 0.646 | same
+#   spinning32 office 0.651 / 0.316 | 0.850 / 0.504,   lab 0.592 / 0.269 | 0.786 / 0.426
+# (a 3 s static stage does not help the spinning32: it fires the same directions every turn).
+# The issue's targets (90 % / 70 %) are NOT met at 1 s for either LiDAR, under either rule; the
+# Avia meets them with a 3 s static stage (test below).
+_FLOORS = {"avia": {"issue": (0.84, 0.56), "sampling": (0.84, 0.56)},
+           "spinning32": {"issue": (0.58, 0.26), "sampling": (0.77, 0.41)}}
 
 
 @pytest.mark.e2e
@@ -360,10 +482,11 @@ def test_simulator_edges_against_true_edges(scene, lidar):
     sim, cloud, div = _sim_static(scene, lidar)
     res = extract_edges(cloud.xyz, cloud.reflectivity, cloud.lidar)
     assert res.model.kind == ("pinhole" if lidar == "avia" else "spherical")
-    precision, coverage = _sim_scores(sim, res, div)
-    p_min, c_min = _FLOORS[lidar]
-    assert precision >= p_min, f"{scene}/{lidar} precision {precision:.3f}"
-    assert coverage >= c_min, f"{scene}/{lidar} coverage {coverage:.3f}"
+    for rule in ("issue", "sampling"):
+        precision, coverage = _sim_scores(sim, res, lidar, sampling=rule == "sampling")
+        p_min, c_min = _FLOORS[lidar][rule]
+        assert precision >= p_min, f"{scene}/{lidar} ({rule} rule) precision {precision:.3f}"
+        assert coverage >= c_min, f"{scene}/{lidar} ({rule} rule) coverage {coverage:.3f}"
 
 
 @pytest.mark.e2e
@@ -371,16 +494,18 @@ def test_simulator_edges_against_true_edges(scene, lidar):
 def test_simulator_avia_3s_static_stage_meets_the_issue_targets(scene):
     """Issue 4: >= 90 % of the edge points within 2 cm (or 1.5 footprints) of a true edge,
     >= 70 % of the visible true edge length covered - Avia, 3 s static stage (720 k points).
-    Measured 2026-12-13, seed 0: office 0.905 / 0.724, lab 0.926 / 0.765."""
-    from evlcal.clients.simulate import LIDAR_PROFILES, simulate
+    Measured 2026-12-13, seed 0: office 0.904 / 0.723, lab 0.923 / 0.764 (the same under the
+    sampling rule of :func:`_sim_scores`).  The spinning32 does not meet them (see _FLOORS)."""
+    from evlcal.clients.simulate import simulate
     from evlcal.service.static_stage import accumulate_static_cloud
 
     sim = simulate(scene=scene, seed=0, static_s=3.0, motion_s=0.0, lidar="avia")
     cloud = accumulate_static_cloud(sim.recording, sim.truth.static_interval_ns)
     res = extract_edges(cloud.xyz, cloud.reflectivity, cloud.lidar)
-    precision, coverage = _sim_scores(sim, res, np.deg2rad(LIDAR_PROFILES["avia"].divergence_deg))
-    assert precision >= 0.90, f"{scene} precision {precision:.3f}"
-    assert coverage >= 0.70, f"{scene} coverage {coverage:.3f}"
+    for sampling in (False, True):
+        precision, coverage = _sim_scores(sim, res, "avia", static_s=3.0, sampling=sampling)
+        assert precision >= 0.90, f"{scene} precision {precision:.3f}"
+        assert coverage >= 0.70, f"{scene} coverage {coverage:.3f}"
 
 
 @pytest.mark.e2e
