@@ -1,23 +1,29 @@
-"""Latency of the online refinement: a window's last needed data -> its published estimate.
+"""Latency of the online refinement: a window's last needed packet -> its published estimate.
 
-    .venv/bin/python benchmarks/bench_online.py [--rate 1.0] [--motion-s 1.5] [--cache DIR]
+    .venv/bin/python benchmarks/bench_online.py [--rate 1.0] [--motion-s 6] [--cache DIR] [--params JSON]
 
 Replays the simulator's office recording (Livox Avia-like, seed 0, 1 s static + ``--motion-s``
-motion; cached like the tests' ``sim_office``) through an in-process service on 127.0.0.1 at
+motion; cached like the tests' recordings) through an in-process service on 127.0.0.1 at
 ``--rate`` times real time and subscribes to ``<ns>/<rig>/estimate``.  For every estimate:
 
-* end-to-end latency = receipt wall time - the wall time replay sent the window's last
-  needed data (centre + LiDAR half window, ``t_ns``), i.e. ``wall0 + (t_ns - t_first) / rate``;
-* the document's own ``latency_s`` (worker step start -> document ready);
+* the service latency (``docs/service.md``, the figure of the issue): the document's
+  ``latency_s``, wall time from the receipt by the service (subscriber callback) of the
+  window's last needed packet - the one after which both streams had reached the window's
+  ``t_ns`` - to the estimate being published;
+* end-to-end: receipt of the estimate by the client minus the wall time replay sent data
+  time ``t_ns`` (``wall0 + (t_ns - t_first) / rate``; includes zenoh both ways and ingest);
+* ``compute_s``: the worker step that produced it (start -> document ready);
 * the error against the simulator's truth.
 
-Warm-up windows (integrated together once the hand-eye rotation is known) and steady-state
-windows are reported separately.  Goal: < 1 s.
+The first estimate (the warm-up windows integrated at once) is reported apart from the rest.
+Goal: < 1 s.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import time
 
 import numpy as np
@@ -32,8 +38,9 @@ def _err(X, X_true):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rate", type=float, default=1.0)
-    ap.add_argument("--motion-s", type=float, default=1.5)
+    ap.add_argument("--motion-s", type=float, default=6.0)
     ap.add_argument("--cache", default=".pytest_cache/d/evlcal-sim")
+    ap.add_argument("--params", default="{}", help="OnlineParams fields as JSON")
     a = ap.parse_args()
 
     from evlcal.clients.remote import loopback_service
@@ -44,8 +51,9 @@ def main() -> None:
     sim = cached_simulation(a.cache, scene="office", seed=0, static_s=1.0, motion_s=a.motion_s, lidar="avia")
     rec, X_true = sim.recording, np.asarray(sim.truth.T_lidar_camera)
     lo = rec.time_range()[0]
+    load0 = os.getloadavg()[0]
     rows = []
-    with loopback_service() as (node, cli):
+    with loopback_service(online_params=json.loads(a.params)) as (node, cli):
         rig = Rig(cli, "bench")
         rig.wait_for_service()
         got = []
@@ -61,37 +69,54 @@ def main() -> None:
                 break
             time.sleep(0.2)
         sub.undeclare()
-        import json
-
+        est = node.rig("bench").online
+        hist = list(est.history) if est is not None else []
         for now, data in got:
             d = json.loads(data)
             rows.append((d, now - (wall0 + (d["t_ns"] - lo) / 1e9 / a.rate)))
         rig.close()
+    load1 = os.getloadavg()[0]
+    print(f"rate {a.rate}, motion {a.motion_s} s, params {a.params}, load average {load0:.1f} -> {load1:.1f}")
     if not rows:
         print("no estimate published:", st)
         return
-    warm = [r for r in rows if r[0]["windows_integrated"] <= rows[0][0]["windows_integrated"] + 20
-            and r[0]["windows_skipped"] == 0 and r[0]["status"] == "warming_up"]
-    n_warm = len(warm)
-    steady = rows[n_warm:]
 
     def stats(rs, name):
         if not rs:
             print(f"{name}: none")
             return
+        svc = np.array([r[0]["latency_s"] for r in rs])
         e2e = np.array([r[1] for r in rs])
-        own = np.array([r[0]["latency_s"] for r in rs])
-        print(f"{name}: {len(rs)} estimates, end-to-end latency median {np.median(e2e):.2f} s, "
-              f"max {e2e.max():.2f} s; in-document latency_s median {np.median(own):.2f} s, max {own.max():.2f} s")
+        own = np.array([r[0].get("compute_s", np.nan) for r in rs])
+        print(f"{name}: {len(rs)} estimates; service latency median {np.median(svc):.2f} s, p95 "
+              f"{np.percentile(svc, 95):.2f} s, max {svc.max():.2f} s; end-to-end median {np.median(e2e):.2f} s, "
+              f"p95 {np.percentile(e2e, 95):.2f} s; compute_s median {np.nanmedian(own):.2f} s")
 
-    print(f"rate {a.rate}, motion {a.motion_s} s, {len(rows)} estimates, online status {st}")
-    stats(warm, "warm-up")
-    stats(steady, "steady")
-    r0, t0 = _err(rows[0][0]["T_lidar_camera"], X_true)
-    r1, t1 = _err(rows[-1][0]["T_lidar_camera"], X_true)
+    for stage in ("warming_up", "integrating"):
+        hs = [h for h in hist if h["stage"] == stage and h.get("new_windows")]
+        if hs:
+            parts = {k: np.median([h.get(k, 0.0) for h in hs]) for k in ("total", "cmax", "localise", "graph")}
+            print(f"worker steps ending {stage}: {len(hs)}, median new windows {np.median([h['new_windows'] for h in hs]):.0f}, "
+                  f"median s: " + ", ".join(f"{k} {v:.2f}" for k, v in parts.items())
+                  + f"; max total {max(h['total'] for h in hs):.2f}")
+    idle = [h for h in hist if not h.get("new_windows")]
+    print(f"worker steps without a new window: {len(idle)}, {sum(h.get('total', 0.0) for h in idle):.2f} s in all")
+    if os.environ.get("BENCH_ONLINE_STEPS"):
+        for h in hist:
+            print("   ", h)
+    first, rest = rows[:1], rows[1:]
+    d0, dl = rows[0][0], rows[-1][0]
+    print(f"first estimate at data time {(d0['t_window_ns'] - lo) / 1e9:.2f} s (motion from 1.0 s), "
+          f"{d0['windows_integrated']} windows; last: {dl['windows_integrated']} integrated, "
+          f"{dl['windows_skipped']} left out; online status {st}")
+    stats(first, "first (warm-up windows at once)")
+    stats(rest, "after it")
+    stats(rows, "all")
+    r0, t0 = _err(d0["T_lidar_camera"], X_true)
+    r1, t1 = _err(dl["T_lidar_camera"], X_true)
     print(f"error first {r0:.3f} deg / {t0 * 100:.2f} cm, last {r1:.3f} deg / {t1 * 100:.2f} cm "
-          f"(std {np.round(rows[-1][0]['std_rotation_deg'], 3)} deg, "
-          f"{np.round(np.array(rows[-1][0]['std_translation_m']) * 100, 2)} cm), status {rows[-1][0]['status']}")
+          f"(std {np.round(dl['std_rotation_deg'], 3)} deg, "
+          f"{np.round(np.array(dl['std_translation_m']) * 100, 2)} cm), status {dl['status']}")
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ receipt of the window's last needed packet to publication (``docs/service.md``).
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -107,8 +108,8 @@ class OnlineParams:
     by the quick contrast maximisation (BFGS on a subsample of ``track_events`` events at full
     resolution, no curvature); ``window_events``: at most this many events (time-uniform
     stride, ``CmaxConfig.max_events``) for the full solve of the windows localised and their
-    predecessor; ``max_track_windows``: contrast maximisations per step at most once
-    integrating (the oldest new windows thinned evenly, the newest kept);
+    predecessor; ``max_track_windows``: with more new windows than this in a step (and a
+    window localised before), every other older window is left out of the track;
     ``registration``: :class:`~evlcal.service.registration.RegistrationConfig` fields.
     """
 
@@ -135,10 +136,11 @@ class OnlineParams:
     window_events: int = 50_000
     warmup_backlog: int | None = 3  # the same during the warm-up (no document is published then)
     warmup_stride: int = 3  # windows between those localised in one warm-up step
-    warmup_quick: bool = False  # during the warm-up every window's CMax in full (the rotation since the static stage)
-    warmup_pairs: str = "absolute"  # hand-eye pairs: "absolute" (since the static stage) or "relative" (consecutive)
+    warmup_quick: bool = True  # False: during the warm-up every window's CMax in full, none thinned
+    warmup_pairs: str = "relative"  # hand-eye pairs: "relative" (consecutive windows) or "absolute" (since the static stage)
+    warmup_relocalise: bool = False  # re-localise the warm-up windows with the hand-eye extrinsic (a step of its own)
     pair_max_s: float = 0.6  # hand-eye rotation pairs: consecutive localised windows at most this far apart
-    max_track_windows: int | None = 16  # CMax solves per step at most (older new windows thinned)
+    max_track_windows: int | None = 6  # more new windows in a step: every other older one left out
     max_between_dt_s: float = 0.075  # graph rotation-between factors only for adjacent windows
     track_keep_s: float = 2.0  # once integrating, the track keeps this much history (bounded cost)
     wait_track_support: bool = False  # localise a window only once CMax covers its LiDAR half window
@@ -180,8 +182,11 @@ class OnlineEstimator:
         self.skipped = 0
         self.steps = 0
         self._tried_at = None
+        self._static_wait = None  # data time before which the static stage is not tried again
         self._last_R = None  # (t_k, R_cam0_camk) of the last localised window (absolute rotation chain)
         self.timings: dict = {}
+        self.history: deque = deque(maxlen=2000)  # per step: stage, documents, new windows, timings (s)
+        self._last_new = 0
         self.diag: dict = {}
 
     # ------------------------------------------------------------------ stage 1
@@ -198,6 +203,7 @@ class OnlineEstimator:
             return False
         if se.interval.t1_ns + self.p.motion_lead_s * 1e9 > hi:
             self.error = "static stage seen, waiting for the motion to start"
+            self._static_wait = int(se.interval.t1_ns + self.p.motion_lead_s * 1e9)  # no attempt before
             return False
         edges = se.result.edges
         if len(edges) < 50:
@@ -240,6 +246,7 @@ class OnlineEstimator:
         half = self.duration_ns // 2
         need = max(half, _HALF_NS)
         n_new = max(0, (int(end_ns) - need - int(self._next_tk)) // int(self.p.window_spacing_ns) + 1)
+        self._last_new = n_new
         if n_new == 0:
             return
         track, window = self._solvers(rec.camera)
@@ -293,14 +300,16 @@ class OnlineEstimator:
         """Role of each of ``n_new`` new windows (oldest first): _TARGET (to localise: the newest
         ``max_backlog`` once integrating; while warming up ``warmup_backlog`` spread
         ``warmup_stride`` windows apart, for rotation about more axes), _SUPPORT (just before
-        a target: solved in full for the deskew), _TRACK (quick, the rotation track only) or
-        _SKIP (once integrating, beyond ``max_track_windows`` solves in a step: the oldest
-        thinned evenly, so a step's cost stays bounded)."""
+        a target: solved in full for the deskew), _TRACK (the rotation track only) or _SKIP
+        (with more than ``max_track_windows`` new windows, every other older one, which halves a
+        late step's cost)."""
         role = np.full(n_new, _TRACK, np.int8)
         if self._integrating():
             backlog, stride = self.p.max_backlog, 1
         else:
             backlog, stride = self.p.warmup_backlog, max(1, int(self.p.warmup_stride))
+            if sum(1 for st in self.states if st.pose is not None and st.pose.ok) >= self.p.warmup_windows:
+                backlog = 1  # enough windows, waiting for rotation about a second axis: one per step
         if backlog is None:
             role[:] = _TARGET
             return role
@@ -310,13 +319,15 @@ class OnlineEstimator:
         sup = sup[(sup >= 0)]
         role[sup[role[sup] != _TARGET]] = _SUPPORT
         cap = self.p.max_track_windows
-        if self._integrating() and cap is not None:
-            older = np.nonzero(role == _TRACK)[0]
-            room = int(cap) - int(np.count_nonzero(role != _TRACK))
-            if older.size > max(room, 0):
-                role[older] = _SKIP
-                if room > 0:
-                    role[older[np.unique(np.round(np.linspace(0, older.size - 1, room)).astype(int))]] = _TRACK
+        # no thinning before a window is localised: its start is the rotation since the static stage
+        chained = any(st.pose is not None and st.pose.ok for st in self.states)
+        if (self._integrating() or self.p.warmup_quick) and cap is not None and chained and n_new > int(cap):
+            # every other older window only: the spline through 100 ms knots still follows
+            # hand-held motion (0.05 rad/s RMS on the simulator; 150 ms knots: 0.2 rad/s, and the
+            # rotation since the last localised window, the next GICP start, is lost)
+            first_kept = int(np.nonzero(role != _TRACK)[0].min())
+            older = np.arange(first_kept)
+            role[older[(first_kept - older) % 2 == 0]] = _SKIP
         return role
 
     def _grow_track(self) -> None:
@@ -411,11 +422,11 @@ class OnlineEstimator:
             self.error = f"warming up: hand-eye rotation not determined yet ({exc})"
             return False
         self.diag["motion_rotation"] = {"pairs": len(RC), "moved_deg": rotation_angle_deg(self.X0[:3, :3].T @ X[:3, :3])}
-        # re-localise (deskew with the new extrinsic), each started from its current pose
-        for s in self.states:
-            init = s.L if s.pose.ok else _conjugate(X, s.R_cam)
-            pose = localise_window(rec, self.smap, s.t_k, _HALF_NS, self.track, X, init)
-            s.pose, s.L = pose, pose.T_lidar0_lidark.copy()
+        if self.p.warmup_relocalise:  # deskew again with the new extrinsic, from the current poses
+            for s in self.states:
+                init = s.L if s.pose.ok else _conjugate(X, s.R_cam)
+                pose = localise_window(rec, self.smap, s.t_k, _HALF_NS, self.track, X, init)
+                s.pose, s.L = pose, pose.T_lidar0_lidark.copy()
         c = pivot_from_motion(self.states)
         if c is not None and self.p.init is None:
             X[:3, 3] = c
@@ -588,6 +599,8 @@ class OnlineEstimator:
             hi = int(rec.time_range()[1]) if (rec.event_count or rec.scan_count) else None
             if hi is None or (self._tried_at is not None and hi - self._tried_at < self.p.retry_static_ns):
                 return []
+            if self._static_wait is not None and hi < self._static_wait:
+                return []
             self._tried_at = hi
             if not self._prepare(rec):
                 return []
@@ -609,19 +622,25 @@ class OnlineEstimator:
         try:
             if self.stage == "warming_up":
                 if not self._warm_ready:
-                    self._hand_eye(rec)  # re-localises: this step publishes nothing
-                    new = []
-                else:
+                    self._hand_eye(rec)
+                if self._warm_ready and (not self.p.warmup_relocalise or not new):
+                    # the graph starts with every warm-up window (when they were re-localised
+                    # in this step, in the next one: no step does both)
                     self._start_graph()
-                    new = list(self.states)  # all windows seen during the warm-up
+                    new = list(self.states)
                     warm_start = True
+                else:
+                    new = []
             if self.stage == "integrating" and new and (self._integrate_warmup(new) if warm_start else self._integrate(new)):
                 docs.append(self._document(new[-1], t_seen))
                 self.error = ""
         except (EvlcalError, ValueError) as exc:  # ValueError: FactorInputError
             self.error = f"window {new[-1].k if new else '?'}: {exc}"
         tm["graph"] = time.monotonic() - t
+        tm["total"] = time.monotonic() - t_seen
         self.timings = tm
+        self.history.append({"stage": self.stage, "docs": len(docs), "new_windows": self._last_new,
+                             "error": self.error[:80], **{k: round(v, 4) for k, v in tm.items()}})
         return docs
 
     @staticmethod

@@ -91,22 +91,27 @@ def sim_office_long(request):
 
 
 def test_roles_keep_the_newest_window_and_bound_the_work():
-    """Integrating: the newest window is localised, the one before it is its deskew support,
-    at most max_track_windows solves (the older ones thinned evenly); warming up: a few
-    targets spread apart, nothing thinned."""
+    """Integrating: the newest window is localised, the one before it is its deskew support;
+    with more new windows than max_track_windows every other older one is left out of the
+    track (once a window is localised: the first one starts from the rotation since the static
+    stage, which needs them all); warming up: a few targets spread apart."""
+    from types import SimpleNamespace
+
     from evlcal.service.online import _SKIP, _SUPPORT, _TARGET, _TRACK
 
     est = OnlineEstimator({"max_backlog": 1, "max_track_windows": 5, "warmup_backlog": 3, "warmup_stride": 3})
     est.stage = "integrating"
+    assert not np.any(est._roles(12) == _SKIP)  # nothing localised yet: a dense track
+    est.states.append(SimpleNamespace(pose=SimpleNamespace(ok=True)))
     r = est._roles(12)
     assert r[11] == _TARGET and r[10] == _SUPPORT and np.count_nonzero(r == _TARGET) == 1
-    assert np.count_nonzero(r != _SKIP) == 5 and np.count_nonzero(r == _TRACK) == 3
-    assert r[0] == _TRACK and r[9] == _TRACK  # thinned evenly over the older windows
+    assert list(np.nonzero(r == _TRACK)[0]) == [1, 3, 5, 7, 9]  # 100 ms knots behind the support
+    assert list(np.nonzero(r == _SKIP)[0]) == [0, 2, 4, 6, 8]
     assert list(est._roles(3)) == [_TRACK, _SUPPORT, _TARGET]  # few new windows: none left out
     est.stage = "warming_up"
     r = est._roles(12)
     assert list(np.nonzero(r == _TARGET)[0]) == [5, 8, 11] and list(np.nonzero(r == _SUPPORT)[0]) == [4, 7, 10]
-    assert not np.any(r == _SKIP)
+    assert list(np.nonzero(r == _SKIP)[0]) == [0, 2]
     est.p.max_backlog = None  # keep all: every window localised
     est.stage = "integrating"
     assert np.all(est._roles(4) == _TARGET)
@@ -157,7 +162,7 @@ def test_each_step_integrates_the_newest_complete_window(sim_office):
         assert len(out) <= 1
         docs += out
         t += int(0.3e9)
-    assert warm_steps >= 2 and len(docs) >= 2, (warm_steps, len(docs), est.error)
+    assert warm_steps >= 1 and len(docs) >= 3, (warm_steps, len(docs), est.error)
     n_windows = (est._next_tk - (est.m0 + est.duration_ns // 2)) // est.p.window_spacing_ns
     assert est.skipped + len(est.states) == n_windows and est.skipped > len(est.states)
     assert docs[-1]["windows_skipped"] == est.skipped
@@ -196,7 +201,7 @@ def test_replay_publishes_converging_estimates(sim_office_long):
             st = rig.status()
         finally:
             rig.close()
-    assert len(docs) >= 2, st["online"]
+    assert len(docs) >= 2, (st["online"], list(node.rig("sim").online.history)[-5:])
     for d in docs:
         _check_document(d)
         assert d["rig"] == "sim"
@@ -213,7 +218,8 @@ def test_replay_publishes_converging_estimates(sim_office_long):
     # convergence is measured from the start the service began at (the nominal extrinsic)
     r0, t0 = _err(nominal_extrinsic(), X_true)
     r1, t1 = _err(docs[-1]["T_lidar_camera"], X_true)
-    assert r1 < 0.5 and t1 < 0.03, (r1, t1)
+    trail = [(d["windows_integrated"], *np.round(_err(d["T_lidar_camera"], X_true), 4)) for d in docs]
+    assert r1 < 0.5 and t1 < 0.03, (trail, st["online"])
     assert r1 < r0 and t1 < t0, ((r0, t0), (r1, t1))
     assert docs[-1]["status"] == "ok"
     # the covariance shrinks as windows are integrated
