@@ -178,10 +178,10 @@ def _vertical(segs):
 
 def test_spinning_creases_crossed_along_a_ring_are_the_intersection_of_their_walls(spinning):
     """The room's vertical corners (creases) seen by the spinning LiDAR: with the side-plane
-    test on every edge point of the ring image the points are where the two walls meet
+    test on every edge point the points are where the two walls meet
     (measured 0.84 within 2 cm), without it on the pixel beside the corner (0.11)."""
     xyz, refl, info, sc, res = spinning
-    off = extract_edges(xyz, refl, info, crease_check="")
+    off = extract_edges(xyz, refl, info, crease_check=False)
     share = {}
     for name, r in (("on", res), ("off", off)):
         d, near = min_segment_distance(r.edges.positions, sc.segments)
@@ -464,14 +464,15 @@ def _sim_scores(sim, res, lidar, static_s=1.0, sampling=False):
 # coverage.  History: avia office 0.812 / 0.600 -> 0.857 / 0.571, lab 0.805 / 0.659 -> 0.884 / 0.645
 # (cluster range, same-side plane fits, line projection); spinning32 office 0.412 / 0.180 ->
 # 0.476 / 0.197 (issue rule).  2026-12-13, after the ring-image fixes (rings were split between
-# rows), side-plane placement in sampling gaps, crease intersections in the ring image and
-# filling edges between rings, measured (issue rule | sampling rule):
-#   avia       office 0.856 / 0.571 | same,   lab 0.883 / 0.646 | same
-#   spinning32 office 0.651 / 0.316 | 0.850 / 0.504,   lab 0.592 / 0.269 | 0.786 / 0.426
+# rows), side-plane placement in sampling gaps, crease intersections (side planes > 30 deg
+# apart meeting between the edge pixel and its partner) on every edge point and filling edges
+# between rings, measured (issue rule | sampling rule):
+#   avia       office 0.885 / 0.598 | same,   lab 0.905 / 0.669 | same
+#   spinning32 office 0.649 / 0.315 | 0.850 / 0.504,   lab 0.594 / 0.269 | 0.788 / 0.426
 # (a 3 s static stage does not help the spinning32: it fires the same directions every turn).
-# The issue's targets (90 % / 70 %) are NOT met at 1 s for either LiDAR, under either rule; the
-# Avia meets them with a 3 s static stage (test below).
-_FLOORS = {"avia": {"issue": (0.84, 0.56), "sampling": (0.84, 0.56)},
+# The issue's targets (90 % / 70 %) are NOT met at 1 s (only the Avia lab precision is), under
+# either rule; the Avia meets them with a 3 s static stage (test below).
+_FLOORS = {"avia": {"issue": (0.87, 0.58), "sampling": (0.87, 0.58)},
            "spinning32": {"issue": (0.58, 0.26), "sampling": (0.77, 0.41)}}
 
 
@@ -494,7 +495,7 @@ def test_simulator_edges_against_true_edges(scene, lidar):
 def test_simulator_avia_3s_static_stage_meets_the_issue_targets(scene):
     """Issue 4: >= 90 % of the edge points within 2 cm (or 1.5 footprints) of a true edge,
     >= 70 % of the visible true edge length covered - Avia, 3 s static stage (720 k points).
-    Measured 2026-12-13, seed 0: office 0.904 / 0.723, lab 0.923 / 0.764 (the same under the
+    Measured 2026-12-13, seed 0: office 0.905 / 0.724, lab 0.927 / 0.769 (the same under the
     sampling rule of :func:`_sim_scores`).  The spinning32 does not meet them (see _FLOORS)."""
     from evlcal.clients.simulate import simulate
     from evlcal.service.static_stage import accumulate_static_cloud
