@@ -17,7 +17,7 @@ A match is rejected when
 * the LiDAR edge direction, projected into the image, disagrees with the event edge
   direction by more than ``max_angle_deg``.
 
-All vectorised; nearest neighbours through open3d's batched kNN.
+All vectorised; nearest neighbours through small_gicp's kd-tree (built once per window: :class:`EventIndex`).
 """
 
 from __future__ import annotations
@@ -113,25 +113,24 @@ class EventIndex:
     :func:`associate` takes it in place of the pixel array."""
 
     def __init__(self, px: np.ndarray):
-        import open3d as o3d
+        import small_gicp
 
         self.px = np.asarray(px, np.float64).reshape(-1, 2)
-        self._nns = None
-        if self.px.shape[0]:
-            self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(_pad3(self.px)))
-            self._nns.knn_index()
+        self._pts = _pad3(self.px)  # the tree's points (z = 0), kept alive with it
+        self._tree = small_gicp.KdTree(self._pts) if self.px.shape[0] else None
 
     def __len__(self) -> int:
         return int(self.px.shape[0])
 
     def knn(self, queries2d: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Indices (Q,k) into ``px`` and distances (Q,k) px of the k nearest, nearest first."""
-        import open3d as o3d
-
-        if self._nns is None:
-            raise CalibrationError("kNN query on a window with no edge event pixels")
-        idx, sq = self._nns.knn_search(o3d.core.Tensor(_pad3(np.asarray(queries2d, np.float64))), k)
-        return idx.numpy().astype(np.int64).reshape(-1, k), np.sqrt(sq.numpy().astype(np.float64).reshape(-1, k))
+        if self._tree is None or k > self.px.shape[0]:
+            raise CalibrationError(f"kNN query for k={k} on a window with {self.px.shape[0]} edge event pixels")
+        q = np.asarray(queries2d, np.float64).reshape(-1, 2)
+        if not q.shape[0]:
+            return np.empty((0, k), np.int64), np.empty((0, k))
+        idx, sq = self._tree.batch_knn_search(_pad3(q), int(k))
+        return np.asarray(idx).astype(np.int64).reshape(-1, k), np.sqrt(np.asarray(sq, np.float64).reshape(-1, k))
 
 
 def image_flow(p_c: np.ndarray, omega: np.ndarray, K: np.ndarray, dt: float = 1e-3) -> np.ndarray:

@@ -67,7 +67,10 @@ class CalibrateParams:
     ``init``: 4x4 ``T_lidar_camera`` start (default: :func:`nominal_extrinsic`).
     ``static_interval_ns`` / ``motion_interval_ns``: overrides of the detection.
     ``window_spacing_ns``: between event-window centres; ``max_windows``: at most this
-    many windows (evenly thinned).  ``holdout_every``: every n-th window is held out of
+    many windows in the graph (evenly thinned; contrast maximisation runs on all of them for
+    the rotation track; 40 instead of 60 was measured 0.13 deg / 0.5 cm off instead of 0.06 /
+    0.2 on the office 3 s + 4 s); ``cmax_max_events``: events per window used by contrast
+    maximisation (time-uniform stride; 50 k instead of all ~100 k: 0.11 deg / 0.7 cm there).  ``holdout_every``: every n-th window is held out of
     the fit and scores it (0 = none).  ``gates_px``: association gate per outer round.
     ``motion_rotation``: use the hand-eye rotation from the motion as the start.
     ``motion_translation``: also try the rotation pivot seen in the GICP poses as the
@@ -91,6 +94,7 @@ class CalibrateParams:
     window_spacing_ns: int = 50_000_000
     window_duration_ns: int | None = None  # None: chosen from the event rate (event_window.plan_windows)
     max_windows: int = 60
+    cmax_max_events: int = 400_000  # contrast maximisation uses at most this many events per window (time-uniform stride)
     holdout_every: int = 5
     gates_px: tuple = (12.0, 3.0)
     max_rounds: int = 8
@@ -199,7 +203,7 @@ class _Progress:
 # --------------------------------------------------------------------------- stages
 
 def _motion_stage(rec: Recording, cfg: CalibrateParams, t_static_end: int, progress: _Progress):
-    from .cmax import ContrastMaximizer
+    from .cmax import CmaxConfig, ContrastMaximizer
     from .event_window import plan_windows
     from .registration import RotationTrack
 
@@ -215,7 +219,7 @@ def _motion_stage(rec: Recording, cfg: CalibrateParams, t_static_end: int, progr
     else:
         plan = plan_windows(rec, m0, m1, spacing_ns=cfg.window_spacing_ns)
     wins = list(plan.windows)  # all of them: the rotation track needs dense angular velocities
-    cm = ContrastMaximizer(rec.camera)
+    cm = ContrastMaximizer(rec.camera, CmaxConfig(max_events=int(cfg.cmax_max_events)))
     motions = []
     omega = None
     for i, w in enumerate(wins):
@@ -376,7 +380,7 @@ def calibrate(recording: Recording, params: CalibrateParams | dict | None = None
 
 
 _PREPARED_KEYS = ("static_interval_ns", "motion_interval_ns", "window_spacing_ns", "window_duration_ns",
-                  "max_windows", "min_edge_linearity")
+                  "max_windows", "cmax_max_events", "min_edge_linearity")
 
 
 @dataclass
