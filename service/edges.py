@@ -645,10 +645,11 @@ def _side_planes(ref: np.ndarray, uv: np.ndarray, toward: np.ndarray, cen: np.nd
     normal = np.zeros((n, 3))
     point = ref.copy()
     ok = np.ones(n, bool)
+    iu = np.triu_indices(3)
     for it in range(passes):
         sw = np.zeros(n)
         s1 = np.zeros((n, 3))
-        s2 = np.zeros((n, 3, 3))
+        s2 = np.zeros((n, 6))             # upper triangle of the second moments
         for dy in range(-hy, hy + 1):
             for dx in range(-hx, hx + 1):
                 yy, xx = uv[:, 1] + dy, uv[:, 0] + dx
@@ -658,15 +659,20 @@ def _side_planes(ref: np.ndarray, uv: np.ndarray, toward: np.ndarray, cen: np.nd
                 use &= np.abs(depth[yy, xx] - d0) <= tol
                 q = cen[f] - ref
                 if it > 0:
-                    use &= np.abs(np.einsum("ij,ij->i", cen[f] - point, normal)) <= 0.5 * tol
+                    use &= np.abs(np.einsum("ij,ij->i", q - point_rel, normal)) <= 0.5 * tol
                 w = np.where(use, weight[f], 0.0)
                 sw += w
-                s1 += q * w[:, None]
-                s2 += np.einsum("ni,nj->nij", q, q) * w[:, None, None]
+                qw = q * w[:, None]
+                s1 += qw
+                s2 += qw[:, iu[0]] * q[:, iu[1]]
         m = s1 / np.maximum(sw, 1e-12)[:, None]
-        C = s2 / np.maximum(sw, 1e-12)[:, None, None] - np.einsum("ni,nj->nij", m, m)
+        C = np.empty((n, 3, 3))
+        C[:, iu[0], iu[1]] = s2 / np.maximum(sw, 1e-12)[:, None]
+        C[:, iu[1], iu[0]] = C[:, iu[0], iu[1]]
+        C -= np.einsum("ni,nj->nij", m, m)
         evals, evecs = np.linalg.eigh(C)
         normal = evecs[:, :, 0]
+        point_rel = m
         point = ref + m
         ok = (sw > 0) & (evals[:, 1] > 0.02 * np.maximum(evals[:, 2], 1e-18)) & \
              (evals[:, 0] <= np.maximum(0.01 * evals.sum(1), max_rms ** 2))
