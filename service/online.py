@@ -117,7 +117,7 @@ class OnlineParams:
     window_spacing_ns: int = 50_000_000
     window_duration_ns: int | None = None
     motion_lead_s: float = 0.3
-    warmup_windows: int = 4
+    warmup_windows: int = 6
     min_rotated_deg: float = 2.0
     min_axis_spread_deg: float = 6.0  # rotation about a second axis before the hand-eye rotation
     reassociate_windows: int = 3
@@ -313,7 +313,16 @@ class OnlineEstimator:
         if backlog is None:
             role[:] = _TARGET
             return role
-        tg = np.arange(n_new - 1, -1, -stride)[:max(1, int(backlog))]
+        tg = np.arange(n_new - 1, -1, -stride)
+        if not self._integrating() and self.states:
+            # warm-up windows at least `stride` windows apart across steps too: a warm-up
+            # over a short burst of motion left the translation 4-5 cm off
+            first_new = int(self._next_tk)  # centre of the first new window
+            gap = (first_new - int(self.states[-1].t_k)) // int(self.p.window_spacing_ns)
+            tg = tg[tg + gap >= stride]
+            if tg.size == 0:
+                return role
+        tg = tg[:max(1, int(backlog))]
         role[tg] = _TARGET
         sup = tg - 1
         sup = sup[(sup >= 0)]
@@ -428,6 +437,11 @@ class OnlineEstimator:
                 pose = localise_window(rec, self.smap, s.t_k, _HALF_NS, self.track, X, init)
                 s.pose, s.L = pose, pose.T_lidar0_lidark.copy()
         c = pivot_from_motion(self.states)
+        if c is None and self.p.init is None and len(ok) < 3 * self.p.warmup_windows:
+            # the edges alone hardly move the translation from a wrong start (a run that started
+            # without the pivot stayed 4.7 cm off): wait for rotation that determines it
+            self.error = "warming up: the rotations do not determine the pivot (translation start) yet"
+            return False
         if c is not None and self.p.init is None:
             X[:3, 3] = c
             self.diag["motion_translation"] = {"pivot_lidar_m": c.tolist()}

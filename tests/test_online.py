@@ -102,7 +102,8 @@ def test_roles_keep_the_newest_window_and_bound_the_work():
     est = OnlineEstimator({"max_backlog": 1, "max_track_windows": 5, "warmup_backlog": 3, "warmup_stride": 3})
     est.stage = "integrating"
     assert not np.any(est._roles(12) == _SKIP)  # nothing localised yet: a dense track
-    est.states.append(SimpleNamespace(pose=SimpleNamespace(ok=True)))
+    est._next_tk = 10_000_000_000  # centre of the first new window (ns)
+    est.states.append(SimpleNamespace(pose=SimpleNamespace(ok=True), t_k=0))
     r = est._roles(12)
     assert r[11] == _TARGET and r[10] == _SUPPORT and np.count_nonzero(r == _TARGET) == 1
     assert list(np.nonzero(r == _TRACK)[0]) == [1, 3, 5, 7, 9]  # 100 ms knots behind the support
@@ -112,6 +113,10 @@ def test_roles_keep_the_newest_window_and_bound_the_work():
     r = est._roles(12)
     assert list(np.nonzero(r == _TARGET)[0]) == [5, 8, 11] and list(np.nonzero(r == _SUPPORT)[0]) == [4, 7, 10]
     assert list(np.nonzero(r == _SKIP)[0]) == [0, 2]
+    # ... and at least warmup_stride windows after the last warm-up window of an earlier step
+    est.states[-1].t_k = est._next_tk - 50_000_000  # the window just before the new ones
+    assert list(np.nonzero(est._roles(4) == _TARGET)[0]) == [3]
+    assert not np.any(est._roles(2) == _TARGET)  # both too close
     est.p.max_backlog = None  # keep all: every window localised
     est.stage = "integrating"
     assert np.all(est._roles(4) == _TARGET)
@@ -162,7 +167,7 @@ def test_each_step_integrates_the_newest_complete_window(sim_office):
         assert len(out) <= 1
         docs += out
         t += int(0.3e9)
-    assert warm_steps >= 1 and len(docs) >= 3, (warm_steps, len(docs), est.error)
+    assert warm_steps >= 2 and len(docs) >= 2, (warm_steps, len(docs), est.error)
     n_windows = (est._next_tk - (est.m0 + est.duration_ns // 2)) // est.p.window_spacing_ns
     assert est.skipped + len(est.states) == n_windows and est.skipped > len(est.states)
     assert docs[-1]["windows_skipped"] == est.skipped
