@@ -51,6 +51,7 @@ def main() -> None:
         with contextlib.redirect_stdout(io.StringIO()):
             rc = cli(["calibrate", str(path), "--out", str(out), "--quiet"])
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        load_end = os.getloadavg()[0]
         doc = json.loads(out.read_text())
     e = extrinsic_error(doc["T_lidar_camera"], sim.truth.T_lidar_camera)
     tm = doc["diagnostics"]["timings_s"]
@@ -58,8 +59,11 @@ def main() -> None:
         f"office seed {args.seed}, {args.static:g} s static + {args.motion:g} s motion (recording {length_s:.2f} s), "
         f"from the nominal; exit {rc}, status {doc['status']}",
         f"wall {wall:.1f} s -> real-time factor {wall / length_s:.2f}; process CPU {cpu:.1f} s "
-        f"(CPU / length {cpu / length_s:.2f}); 1-min load average at the start {load:.1f}",
-        "stages (s): " + ", ".join(f"{k[:-2] if k.endswith('_s') else k} {v:.1f}" for k, v in tm.items()),
+        f"(CPU / length {cpu / length_s:.2f}); 1-min load average at the start {load:.1f}, at the end {load_end:.1f}",
+        "stages (s, wall): " + ", ".join(f"{k[:-2] if k.endswith('_s') else k} {v:.1f}" for k, v in tm.items())
+        + (" (relocalisation is part of estimation)" if "relocalisation_s" in tm else ""),
+        "starts run: " + ", ".join(f"{s_['start']} ({s_.get('rounds', '?')} rounds)" for s_ in doc["diagnostics"]["starts"])
+        + (f"; skipped: {', '.join(doc['diagnostics']['starts_skipped'])}" if doc["diagnostics"].get("starts_skipped") else ""),
         f"error vs truth: {e[0]:.3f} deg, {100 * e[1]:.2f} cm; ppre {doc['ppre_px']:.3f} px, held out "
         f"{doc['ppre_holdout_px'] if doc['ppre_holdout_px'] is None else round(doc['ppre_holdout_px'], 3)} px; "
         f"{doc['windows_used']} windows",

@@ -126,6 +126,7 @@ class CalibrateParams:
     # inside that gate score ~0.75 px and more, so a result above this is not trusted
     max_holdout_ppre_px: float = 0.75
     seed: int = 0
+    workers: int = 2  # threads for the re-deskew/GICP of windows started from their poses (same result as 1)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "CalibrateParams":
@@ -250,7 +251,7 @@ _ROUGH_VOXEL_M = 0.1  # scan voxels of the first, rough localisation pass
 
 
 def _localise(rec, smap, states, track, X, half_ns, t_static_end, redo_all=True, passes="all",
-              passes_initial="refine", scan_voxel_m=None):
+              passes_initial="refine", scan_voxel_m=None, workers=1):
     """Deskew + GICP of every window, chained (:func:`registration.localise_windows`);
     ``redo_all=False`` starts the windows that are already localised from their estimates,
     with the GICP passes ``passes_initial`` ("refine": only the narrow gate, the start being
@@ -261,7 +262,8 @@ def _localise(rec, smap, states, track, X, half_ns, t_static_end, redo_all=True,
     if not redo_all:
         initial = [s.L if (s.L is not None and s.pose is not None and s.pose.ok) else None for s in states]
     poses = localise_windows(rec, smap, [s.t_k for s in states], half_ns, track, X, t_static_end=t_static_end,
-                             initial=initial, passes=passes, passes_initial=passes_initial, scan_voxel_m=scan_voxel_m)
+                             initial=initial, passes=passes, passes_initial=passes_initial, scan_voxel_m=scan_voxel_m,
+                             workers=workers)
     for s, pose in zip(states, poses):
         s.pose = pose
         s.L = pose.T_lidar0_lidark.copy()
@@ -352,7 +354,7 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
                 # moved so far that the deskew changed more than it is sure to cover (at 3 rad/s
                 # a 5 deg change moves points 50 ms from t_k by ~1.3 cm per metre of range)
                 _localise(recording, smap, states, track, X, half_ns, t_ref, redo_all=False,
-                          passes_initial="refine" if dd <= 5.0 else "all")
+                          passes_initial="refine" if dd <= 5.0 else "all", workers=max(1, int(cfg.workers)))
                 if timings is not None:
                     timings["relocalisation_s"] = timings.get("relocalisation_s", 0.0) + time.perf_counter() - t_l
                 X_deskew = X.copy()

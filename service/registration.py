@@ -698,6 +698,19 @@ def localise_window(recording: Recording, map_: StaticMap, t_k: int, half_window
     return pose
 
 
+class _SerialPoints:
+    """``points(t0, t1)`` of a recording, one call at a time (for :func:`localise_windows`' threads)."""
+
+    def __init__(self, recording: Recording):
+        import threading
+
+        self._rec, self._lock = recording, threading.Lock()
+
+    def points(self, t0: int | None = None, t1: int | None = None) -> LidarPoints:
+        with self._lock:
+            return self._rec.points(t0, t1)
+
+
 def _conjugate(X: np.ndarray, R_c: np.ndarray) -> np.ndarray:
     """LiDAR motion of a camera rotation about the camera centre: ``X [R_c 0; 0 1] X^-1``."""
     T = np.eye(4)
@@ -708,7 +721,7 @@ def _conjugate(X: np.ndarray, R_c: np.ndarray) -> np.ndarray:
 def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_window_ns: int, track: RotationTrack,
                      T_lidar_camera: np.ndarray, *, t_static_end: int | None = None, deskew_points: bool = True,
                      initial: list | None = None, passes: str = "all", passes_initial: str | None = None,
-                     scan_voxel_m: float | None = None) -> list[LidarPose]:
+                     scan_voxel_m: float | None = None, workers: int = 1) -> list[LidarPose]:
     """:func:`localise_window` for every window centre in ``times_ns`` (sorted), chained.
 
     The first window (and any after which no registration succeeded yet) starts from the
@@ -720,7 +733,10 @@ def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_windo
     (e.g. the current estimates when only the extrinsic used for deskewing changed);
     ``passes`` (see :func:`register_scan`) for every window, ``passes_initial`` (default the
     same) for those started from ``initial``: "refine" skips their wide-gate GICP pass;
-    ``scan_voxel_m`` as :func:`register_scan`.
+    ``scan_voxel_m`` as :func:`register_scan`.  ``workers`` > 1: the windows started from
+    ``initial`` do not depend on one another and are localised by that many threads
+    (small_gicp backend; the track's integration grid is grown beforehand so no thread
+    rebuilds it; the poses are the same as with one worker); the others are chained after.
     """
     X = np.asarray(T_lidar_camera, np.float64)
     times = np.asarray(times_ns, np.int64).reshape(-1)
@@ -729,7 +745,30 @@ def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_windo
     t_ref = int(track.times_ns[0]) if t_static_end is None else int(t_static_end)
     out: list[LidarPose] = []
     prev: LidarPose | None = None
+    done: dict[int, LidarPose] = {}
+    if times.size and track.times_ns.size > 1:
+        # the integration grid covers every point time of the windows before any thread uses it
+        # (and whatever the number of workers, so the poses do not depend on it)
+        reach = int(max(half_window_ns, map_.config.max_half_window_ns))
+        track._ensure_grid(int(min(times.min(), t_ref)) - reach, int(times.max()) + reach)
+    given = [i for i in range(times.size) if initial is not None and initial[i] is not None]
+    if int(workers) > 1 and len(given) > 1 and map_.backend == "small_gicp":
+        from concurrent.futures import ThreadPoolExecutor
+
+        how_given = passes if passes_initial is None else passes_initial
+        reader = _SerialPoints(recording)  # readers (bag files) need not be thread-safe
+        with ThreadPoolExecutor(int(workers)) as ex:
+            futs = {i: ex.submit(localise_window, reader, map_, int(times[i]), half_window_ns, track, X,
+                                 np.asarray(initial[i], np.float64), deskew_points=deskew_points, passes=how_given,
+                                 scan_voxel_m=scan_voxel_m) for i in given}
+            done = {i: f.result() for i, f in futs.items()}
     for i, t_k in enumerate(times):
+        if i in done:
+            pose = done[i]
+            out.append(pose)
+            if pose.ok:
+                prev = pose
+            continue
         how = passes
         if initial is not None and initial[i] is not None:
             init = np.asarray(initial[i], np.float64)

@@ -1,13 +1,15 @@
 """Deskew + GICP localisation against a static map (service/registration.py).
 
 Ground truth here is geometric: a synthetic room whose walls are known, scans
-taken from known poses, and rotations computed independently with GTSAM.
+taken from known poses, and rotations computed independently with GTSAM; the calibrator's
+GICP passes against the simulator's LiDAR trajectory.
 """
 
 import gtsam
 import numpy as np
 import pytest
 
+from evlcal.service.errors import RegistrationError
 from evlcal.service.recording import LidarPoints
 from evlcal.service.registration import (RegistrationConfig, StaticMap, deskew, register_scan, so3_exp)
 
@@ -182,3 +184,56 @@ def test_rotation_track_knows_where_it_is_not_pinned_down():
     track = RotationTrack(t0 + np.array([0, 50, 100, 200, 250]) * ms, np.zeros((5, 3)))
     q = t0 + np.array([-10, 25, 100, 150, 130, 260]) * ms
     np.testing.assert_allclose(track.unsupported_s(q), [0.010, 0.0, 0.0, 0.025, 0.005, 0.010], atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- the calibrator's passes
+
+@pytest.fixture(scope="module")
+def office_windows(sim_office):
+    """Static map, CMax rotation track and window centres of the shared simulated office."""
+    from evlcal.service.cmax import estimate_motion
+    from evlcal.service.event_window import plan_windows
+    from evlcal.service.registration import RegistrationConfig, RotationTrack, StaticMap
+    from evlcal.service.static_stage import accumulate_static_cloud, find_static_interval
+
+    rec = sim_office.recording
+    static = find_static_interval(rec)
+    smap = StaticMap(accumulate_static_cloud(rec, static).xyz, RegistrationConfig())
+    plan = plan_windows(rec, static.t1_ns, int(rec.time_range()[1]) + 1, spacing_ns=50_000_000)
+    motions = [m for m in estimate_motion(rec, plan) if m.converged]
+    track = RotationTrack(np.array([m.t_k for m in motions], np.int64), np.array([m.omega for m in motions]))
+    return rec, smap, track, track.times_ns[::2].copy(), int(static.t1_ns), sim_office.truth
+
+
+def _median_error(poses, truth):
+    rows = [_error(p.T_lidar0_lidark, truth.T_world_lidar_at(int(p.t_k))) for p in poses if p.ok]
+    return float(np.median([r[0] for r in rows])), float(np.median([r[1] for r in rows])), len(rows)
+
+
+def test_rough_pass_then_narrow_gate_matches_the_full_registration_and_threads_change_nothing(office_windows):
+    """The calibrator's path: a rough pass (wide gate only, 10 cm voxels), then each window
+    refined from it with the narrow gate alone - as close to the truth as both passes from
+    the chained start; and the refinement run by two threads gives exactly the same poses."""
+    from evlcal.service.registration import localise_windows
+
+    rec, smap, track, times, t_static_end, truth = office_windows
+    X = truth.T_lidar_camera
+    h = 50_000_000
+    full = localise_windows(rec, smap, times, h, track, X, t_static_end=t_static_end)
+    rough = localise_windows(rec, smap, times, h, track, X, t_static_end=t_static_end, passes="wide",
+                             scan_voxel_m=0.1)
+    init = [p.T_lidar0_lidark if p.ok else None for p in rough]
+    one = localise_windows(rec, smap, times, h, track, X, t_static_end=t_static_end, initial=init,
+                           passes_initial="refine", workers=1)
+    two = localise_windows(rec, smap, times, h, track, X, t_static_end=t_static_end, initial=init,
+                           passes_initial="refine", workers=2)
+    for a, b in zip(one, two):
+        assert a.ok == b.ok and a.t_k == b.t_k
+        np.testing.assert_array_equal(a.T_lidar0_lidark, b.T_lidar0_lidark)
+        np.testing.assert_array_equal(a.information, b.information)
+    e_full, e_one, e_rough = _median_error(full, truth), _median_error(one, truth), _median_error(rough, truth)
+    assert e_one[2] >= e_full[2] - 1 and e_one[2] >= 0.9 * len(times)
+    assert e_one[0] < 0.1 and e_one[1] < 0.01, e_one  # the issue's per-window bound
+    assert e_one[0] <= e_full[0] + 0.01 and e_one[1] <= e_full[1] + 0.001, (e_one, e_full)
+    with pytest.raises(RegistrationError, match="passes 'fast'"):
+        localise_windows(rec, smap, times[:1], h, track, X, passes="fast")
