@@ -242,6 +242,7 @@ def main() -> int:
                  f"service in its own process, client in another, zenoh peer over tcp/127.0.0.1; "
                  f"{args.seconds:g} s of data at 12 M events/s + 240 k points/s (24 k-point scans at 10 Hz); "
                  f"other engineers' jobs share the 2 cores (1-min load average at the start: {load:.1f})"
+                 + "; online refinement on (each bench rig's estimator looks for a static stage in the random data)"
                  + ("; meanwhile the service runs a pure-Python (GIL-holding) calibration job" if args.busy else "")
                  + ".\n",
                  "| packet (ms of data) | packets | events/s accepted | points/s | x real time | rejected/dropped |",
@@ -255,8 +256,8 @@ def main() -> int:
                          f"service (includes one status query round trip), {latency['samples']} samples: "
                          f"p50 {latency['p50_ms']} ms, p90 {latency['p90_ms']} ms, p99 {latency['p99_ms']} ms, "
                          f"max {latency['max_ms']} ms; sender at most {latency['max_behind_real_time_ms']} ms "
-                         f"behind real time; rejected {latency['rejected'] or 'none'}. (The issue's window -> "
-                         f"estimate latency needs the online engine, not built yet.)")
+                         f"behind real time; rejected {latency['rejected'] or 'none'}. (The window -> estimate "
+                         f"latency of the online refinement is benchmarks/bench_online.py's.)")
         lines.append(f"\nWire codec alone (one core, 120 k-event packets, checks included): encode "
                      f"{codec['encode_events_per_s'] / 1e6:.0f} M events/s, decode {codec['decode_events_per_s'] / 1e6:.0f} "
                      f"M events/s, scan decode {codec['decode_points_per_s'] / 1e6:.0f} M points/s.")

@@ -121,14 +121,16 @@ class OnlineParams:
     min_rotated_deg: float = 2.0
     min_axis_spread_deg: float = 6.0  # rotation about a second axis before the hand-eye rotation
     reassociate_windows: int = 3
-    gates_px: tuple = (12.0, 6.0, 4.0, 3.0)
+    refresh_windows: int = 2  # and this many of the windows associated longest ago, each step
+    gates_px: tuple = (12.0, 3.0)  # as the batch calibrator: 6 / 4 px pulled the estimate away first
     gate_every: int = 1  # windows integrated per gate step
     ok_windows: int = 6
     sigma_px: float = 1.0
     hand_eye_sigma_rad: float = 2e-3
     association_m: int = 10
     extra_updates: int = 2
-    retry_static_ns: int = 200_000_000  # data time between attempts at the static stage
+    retry_static_ns: int = 200_000_000  # data time between attempts at the static stage (at least 4x an attempt's cost)
+    static_search_s: float | None = 10.0  # the static stage is looked for in the last this many seconds
     max_backlog: int | None = 1
     track_quick: bool = True
     window_quick: bool = True  # the localised windows and their support quick as well (edges from its image)
@@ -139,6 +141,8 @@ class OnlineParams:
     warmup_quick: bool = True  # False: during the warm-up every window's CMax in full, none thinned
     warmup_pairs: str = "relative"  # hand-eye pairs: "relative" (consecutive windows) or "absolute" (since the static stage)
     warmup_relocalise: bool = False  # re-localise the warm-up windows with the hand-eye extrinsic (a step of its own)
+    warmup_updates: int = 4  # iSAM2 relinearisations per gate of the warm-up batch
+    warmup_final_rounds: int = 5  # association rounds at the narrowest gate in that batch, at most (until X moves < 0.01 deg / 1 mm)
     pair_max_s: float = 0.6  # hand-eye rotation pairs: consecutive localised windows at most this far apart
     max_track_windows: int | None = 6  # more new windows in a step: every other older one left out
     max_between_dt_s: float = 0.075  # graph rotation-between factors only for adjacent windows
@@ -179,9 +183,11 @@ class OnlineEstimator:
         self.graph = None
         self.integrated = 0
         self._gate_step = 0  # windows integrated, for the gate schedule
+        self._assoc_step: dict = {}  # window index -> step of its last association
         self.skipped = 0
         self.steps = 0
         self._tried_at = None
+        self._retry_ns = int(self.p.retry_static_ns)
         self._static_wait = None  # data time before which the static stage is not tried again
         self._last_R = None  # (t_k, R_cam0_camk) of the last localised window (absolute rotation chain)
         self.timings: dict = {}
@@ -196,8 +202,15 @@ class OnlineEstimator:
         from .registration import RegistrationConfig, StaticMap, map_points
 
         lo, hi = rec.time_range()
+        search = int(self.p.static_search_s * 1e9) if self.p.static_search_s else None
+        if search is not None and hi - lo > search:  # an attempt costs O(data): only the recent part
+            from .recording import CroppedRecording
+
+            part = CroppedRecording(rec, int(hi) - search, None)
+        else:
+            part = rec
         try:
-            se = static_edges(rec)
+            se = static_edges(part)
         except EvlcalError as exc:
             self.error = f"static stage not found yet: {exc}"
             return False
@@ -478,6 +491,7 @@ class OnlineEstimator:
         if not s.pose.ok:
             return False
         a = self._associate([s], gate).get(s.k)
+        self._assoc_step[s.k] = self.steps
         if a is None or len(a) < 10:
             pts, c, n = np.empty((0, 3)), np.empty((0, 2)), np.empty((0, 2))
         else:
@@ -507,7 +521,12 @@ class OnlineEstimator:
         added = [s for s in new if self._add(s)]
         if not added:
             return False
-        recent = [w for w in self.states if w.k in self.graph.windows][-self.p.reassociate_windows:]
+        inside = [w for w in self.states if w.k in self.graph.windows]
+        recent = inside[-self.p.reassociate_windows:]
+        # and the windows associated longest ago (round robin): an association made at an
+        # estimate since corrected otherwise holds X near where it was
+        older = sorted((w for w in inside if w not in recent), key=lambda w: self._assoc_step.get(w.k, -1))
+        recent = recent + older[:max(0, int(self.p.refresh_windows))]
         assoc = self._associate(recent)
         extra, self.graph.extra_updates = self.graph.extra_updates, 0  # relinearise once after all swaps
         try:
@@ -520,21 +539,27 @@ class OnlineEstimator:
 
     def _integrate_warmup(self, states: list) -> bool:
         """The warm-up windows at once: added with associations at the widest gate, then
-        re-associated at each narrower gate of ``gates_px`` in turn (the batch calibrator's
-        outer loop on a few windows), one relinearisation per gate."""
+        re-associated at each narrower gate of ``gates_px`` in turn and ``warmup_final_rounds``
+        more times at the narrowest (the batch calibrator's outer loop on a few windows),
+        ``warmup_updates`` relinearisations per gate."""
         gates = [float(g) for g in self.p.gates_px]
         extra = self.graph.extra_updates
         added = [s for s in states if self._add(s, gates[0])]
         if not added:
             return False
-        self.graph.update(max(1, extra))
+        n_up = max(1, int(self.p.warmup_updates))
+        self.graph.update(n_up)
         self.X = self.graph.estimate()
         self.graph.extra_updates = 0
         try:
-            for g in gates[1:]:
+            for r, g in enumerate(gates[1:] + gates[-1:] * max(0, int(self.p.warmup_final_rounds))):
+                X_before = self.X.copy()
                 self._reassociate(added, self._associate(added, g))
-                self.graph.update(max(1, extra))
+                self.graph.update(n_up)
                 self.X = self.graph.estimate()
+                D = np.linalg.inv(X_before) @ self.X
+                if r + 2 >= len(gates) and rotation_angle_deg(D[:3, :3]) < 0.01 and np.linalg.norm(D[:3, 3]) < 1e-3:
+                    break  # converged at the narrowest gate
         finally:
             self.graph.extra_updates = extra
         self._gate_step = len(gates) * max(1, self.p.gate_every)  # the narrowest gate from now on
@@ -542,6 +567,7 @@ class OnlineEstimator:
 
     def _reassociate(self, recent: list, assoc: dict) -> None:
         for w in recent:
+            self._assoc_step[w.k] = self.steps
             a = assoc.get(w.k)
             if a is None or len(a) < 10:
                 self.graph.replace_association(w.k, np.empty((0, 3)), np.empty((0, 2)), np.empty((0, 2)))
@@ -611,14 +637,19 @@ class OnlineEstimator:
             return []
         if self.stage == "waiting_static":
             hi = int(rec.time_range()[1]) if (rec.event_count or rec.scan_count) else None
-            if hi is None or (self._tried_at is not None and hi - self._tried_at < self.p.retry_static_ns):
+            if hi is None or (self._tried_at is not None and hi - self._tried_at < self._retry_ns):
                 return []
             if self._static_wait is not None and hi < self._static_wait:
                 return []
             self._tried_at = hi
-            if not self._prepare(rec):
-                return []
+            ok = self._prepare(rec)
             tm["static"] = time.monotonic() - t_seen
+            if not ok and self._static_wait is None:
+                # nothing static found: at most a quarter of the worker's time on further
+                # attempts (data time ~ wall time when live)
+                self._retry_ns = max(int(self.p.retry_static_ns), int(4 * tm["static"] * 1e9))
+            if not ok:
+                return []
         self.steps += 1
         t = time.monotonic()
         self._cmax_new(rec, self._data_end(rec))
