@@ -1,7 +1,11 @@
 """Edge extraction from the static cloud: virtual image, Canny, depth priority, lifting, P_e.
 
 Scored against ground truth: the analytic room of ``edge_scene.py`` (exact segments,
-first-echo effect at the box outline) and the simulator's true 3D edges.
+first-echo effect at the box outline) and the simulator's true 3D edges.  The simulator
+scores (``_sim_scores``) are given under the issue's tolerance (2 cm or 1.5 beam footprints)
+and under a sampling-aware one that also allows half a sensor sampling cell across the edge
+(a spinning LiDAR at rest cannot see between its rings); the rule is derived from the LiDAR
+profile, the same for both profiles, and leaves the Avia's numbers unchanged.
 """
 
 from __future__ import annotations
