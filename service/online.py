@@ -4,32 +4,43 @@
     for doc in est.step(buffer.snapshot()):   # call again whenever more data is buffered
         publish(doc)                          # evlcal.estimate/1
 
-Stages (the batch calibrator's, :mod:`evlcal.service.calibrator`, run incrementally):
+Stages (the batch calibrator's, :mod:`evlcal.service.calibrator`, run incrementally).  A
+real online refiner cannot afford every window (0.3-0.5 s of work per 50 ms window on the
+loaded 2-core test machine), so each step works on the NEWEST complete window and leaves
+the others out (counted, ``windows_skipped``): every estimate is about fresh data and the
+cost of a step does not grow with how far behind the worker was.
 
-1. once the static stage is seen (``static_stage.find_static_interval`` succeeds and at
-   least ``motion_lead_s`` of data follows it): the static cloud, edge cloud, registration
-   map and the event-window duration, ONCE;
-2. the rotation track: contrast maximisation on EVERY window (50 ms spacing) whose events
-   and the LiDAR half window around its centre are buffered, on a time-uniform subsample of
-   at most ``track_events`` events (~30 k: the angular velocity as accurate as from all
-   ~60 k, 2-3x cheaper), chained from the previous omega; the deskew needs the track dense;
-3. per step, only the NEWEST ``max_backlog`` complete windows (default 1) are localised and
-   integrated; the windows in between keep their track sample only and are counted as left
-   out (``windows_skipped``).  So every published estimate is about the freshest data, and
-   the cost of a step no longer grows with how far behind the worker is.  A localised
-   window's scan is deskewed along the track and registered by GICP, started from the last
-   localised pose times the track's rotation since then (the track is dense, so gaps between
-   localised windows do not matter);
-4. warm-up: after ``warmup_windows`` localised windows that turned about two axes
-   (``min_axis_spread_deg``), the hand-eye rotation and the rotation pivot (translation)
-   from the motion; the warm-up windows are re-localised with it in that step (no document),
-   and in the NEXT step the :class:`~evlcal.factors.graph.IncrementalCalibrationGraph`
-   starts at that extrinsic with all of them plus the newest window added at once (one
-   document), so no step does the whole warm-up;
-5. each later step: the newest window associated with the current estimate and added
-   (point-to-edge, GICP pose prior, hand-eye, between factors), the last
-   ``reassociate_windows`` windows re-associated with ``replace_association`` (the gate
-   shrinks along ``gates_px`` as windows accumulate), one document published.
+1. once the static stage is seen (``static_stage.find_static_interval`` succeeds, on the
+   last ``static_search_s`` of data, and at least ``motion_lead_s`` of data follows it):
+   the static cloud, edge cloud, registration map and the event-window duration, ONCE;
+   failed attempts are at least 4x their own cost of data time apart;
+2. the rotation track: contrast maximisation on every window (50 ms spacing) whose
+   events and the LiDAR half window around its centre are buffered - for the windows
+   only sampled for the track the quick solve (BFGS on ``track_events`` events, no
+   curvature: 8-30 ms instead of 22-60 ms), chained from the previous omega; a step
+   that finds more than ``max_track_windows`` new windows leaves every other older one
+   out of the track (100 ms knots still follow hand-held motion, 150 ms do not);
+3. per step the newest ``max_backlog`` (1) complete windows are localised: deskewed along
+   the track, registered by GICP started from the last localised pose times the track's
+   rotation since (the first one from the rotation since the static stage, so the track
+   stays dense until then); the window before it is its deskew support;
+4. warm-up, in steps: up to ``warmup_backlog`` windows per step, ``warmup_stride``
+   windows apart (also across steps: a warm-up over a short burst of motion left the
+   translation 4-5 cm off), until ``warmup_windows`` are localised; the hand-eye
+   rotation from consecutive localised pairs at most ``pair_max_s`` apart (camera
+   rotation between them along the track - local, so the quick track's drift does not
+   enter - and the LiDAR's from the two GICP poses) once they turned about two axes
+   (``min_axis_spread_deg``), the translation from the rotation pivot of the GICP
+   poses; in that step the :class:`~evlcal.factors.graph.IncrementalCalibrationGraph`
+   starts there with all warm-up windows at once, associated at 12 px then re-associated
+   at 3 px until X stops moving (the batch calibrator's gates: the graph recovers a
+   hand-eye start 1-2.7 deg off); that step publishes nothing (``warmup_silent``);
+5. each later step: the newest window associated at the current estimate (3 px) and
+   added (point-to-edge and GICP pose prior; the camera rotation with its hand-eye and
+   rotation-between factors only next to an adjacent window: the between measurement is
+   a two-omega trapezoid, wrong across left-out windows), the last
+   ``reassociate_windows`` windows and the ``refresh_windows`` associated longest ago
+   re-associated (``replace_association``), one document published.
 
 Frames and units as the calibrator: ``X = T_lidar_camera``, ``L_k = T_lidar0_lidark``,
 ``R_k = R_cam0_camk``, int64 ns, rad inside, covariance [rot(3) rad, trans(3) m], right
@@ -143,6 +154,7 @@ class OnlineParams:
     warmup_relocalise: bool = False  # re-localise the warm-up windows with the hand-eye extrinsic (a step of its own)
     warmup_updates: int = 4  # iSAM2 relinearisations per gate of the warm-up batch
     warmup_final_rounds: int = 5  # association rounds at the narrowest gate in that batch, at most (until X moves < 0.01 deg / 1 mm)
+    warmup_silent: bool = True  # the step integrating the warm-up batch publishes nothing
     pair_max_s: float = 0.6  # hand-eye rotation pairs: consecutive localised windows at most this far apart
     max_track_windows: int | None = 6  # more new windows in a step: every other older one left out
     max_between_dt_s: float = 0.075  # graph rotation-between factors only for adjacent windows
@@ -677,7 +689,10 @@ class OnlineEstimator:
                 else:
                     new = []
             if self.stage == "integrating" and new and (self._integrate_warmup(new) if warm_start else self._integrate(new)):
-                docs.append(self._document(new[-1], t_seen))
+                # the warm-up batch is a step of its own (~1 s): its estimate would be about a
+                # window that much older; the next step publishes about the newest
+                if not (warm_start and self.p.warmup_silent):
+                    docs.append(self._document(new[-1], t_seen))
                 self.error = ""
         except (EvlcalError, ValueError) as exc:  # ValueError: FactorInputError
             self.error = f"window {new[-1].k if new else '?'}: {exc}"

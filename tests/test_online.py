@@ -142,9 +142,10 @@ def test_arrivals_give_the_receipt_of_the_last_needed_packet():
 
 
 def test_each_step_integrates_the_newest_complete_window(sim_office):
-    """Stepping on 0.3 s more data at a time (a worker slower than the data): every document
+    """Stepping on 0.2 s more data at a time (a worker slower than the data): every document
     is about the newest complete window of its step, every other window is left out and
-    counted, the warm-up spans steps (documents only once it is done), and the estimate
+    counted, the warm-up spans steps (documents only after the step that integrates its
+    windows), and the estimate
     converges towards the truth from the nominal start."""
     rec = sim_office.recording
     X_true = sim_office.truth.T_lidar_camera
@@ -153,7 +154,7 @@ def test_each_step_integrates_the_newest_complete_window(sim_office):
     r_nom, t_nom = _err(est.X0, X_true)
     docs, warm_steps = [], 0
     t = lo + int(1.3e9)
-    while t <= hi + int(0.3e9):
+    while t <= hi + int(0.2e9):
         c = CroppedRecording(rec, None, min(t, hi + 1))
         out = est.step(c)
         end = est._data_end(c)
@@ -166,8 +167,10 @@ def test_each_step_integrates_the_newest_complete_window(sim_office):
             assert d["t_ns"] <= end < d["t_ns"] + est.p.window_spacing_ns, (d["t_ns"], end)
         assert len(out) <= 1
         docs += out
-        t += int(0.3e9)
+        t += int(0.2e9)
     assert warm_steps >= 2 and len(docs) >= 2, (warm_steps, len(docs), est.error)
+    first = next(h for h in est.history if h["stage"] == "integrating")
+    assert first["docs"] == 0  # the step integrating the warm-up batch publishes nothing
     n_windows = (est._next_tk - (est.m0 + est.duration_ns // 2)) // est.p.window_spacing_ns
     assert est.skipped + len(est.states) == n_windows and est.skipped > len(est.states)
     assert docs[-1]["windows_skipped"] == est.skipped
