@@ -34,7 +34,7 @@ cost of a step does not grow with how far behind the worker was.
    poses; in that step the :class:`~evlcal.factors.graph.IncrementalCalibrationGraph`
    starts there with all warm-up windows at once, associated at 12 px then re-associated
    at 3 px until X stops moving (the batch calibrator's gates: the graph recovers a
-   hand-eye start 1-2.7 deg off); that step publishes nothing (``warmup_silent``);
+   hand-eye start 1-2.7 deg off); that step (~1 s) publishes the first estimate;
 5. each later step: the newest window associated at the current estimate (3 px) and
    added (point-to-edge and GICP pose prior; the camera rotation with its hand-eye and
    rotation-between factors only next to an adjacent window: the between measurement is
@@ -154,7 +154,7 @@ class OnlineParams:
     warmup_relocalise: bool = False  # re-localise the warm-up windows with the hand-eye extrinsic (a step of its own)
     warmup_updates: int = 4  # iSAM2 relinearisations per gate of the warm-up batch
     warmup_final_rounds: int = 5  # association rounds at the narrowest gate in that batch, at most (until X moves < 0.01 deg / 1 mm)
-    warmup_silent: bool = True  # the step integrating the warm-up batch publishes nothing
+    warmup_silent: bool = False  # True: the step integrating the warm-up batch publishes nothing (at the end of the data nothing at all)
     pair_max_s: float = 0.6  # hand-eye rotation pairs: consecutive localised windows at most this far apart
     max_track_windows: int | None = 6  # more new windows in a step: every other older one left out
     max_between_dt_s: float = 0.075  # graph rotation-between factors only for adjacent windows
@@ -689,8 +689,8 @@ class OnlineEstimator:
                 else:
                     new = []
             if self.stage == "integrating" and new and (self._integrate_warmup(new) if warm_start else self._integrate(new)):
-                # the warm-up batch is a step of its own (~1 s): its estimate would be about a
-                # window that much older; the next step publishes about the newest
+                # warmup_silent: the warm-up batch step (~1 s) publishes nothing, its estimate
+                # being that much older; but when the data ends there, nothing is published
                 if not (warm_start and self.p.warmup_silent):
                     docs.append(self._document(new[-1], t_seen))
                 self.error = ""

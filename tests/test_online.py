@@ -144,8 +144,8 @@ def test_arrivals_give_the_receipt_of_the_last_needed_packet():
 def test_each_step_integrates_the_newest_complete_window(sim_office):
     """Stepping on 0.2 s more data at a time (a worker slower than the data): every document
     is about the newest complete window of its step, every other window is left out and
-    counted, the warm-up spans steps (documents only after the step that integrates its
-    windows), and the estimate
+    counted, the warm-up spans steps (documents from the step that integrates its windows
+    on), and the estimate
     converges towards the truth from the nominal start."""
     rec = sim_office.recording
     X_true = sim_office.truth.T_lidar_camera
@@ -170,7 +170,7 @@ def test_each_step_integrates_the_newest_complete_window(sim_office):
         t += int(0.2e9)
     assert warm_steps >= 2 and len(docs) >= 2, (warm_steps, len(docs), est.error)
     first = next(h for h in est.history if h["stage"] == "integrating")
-    assert first["docs"] == 0  # the step integrating the warm-up batch publishes nothing
+    assert first["docs"] == 1  # the step integrating the warm-up batch publishes its estimate
     n_windows = (est._next_tk - (est.m0 + est.duration_ns // 2)) // est.p.window_spacing_ns
     assert est.skipped + len(est.states) == n_windows and est.skipped > len(est.states)
     assert docs[-1]["windows_skipped"] == est.skipped
