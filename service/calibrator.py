@@ -38,6 +38,7 @@ from typing import Callable
 
 import numpy as np
 
+from .event_lag import flow_signs, update_lag
 from .estimation import (WindowState, associate_windows, json_safe, omega_information, pivot_from_motion,
                          rotation_angle_deg)
 from .association import EventIndex
@@ -85,7 +86,16 @@ class CalibrateParams:
     the later rounds'; the last one repeats.  Intermediate gates (6, 4 px) were measured
     to pull both starts 0.2 deg / 1.5 cm away before slowly coming back (office 3 s + 4 s),
     so by default the second round goes straight to 3 px.  ``converge_deg``/``converge_m``:
-    the outer loop stops once a round at the last gate, with no re-deskew, moved X less.
+    the outer loop stops once a round at the last gate, with no re-deskew, moved X less
+    (and the event lag less than ``converge_lag_px``).
+    ``event_lag_px``: how far event edges trail the intensity edges along the image motion
+    (:mod:`.event_lag`), the start value; ``estimate_event_lag``: estimated from the
+    residuals in every round once a round at a gate of at most ``lag_gate_px`` moved X less
+    than ``lag_settled_deg`` / ``lag_settled_m`` (simulator: 0.23-0.42 px estimated where the
+    truth measures 0.35-0.39).
+    ``max_std_rotation_deg`` / ``max_std_translation_m``: the accuracy the calibration is
+    for; a direction whose 1-sigma (statistics plus the systematic floor) exceeds it makes
+    the status ``ill_conditioned`` and is named in ``status_reason``.
     """
 
     init: list | None = None
@@ -111,7 +121,12 @@ class CalibrateParams:
     starts: int = 3
     doubt_holdout_ppre_px: float = 0.6  # converged runs 0.43-0.58 px held out; random matches ~0.75
     association_m: int = 10
-    event_lag_px: float = 0.0  # event edges trail intensity edges along the flow (association.associate)
+    event_lag_px: float = 0.0  # event edges trail intensity edges along the flow (association.associate): the start
+    estimate_event_lag: bool = True  # ... estimated in the outer loop (event_lag.update_lag), once the gate is
+    lag_gate_px: float = 4.0  # at most this
+    converge_lag_px: float = 0.02  # the loop stops when the lag also moves less than this
+    lag_settled_deg: float = 0.1  # ... and only after a round that moved X less than this
+    lag_settled_m: float = 0.005
     min_edge_linearity: float = 0.0  # keep edge points whose local PCA is at least this line-like
     sigma_px: float = 1.0
     hand_eye_sigma_rad: float = 2e-3  # per window: how strongly the motion ties the extrinsic rotation
@@ -125,6 +140,9 @@ class CalibrateParams:
     # converged simulator runs: 0.43-0.58 px at the final 3 px gate; associations at random
     # inside that gate score ~0.75 px and more, so a result above this is not trusted
     max_holdout_ppre_px: float = 0.75
+    # status ill_conditioned when some direction's 1-sigma exceeds these: the accuracy asked for
+    max_std_rotation_deg: float = 0.2
+    max_std_translation_m: float = 0.01
     seed: int = 0
     workers: int = 2  # threads for the re-deskew/GICP of windows started from their poses (same result as 1)
 
@@ -325,11 +343,13 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
     X_deskew = X.copy() if X_deskew is None else np.asarray(X_deskew, np.float64).copy()
     rounds = []
     sol = None
+    lag = float(cfg.event_lag_px)
+    settled = lag_done = False
     for r in range(cfg.max_rounds):
         gate = float(cfg.gates_px[min(r, len(cfg.gates_px) - 1)])
         while True:
             assoc = associate_windows(states, edges, occ, K, cam, X, gate, cfg.association_m, use_holdout=False,
-                                   lag_px=cfg.event_lag_px)
+                                   lag_px=lag)
             try:
                 sol, n_rows = _solve_round(states, assoc, K, X, cfg, staged=(r == 0))
                 break
@@ -359,12 +379,42 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
                     timings["relocalisation_s"] = timings.get("relocalisation_s", 0.0) + time.perf_counter() - t_l
                 X_deskew = X.copy()
                 rounds[-1]["redeskew"] = True
+        lag_step = 0.0
+        # the lag is estimated once X has settled at a narrow gate: far from the solution it
+        # would absorb misfit that is not lag (measured: a 10 deg / 0.5 m start went astray)
+        settled = settled or (gate <= cfg.lag_gate_px and d_deg < cfg.lag_settled_deg and d_m < cfg.lag_settled_m)
+        if cfg.estimate_event_lag and settled:
+            est = _update_event_lag(states, assoc, sol, edges, X, K, lag)
+            if est is not None:
+                lag_step, lag = est.step_px, est.lag_px
+                lag_done = True
+                rounds[-1]["event_lag"] = est.to_dict()
         progress(0.65 + 0.3 * (i_start + (r + 1) / cfg.max_rounds) / n_starts,
                  f"start {i_start + 1}/{n_starts} round {r + 1}: gate {gate:.1f} px, {n_rows} matches")
         if r >= len(cfg.gates_px) - 1 and not rounds[-1].get("redeskew") and d_deg < cfg.converge_deg \
-                and d_m < cfg.converge_m:
+                and d_m < cfg.converge_m and abs(lag_step) < cfg.converge_lag_px \
+                and (lag_done or not cfg.estimate_event_lag):
             break
-    return X, sol, rounds
+    return X, sol, rounds, lag
+
+
+def _update_event_lag(states, assoc, sol, edges, X, K, lag):
+    """One alternating step of the event-lag estimate (:mod:`.event_lag`) from this round's
+    solution: its residuals (centroids moved by the current lag) against the flow signs."""
+    res, sgn = [], []
+    for s in states:
+        a = assoc.get(s.k)
+        if a is None or s.k not in sol.residuals:
+            continue
+        d, valid = sol.residuals[s.k]
+        if len(d) != len(a):
+            continue
+        sg = flow_signs(a, edges.positions, s.L, X, s.motion.omega, K)
+        res.append(np.asarray(d)[valid])
+        sgn.append(sg[valid])
+    if not res:
+        return None
+    return update_lag(lag, np.concatenate(res), np.concatenate(sgn))
 
 
 def calibrate(recording: Recording, params: CalibrateParams | dict | None = None,
@@ -541,14 +591,15 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
                 continue
         st = [replace(s_) for s_ in states]
         try:
-            X_fin, sol_i, rounds_i = _refine(recording, smap, st, track, edges, occ, K, cam, X_init, cfg, half_ns,
+            X_fin, sol_i, rounds_i, lag_i = _refine(recording, smap, st, track, edges, occ, K, cam, X_init, cfg, half_ns,
                                              t_ref, progress, i_start, n_starts, X_deskew=X0, rough=rough,
                                              timings=timings)
         except CalibrationError as exc:  # this start found nothing to fit; another one may
             start_errors.append({"start": name, "error": str(exc)})
             continue
-        cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m, cfg.event_lag_px)
-        tried.append({"start": name, "X": X_fin, "sol": sol_i, "rounds": rounds_i, "states": st, "holdout": cost})
+        cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m, lag_i)
+        tried.append({"start": name, "X": X_fin, "sol": sol_i, "rounds": rounds_i, "states": st, "holdout": cost,
+                      "lag": lag_i})
     diag["starts_skipped"] = skipped
     if not tried:
         raise CalibrationError("; ".join(f"start {e['start']}: {e['error']}" for e in start_errors))
@@ -559,8 +610,9 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     best = min(tried, key=lambda c_: c_["holdout"][0] if np.isfinite(c_["holdout"][0]) else np.inf)
     X, sol, rounds, states, hold_end = best["X"], best["sol"], best["rounds"], best["states"], best["holdout"]
     # the start scored on the same LiDAR poses as the end (the refined, re-deskewed ones), so
-    # only the extrinsic differs between the two costs
-    hold_start = _holdout_cost(states, edges, occ, K, cam, X_start, gate_final, cfg.association_m, cfg.event_lag_px)
+    # only the extrinsic differs between the two costs (and with the lag the refinement found)
+    hold_start = _holdout_cost(states, edges, occ, K, cam, X_start, gate_final, cfg.association_m, best["lag"])
+    diag["event_lag_px"] = best["lag"]
     timings["estimation_s"] = time.perf_counter() - t
     rejected = bool(np.isfinite(hold_start[0]) and np.isfinite(hold_end[0]) and hold_end[0] > hold_start[0])
 
@@ -580,10 +632,19 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     floor = np.concatenate([np.full(3, np.radians(cfg.systematic_floor_deg) ** 2), np.full(3, cfg.systematic_floor_m ** 2)])
     cov = 0.5 * (cov + cov.T) + np.diag(floor)
     info = np.linalg.inv(cov)
-    obs = observability_report(info, cov, sol.observability.length_scale_m) if hasattr(sol.observability, "length_scale_m") \
-        else sol.observability
+    # observability against the accuracy the calibration is for: a direction whose 1-sigma
+    # (statistics and floor) exceeds max_std_rotation_deg / max_std_translation_m is weak
+    obs = observability_report(info, cov, sol.observability.length_scale_m,
+                               max_std_rotation_deg=cfg.max_std_rotation_deg,
+                               max_std_translation_m=cfg.max_std_translation_m)
     status = "ill_conditioned" if obs.ill_conditioned else "ok"
-    reason = "the scene does not constrain every direction (see observability)" if obs.ill_conditioned else ""
+    reason = ""
+    if obs.ill_conditioned:
+        weak = "; ".join(f"{w.name} (1 sigma moves {w.rotation_deg:.2f} deg / {100 * w.translation_m:.1f} cm)"
+                         for w in obs.weak_directions)
+        reason = (f"the scene does not constrain the extrinsic to {cfg.max_std_rotation_deg:g} deg / "
+                  f"{100 * cfg.max_std_translation_m:g} cm (1 sigma) along: {weak}; edges at more depths and "
+                  f"rotation about more axes would help")
     X_out = X
     if rejected:
         X_out = X_start
