@@ -176,6 +176,8 @@ def main() -> int:
                     help="real-time run measuring put() -> accepted latency (0: skip)")
     ap.add_argument("--busy", action="store_true",
                     help="keep a pure-Python (GIL-holding) calibration job running in the service meanwhile")
+    ap.add_argument("--job-process", action="store_true",
+                    help="the service runs calibration jobs in a child process (evlcal serve --job-process)")
     ap.add_argument("--append", action="store_true", help="append the results to benchmarks/RESULTS.md")
     args = ap.parse_args()
     load = os.getloadavg()[0]
@@ -192,7 +194,8 @@ def main() -> int:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT / "benchmarks"), os.environ.get("PYTHONPATH", "")]))
     svc = subprocess.Popen([sys.executable, "-m", "evlcal.clients.cli", "serve", "--config", str(cfg),
                             "--store", str(tmp / "s.sqlite"), "--buffer-mb", "4096"]
-                           + (["--engine", "bench_ingest:busy_engine"] if args.busy else []),
+                           + (["--engine", "bench_ingest:busy_engine"] if args.busy else [])
+                           + (["--job-process"] if args.job_process else []),
                            stderr=err, cwd=tmp, env=env)
     import zenoh
 
@@ -237,13 +240,15 @@ def main() -> int:
             svc.kill()
     if args.append:
         stamp = subprocess.run(["date", "-u", "+%Y-%m-%d %H:%M UTC"], capture_output=True, text=True).stdout.strip()
-        lines = [f"\n## bench_ingest.py{' --busy' if args.busy else ''} — {stamp}\n",
+        lines = [f"\n## bench_ingest.py{' --busy' if args.busy else ''}{' --job-process' if args.job_process else ''}"
+                 f" — {stamp}\n",
                  f"Machine: {os.cpu_count()} cores, {platform.platform()}, Python {platform.python_version()}; "
                  f"service in its own process, client in another, zenoh peer over tcp/127.0.0.1; "
                  f"{args.seconds:g} s of data at 12 M events/s + 240 k points/s (24 k-point scans at 10 Hz); "
                  f"other engineers' jobs share the 2 cores (1-min load average at the start: {load:.1f})"
                  + "; online refinement on (each bench rig's estimator looks for a static stage in the random data)"
                  + ("; meanwhile the service runs a pure-Python (GIL-holding) calibration job" if args.busy else "")
+                 + (" in a child process (--job-process)" if args.job_process else "")
                  + ".\n",
                  "| packet (ms of data) | packets | events/s accepted | points/s | x real time | rejected/dropped |",
                  "|---:|---:|---:|---:|---:|---|"]

@@ -178,7 +178,9 @@ class ServiceNode:
     path to its SQLite file.  ``engine``: see :data:`Engine`.  ``queue_bytes``: per-rig ingest
     queue bound; when it is full a subscriber callback waits up to ``queue_wait_s`` for room
     (back-pressure on BLOCK publishers) before dropping the packet as ``queue_overflow``.
-    ``max_payload``: largest accepted packet payload (bytes).  ``online``: run the online
+    ``max_payload``: largest accepted packet payload (bytes).  ``job_process``: run each
+    calibration job in a child process (:mod:`.job_process`; the engine must be picklable)
+    instead of a thread, so it shares no GIL with ingest.  ``online``: run the online
     estimator per rig and publish ``evlcal.estimate/1``; ``online_params``: its
     :class:`~evlcal.service.online.OnlineParams` fields (e.g. ``init``, a 4x4 start).
     """
@@ -187,7 +189,8 @@ class ServiceNode:
                  store: Store | str | Path = ":memory:", engine: Engine | None = None,
                  limits: BufferLimits | None = None, queue_bytes: int = 512 * 1024 ** 2,
                  max_payload: int = 64 * 1024 ** 2, job_workers: int = 1, max_rigs: int = 64,
-                 queue_wait_s: float = 2.0, online: bool = True, online_params: dict | None = None):
+                 queue_wait_s: float = 2.0, online: bool = True, online_params: dict | None = None,
+                 job_process: bool = False):
         ns = str(namespace).strip("/")
         if not ns or any(c in ns for c in "*$?#"):
             raise ServiceError(f"namespace {namespace!r} must be a plain key expression without wildcards")
@@ -216,6 +219,7 @@ class ServiceNode:
         self._job_threads = [threading.Thread(target=self._job_loop, name=f"evlcal-job-{i}", daemon=True)
                              for i in range(max(1, int(job_workers)))]
         self.unknown_rig_packets = 0
+        self.job_process = bool(job_process)
         self.online = bool(online)
         self.online_params = dict(online_params or {})
         if self.online:
@@ -589,7 +593,12 @@ class ServiceNode:
 
         try:
             recording = rig.buffer.snapshot()
-            result = self.engine(recording, dict(job["params"]), progress)
+            if self.job_process:  # no GIL shared with ingest (docs/service.md, bench_ingest --busy)
+                from .job_process import run_in_child
+
+                result = run_in_child(self.engine, recording, dict(job["params"]), progress, self._stop)
+            else:
+                result = self.engine(recording, dict(job["params"]), progress)
             if self._stop.is_set():
                 return  # close() has already recorded this job as failed
             if not isinstance(result, dict) and callable(getattr(result, "to_dict", None)):

@@ -55,7 +55,7 @@ def run(args) -> int:
     run_service(cfg, stop, ready=ready, namespace=args.namespace, rigs=args.rigs, store=args.store,
                 limits=limits, engine=engine, queue_bytes=int(args.queue_mb * 1024 ** 2),
                 max_payload=int(args.max_packet_mb * 1024 ** 2), job_workers=args.jobs,
-                queue_wait_s=args.queue_wait_s)
+                queue_wait_s=args.queue_wait_s, job_process=args.job_process)
     print("evlcal serve: stopped", file=sys.stderr, flush=True)
     return 0
 
@@ -74,6 +74,8 @@ def register(sub) -> None:
                    help="how long a full ingest queue holds the sender back before dropping a packet")
     p.add_argument("--max-packet-mb", type=float, default=64.0, help="largest accepted packet payload in MiB")
     p.add_argument("--jobs", type=int, default=1, help="calibrations run at once")
+    p.add_argument("--job-process", action="store_true",
+                   help="run each calibration job in a child process (no GIL shared with ingest)")
     p.add_argument("--switch-interval-ms", type=float, default=1.0,
                    help="Python GIL switch interval of the service process (default 1 ms; Python's is 5)")
     p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"),
