@@ -371,14 +371,24 @@ def test_edges_command_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
 _SIM_CACHE: dict = {}
 
 
-def _sim_static(scene: str, lidar: str):
-    """Static stage only (1 s) of a simulated rig; cached for the module."""
-    key = (scene, lidar)
+@pytest.fixture(scope="module")
+def sim_dir(request):
+    """The simulations' disk cache (as in conftest.py: keyed by arguments and simulator source)."""
+    import tempfile
+
+    cache = getattr(request.config, "cache", None)
+    return cache.mkdir("evlcal-sim") if cache is not None else tempfile.mkdtemp(prefix="evlcal-sim-")
+
+
+def _sim_static(scene: str, lidar: str, sim_dir, static_s: float = 1.0):
+    """Static stage only of a simulated rig (seed 0); cached on disk and for the module."""
+    key = (scene, lidar, static_s)
     if key not in _SIM_CACHE:
-        from evlcal.clients.simulate import LIDAR_PROFILES, simulate
+        from evlcal.clients.simulate import LIDAR_PROFILES
+        from evlcal.clients.simulate.cache import cached_simulation
         from evlcal.service.static_stage import accumulate_static_cloud
 
-        sim = simulate(scene=scene, seed=0, static_s=1.0, motion_s=0.0, lidar=lidar)
+        sim = cached_simulation(sim_dir, scene=scene, seed=0, static_s=static_s, motion_s=0.0, lidar=lidar)
         cloud = accumulate_static_cloud(sim.recording, sim.truth.static_interval_ns)
         div = np.deg2rad(LIDAR_PROFILES[lidar].divergence_deg)
         _SIM_CACHE[key] = (sim, cloud, div)
@@ -483,8 +493,8 @@ _FLOORS = {"avia": {"issue": (0.87, 0.58), "sampling": (0.87, 0.58)},
 @pytest.mark.e2e
 @pytest.mark.parametrize("scene", ["office", "lab"])
 @pytest.mark.parametrize("lidar", ["avia", "spinning32"])
-def test_simulator_edges_against_true_edges(scene, lidar):
-    sim, cloud, div = _sim_static(scene, lidar)
+def test_simulator_edges_against_true_edges(scene, lidar, sim_dir):
+    sim, cloud, div = _sim_static(scene, lidar, sim_dir)
     res = extract_edges(cloud.xyz, cloud.reflectivity, cloud.lidar)
     assert res.model.kind == ("pinhole" if lidar == "avia" else "spherical")
     for rule in ("issue", "sampling"):
@@ -496,16 +506,12 @@ def test_simulator_edges_against_true_edges(scene, lidar):
 
 @pytest.mark.e2e
 @pytest.mark.parametrize("scene", ["office", "lab"])
-def test_simulator_avia_3s_static_stage_meets_the_issue_targets(scene):
+def test_simulator_avia_3s_static_stage_meets_the_issue_targets(scene, sim_dir):
     """Issue 4: >= 90 % of the edge points within 2 cm (or 1.5 footprints) of a true edge,
     >= 70 % of the visible true edge length covered - Avia, 3 s static stage (720 k points).
     Measured 2026-12-13, seed 0: office 0.905 / 0.724, lab 0.927 / 0.769 (the same under the
     sampling rule of :func:`_sim_scores`).  The spinning32 does not meet them (see _FLOORS)."""
-    from evlcal.clients.simulate import simulate
-    from evlcal.service.static_stage import accumulate_static_cloud
-
-    sim = simulate(scene=scene, seed=0, static_s=3.0, motion_s=0.0, lidar="avia")
-    cloud = accumulate_static_cloud(sim.recording, sim.truth.static_interval_ns)
+    sim, cloud, _ = _sim_static(scene, "avia", sim_dir, static_s=3.0)
     res = extract_edges(cloud.xyz, cloud.reflectivity, cloud.lidar)
     for sampling in (False, True):
         precision, coverage = _sim_scores(sim, res, "avia", static_s=3.0, sampling=sampling)
@@ -514,10 +520,10 @@ def test_simulator_avia_3s_static_stage_meets_the_issue_targets(scene):
 
 
 @pytest.mark.e2e
-def test_simulator_depth_priority_removes_first_echo_edges():
+def test_simulator_depth_priority_removes_first_echo_edges(sim_dir):
     """Reflectivity edges on the simulator's first-echo returns that are not true
     reflectivity edges: (almost) none with the rule, many without it."""
-    sim, cloud, div = _sim_static("office", "avia")
+    sim, cloud, div = _sim_static("office", "avia", sim_dir)
     truth = sim.truth
     first_echo = sim.recording.all_points.xyz[truth.lidar_first_echo_idx]
     refl_true = truth.edges[np.array(truth.edge_types) == "reflectivity"]
