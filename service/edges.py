@@ -862,10 +862,10 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     defaults to the values a relative step of ``depth_edge_ratio`` produces;
     ``reflectivity_canny`` in 8-bit reflectivity Sobel units.  ``spacing_m`` the
     thinning voxel (default: the finer pixel side at the median edge range).
-    ``gap_rel_tol``
-    the relative depth window of the side planes; ``crease_check`` tries the side planes'
-    intersection on every edge point (``False``: in sampling gaps only); ``bridge_rows`` /
-    ``bridge_max_gaps`` fill edges that cross the rows of a ring image (see the module doc).
+    ``gap_rel_tol`` the relative depth window of the side planes; ``crease_check`` tries
+    the side planes' intersection on every edge point (``False``: in sampling gaps only);
+    ``bridge_rows`` / ``bridge_max_gaps`` fill edges that cross the rows of a ring image
+    (see the module doc).
     """
     import time
 
@@ -1115,8 +1115,9 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     b_e = pos / np.maximum(rng_e, 1e-9)[:, None]
     b_p = cen[pflat] / np.maximum(np.linalg.norm(cen[pflat], axis=1), 1e-9)[:, None]
     gap = np.where(p_ok, np.arccos(np.clip(np.einsum("ij,ij->i", b_e, b_p), -1.0, 1.0)), 0.0)
-    # sampled sparsely across the edge (e.g. between the rings of a spinning LiDAR): the
-    # edge lies somewhere in the gap, take its middle, at the edge pixel's range
+    # sampled sparsely across the edge (e.g. between the rings of a spinning LiDAR): the edge
+    # lies somewhere in the gap - on the crease of the two side planes, else in its middle on
+    # the edge pixel's plane; with crease_check every point is tested for a crease
     fine = float(min(model.resolution_rad))
     mid = p_ok & (gap > gap_factor * fine)
     on_crease = np.zeros(pos.shape[0], bool)
