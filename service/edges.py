@@ -643,6 +643,7 @@ def _side_planes(ref: np.ndarray, uv: np.ndarray, toward: np.ndarray, cen: np.nd
     tx, ty = toward[:, 0] * pixel_rad[0] ** 2, toward[:, 1] * pixel_rad[1] ** 2
     tol = np.maximum(min_tol, rel_tol * d0)
     normal = np.zeros((n, 3))
+    point_rel = np.zeros((n, 3))          # plane point relative to ref (after a pass)
     point = ref.copy()
     ok = np.ones(n, bool)
     iu = np.triu_indices(3)
