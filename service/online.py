@@ -154,6 +154,7 @@ class OnlineParams:
     warmup_relocalise: bool = False  # re-localise the warm-up windows with the hand-eye extrinsic (a step of its own)
     warmup_updates: int = 4  # iSAM2 relinearisations per gate of the warm-up batch
     warmup_final_rounds: int = 5  # association rounds at the narrowest gate in that batch, at most (until X moves < 0.01 deg / 1 mm)
+    quality_every_s: float = 2.0  # ppre_px / ill_conditioned / weak_directions recomputed at most this often
     warmup_silent: bool = False  # True: the step integrating the warm-up batch publishes nothing (at the end of the data nothing at all)
     pair_max_s: float = 0.6  # hand-eye rotation pairs: consecutive localised windows at most this far apart
     max_track_windows: int | None = 6  # more new windows in a step: every other older one left out
@@ -196,6 +197,7 @@ class OnlineEstimator:
         self.integrated = 0
         self._gate_step = 0  # windows integrated, for the gate schedule
         self._assoc_step: dict = {}  # window index -> step of its last association
+        self._quality = None  # (monotonic time, ppre_px, ill_conditioned, weak_directions) of the last report
         self.skipped = 0
         self.steps = 0
         self._tried_at = None
@@ -597,13 +599,18 @@ class OnlineEstimator:
                                              np.full(3, c.systematic_floor_m ** 2)]))
         sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
         ppre, ill, weak = None, False, []
-        try:
-            sol = self.graph.solution()
-            ppre = float(sol.reprojection.ppre_px)
-            ill = bool(sol.observability.ill_conditioned)
-            weak = sol.observability.to_dict().get("weak_directions", [])
-        except (EvlcalError, ValueError, AttributeError):  # no edge rows yet
-            pass
+        now = time.monotonic()
+        if self._quality is not None and now - self._quality[0] < float(self.p.quality_every_s):
+            ppre, ill, weak = self._quality[1:]  # the whole-graph report costs O(windows): not every step
+        else:
+            try:
+                sol = self.graph.solution()
+                ppre = float(sol.reprojection.ppre_px)
+                ill = bool(sol.observability.ill_conditioned)
+                weak = sol.observability.to_dict().get("weak_directions", [])
+                self._quality = (now, ppre, ill, weak)
+            except (EvlcalError, ValueError, AttributeError):  # no edge rows yet
+                pass
         if self.integrated < self.p.ok_windows:
             status = "warming_up"
         elif ill:
