@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 import signal
 import sys
 import threading
@@ -74,8 +76,9 @@ def register(sub) -> None:
                    help="how long a full ingest queue holds the sender back before dropping a packet")
     p.add_argument("--max-packet-mb", type=float, default=64.0, help="largest accepted packet payload in MiB")
     p.add_argument("--jobs", type=int, default=1, help="calibrations run at once")
-    p.add_argument("--job-process", action="store_true",
-                   help="run each calibration job in a child process (no GIL shared with ingest)")
+    p.add_argument("--job-process", action=argparse.BooleanOptionalAction, default=True,
+                   help="run each calibration job in a child process, so that it shares no GIL with ingest "
+                        "(default; measured: a job in a thread took ingest from 12-43 to 8-26 M events/s)")
     p.add_argument("--switch-interval-ms", type=float, default=1.0,
                    help="Python GIL switch interval of the service process (default 1 ms; Python's is 5)")
     p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"),
