@@ -83,9 +83,11 @@ class CalibrateParams:
     ``doubt_holdout_ppre_px`` (the x-rotation / y-translation trade-off of large initial
     errors shows as a larger residual spread), or it failed.
     ``gates_px``: the first round's gate (widened up to 4x when it finds no edges), then
-    the later rounds'; the last one repeats.  Intermediate gates (6, 4 px) were measured
-    to pull both starts 0.2 deg / 1.5 cm away before slowly coming back (office 3 s + 4 s),
-    so by default the second round goes straight to 3 px.  ``converge_deg``/``converge_m``:
+    the later rounds'; the last one repeats.  Gates (6, 4, 3, 3) after the first were measured
+    to pull both starts 0.2 deg / 1.5 cm away before slowly coming back (office 3 s + 4 s); going
+    straight from 12 to 3 px left the lab 3 s + 4 s (seed 0) oscillating 0.3 deg per round and
+    1.5 deg off in the end, so the default is 12, 6, 3 px (that lab run 0.06 deg / 0.4 cm, the
+    office one 0.09 deg / 0.3 cm).  ``converge_deg``/``converge_m``:
     the outer loop stops once a round at the last gate, with no re-deskew, moved X less
     (and the event lag less than ``converge_lag_px``).
     ``event_lag_px``: how far event edges trail the intensity edges along the image motion
@@ -106,7 +108,7 @@ class CalibrateParams:
     max_windows: int = 60
     cmax_max_events: int = 400_000  # contrast maximisation uses at most this many events per window (time-uniform stride)
     holdout_every: int = 5
-    gates_px: tuple = (12.0, 3.0)
+    gates_px: tuple = (12.0, 6.0, 3.0)
     max_rounds: int = 8
     motion_rotation: bool = True
     motion_translation: bool = True
@@ -650,9 +652,13 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
         X_out = X_start
         status, reason = "failed", "the refinement made the held-out windows worse; the start is returned"
     elif np.isfinite(hold_end[1]) and hold_end[1] > cfg.max_holdout_ppre_px:
-        status = "failed"
-        reason = (f"held-out PPRE {hold_end[1]:.2f} px exceeds {cfg.max_holdout_ppre_px} px: the edges do not "
-                  f"line up on windows left out of the fit (not converged, or a wrong basin)")
+        misfit = (f"held-out PPRE {hold_end[1]:.2f} px exceeds {cfg.max_holdout_ppre_px} px: the edges do not "
+                  f"line up on windows left out of the fit")
+        if obs.ill_conditioned:
+            # the weak directions explain the misfit (the fit slides along them): the scene is the cause
+            reason = f"{reason}; {misfit}"
+        else:
+            status, reason = "failed", f"{misfit} (not converged, or a wrong basin)"
     sd = np.sqrt(np.diag(cov))
     import gtsam
 
