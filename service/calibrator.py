@@ -121,7 +121,9 @@ class CalibrateParams:
     converge_deg: float = 0.02
     converge_m: float = 0.002
     starts: int = 3
-    doubt_holdout_ppre_px: float = 0.6  # converged runs 0.43-0.58 px held out; random matches ~0.75
+    # converged runs score 0.29-0.41 px held out with the event lag (0.43-0.58 without); the 3 deg /
+    # 0.2 m protocol's 4 trials in a second minimum (0.22-0.30 deg / 2.4-3.1 cm off) scored 0.50-0.59
+    doubt_holdout_ppre_px: float = 0.45
     association_m: int = 10
     event_lag_px: float = 0.0  # event edges trail intensity edges along the flow (association.associate): the start
     estimate_event_lag: bool = True  # ... estimated in the outer loop (event_lag.update_lag), once the gate is
