@@ -60,14 +60,7 @@ def main() -> None:
         sub = cli.declare_subscriber(rig.key("estimate"), lambda s: got.append((time.time(), s.payload.to_bytes())))
         wall0 = time.time()
         replay(rec, rig, rate=a.rate, progress=False)
-        deadline, last, since = time.monotonic() + 120, -1, time.monotonic()
-        while time.monotonic() < deadline:  # until the online thread is idle and done
-            st = rig.status()["online"]
-            if st["published"] != last or st["busy"]:
-                last, since = st["published"], time.monotonic()
-            elif time.monotonic() - since > 1.0:
-                break
-            time.sleep(0.2)
+        st = rig.wait_online_idle(timeout=120.0)  # until the online thread is idle and done
         sub.undeclare()
         est = node.rig("bench").online
         hist = list(est.history) if est is not None else []

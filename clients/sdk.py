@@ -178,6 +178,18 @@ class Rig:
     def status(self) -> dict:
         return self.query("status")
 
+    def wait_online_idle(self, timeout: float = 80.0, quiet_s: float = 1.0) -> dict:
+        """Poll ``status`` until the rig's online refinement is idle and has published nothing
+        new for ``quiet_s`` seconds (or ``timeout`` s passed); returns the last ``status.online``."""
+        deadline, last, since = time.monotonic() + timeout, -1, time.monotonic()
+        while True:
+            on = self.status()["online"]
+            if on["published"] != last or on["busy"]:
+                last, since = on["published"], time.monotonic()
+            if time.monotonic() - since > quiet_s or time.monotonic() > deadline:
+                return on
+            time.sleep(0.2)
+
     def reset(self) -> dict:
         return self.query("reset")
 

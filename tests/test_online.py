@@ -5,7 +5,6 @@ zenoh sessions on 127.0.0.1 (an in-process service, ``clients.remote.loopback_se
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -196,15 +195,7 @@ def test_replay_publishes_converging_estimates(sim_office_long):
             watch = rig.watch(timeout=5.0)
             replay(rec, rig, rate=0.25, progress=False)
             # until the online thread is idle and has published everything it will
-            deadline, last, since = time.monotonic() + 80, -1, time.monotonic()
-            while time.monotonic() < deadline:
-                on = rig.status()["online"]
-                if on["published"] != last or on["busy"]:
-                    last, since = on["published"], time.monotonic()
-                elif time.monotonic() - since > 1.0:
-                    break
-                time.sleep(0.2)
-            watch.count = last
+            watch.count = rig.wait_online_idle(timeout=80.0)["published"]
             docs = list(watch)
             st = rig.status()
         finally:
