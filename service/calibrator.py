@@ -43,6 +43,7 @@ from .estimation import (WindowState, associate_windows, json_safe, omega_inform
                          rotation_angle_deg)
 from .association import EventIndex
 from .errors import CalibrationError, EvlcalError
+from .motion_stage import run_motion_stage
 from .recording import Recording
 
 __all__ = ["CalibrateParams", "CalibrationResult", "Prepared", "prepare", "calibrate", "service_engine", "PARAMETERS", "nominal_extrinsic",
@@ -224,50 +225,6 @@ class _Progress:
 
 
 # --------------------------------------------------------------------------- stages
-
-def _motion_stage(rec: Recording, cfg: CalibrateParams, t_static_end: int, progress: _Progress):
-    from .cmax import CmaxConfig, ContrastMaximizer
-    from .event_window import plan_windows
-    from .registration import RotationTrack
-
-    if cfg.motion_interval_ns is not None:
-        m0, m1 = (int(v) for v in cfg.motion_interval_ns)
-    else:
-        # the rig moves after the static stage: from its end to the end of the recording
-        # (windows where the camera is still fail contrast maximisation and are dropped)
-        m0, m1 = int(t_static_end), int(rec.time_range()[1]) + 1
-    if cfg.window_duration_ns:
-        plan = plan_windows(rec, m0, m1, mode="duration", duration_ns=int(cfg.window_duration_ns),
-                            spacing_ns=cfg.window_spacing_ns)
-    else:
-        plan = plan_windows(rec, m0, m1, spacing_ns=cfg.window_spacing_ns)
-    wins = list(plan.windows)  # all of them: the rotation track needs dense angular velocities
-    cm = ContrastMaximizer(rec.camera, CmaxConfig(max_events=int(cfg.cmax_max_events)))
-    motions = []
-    omega = None
-    for i, w in enumerate(wins):
-        ev = rec.events(w.t0, w.t1)
-        res = cm.solve(ev, w.t_k, omega, t0=w.t0, t1=w.t1, with_edges=True)
-        if res.converged and np.all(np.isfinite(res.omega)):
-            omega = res.omega
-            motions.append(res)
-        else:
-            omega = None  # re-initialise the next window
-        progress(0.15 + 0.35 * (i + 1) / len(wins), f"contrast maximisation {i + 1}/{len(wins)}")
-    if len(motions) < 4:
-        raise CalibrationError(f"contrast maximisation converged in only {len(motions)} of {len(wins)} motion "
-                               f"windows over [{m0}, {m1}) ns; the motion stage is unusable")
-    times = np.array([m.t_k for m in motions], np.int64)
-    track = RotationTrack(times, np.array([m.omega for m in motions]))
-    # the graph uses at most max_windows of them, evenly spread
-    if len(motions) > cfg.max_windows:
-        pick = np.unique(np.linspace(0, len(motions) - 1, cfg.max_windows).round().astype(int))
-        motions = [motions[i] for i in pick]
-        times = times[pick]
-    # camera rotation relative to the static stage (the camera is still before m0)
-    R_abs = track.relative(int(m0), times)
-    return plan, motions, track, R_abs, (m0, m1)
-
 
 _ROUGH_VOXEL_M = 0.1  # scan voxels of the first, rough localisation pass
 
@@ -493,7 +450,7 @@ def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
     occ = map_points(smap)  # z-buffer occluders: the voxel-downsampled static cloud
     prog(0.15, f"static stage: {len(se.cloud)} points, {len(edges)} edge points")
     t = time.perf_counter()
-    plan, motions, track, R_abs, mi = _motion_stage(recording, cfg, se.interval.t1_ns, prog)
+    plan, motions, track, R_abs, mi = run_motion_stage(recording, cfg, se.interval.t1_ns, prog)
     timings["motion_stage_s"] = time.perf_counter() - t
     diag["motion_stage"] = {"plan": plan.to_dict(), "windows_converged": len(motions),
                             "windows_planned": len(plan.windows)}
