@@ -43,6 +43,7 @@ from .estimation import (WindowState, associate_windows, json_safe, omega_inform
                          rotation_angle_deg)
 from .association import EventIndex
 from .errors import CalibrationError, EvlcalError
+from .covariance import extrinsic_covariance
 from .motion_stage import run_motion_stage
 from .recording import Recording
 
@@ -459,7 +460,7 @@ def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
 
 
 def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | None = None) -> CalibrationResult:
-    from evlcal.factors.graph import clustered_covariance, observability_report
+    from evlcal.factors.graph import observability_report
 
     t_start = time.perf_counter()
     cfg = params if isinstance(params, CalibrateParams) else CalibrateParams.from_dict(params)
@@ -578,20 +579,9 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     rejected = bool(np.isfinite(hold_start[0]) and np.isfinite(hold_end[0]) and hold_end[0] > hold_start[0])
 
     # 6. covariance and observability ---------------------------------------------------
-    cov_marg = np.asarray(sol.covariance, np.float64)
-    try:
-        cov_cl = clustered_covariance(sol)
-    except Exception as exc:  # noqa: BLE001 - report, fall back to the marginal
-        cov_cl = cov_marg
-        diag["covariance_note"] = f"clustered covariance unavailable ({exc}); marginal used"
-    # never below the marginal (per direction), plus a floor for systematic error
-    ev_m, V_m = np.linalg.eigh(cov_marg)
-    cov = cov_cl.copy()
-    proj = V_m.T @ cov @ V_m
-    if np.any(np.diag(proj) < ev_m):
-        cov = cov + V_m @ np.diag(np.maximum(ev_m - np.diag(proj), 0.0)) @ V_m.T
-    floor = np.concatenate([np.full(3, np.radians(cfg.systematic_floor_deg) ** 2), np.full(3, cfg.systematic_floor_m ** 2)])
-    cov = 0.5 * (cov + cov.T) + np.diag(floor)
+    cov, cov_marg, cov_cl, cov_note = extrinsic_covariance(sol, cfg.systematic_floor_deg, cfg.systematic_floor_m)
+    if cov_note:
+        diag["covariance_note"] = cov_note
     info = np.linalg.inv(cov)
     # observability against the accuracy the calibration is for: a direction whose 1-sigma
     # (statistics and floor) exceeds max_std_rotation_deg / max_std_translation_m is weak
