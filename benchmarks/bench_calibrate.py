@@ -2,8 +2,9 @@
 
 The issue's benchmark: a simulated office, 3 s static + 4 s motion (Livox Avia-like LiDAR),
 written as a native file, calibrated through the CLI entry point from the nominal; wall
-time and process CPU time of the calibrate call (reading included), the stage timings of
-the result, and the accuracy against the simulator's truth.  The goal is a factor <= 1.0 on
+time and process CPU time of the calibrate call (reading included; CPU of this process plus that of the helper
+process, :mod:`evlcal.service.parallel`), the stage timings of the result, and the accuracy
+against the simulator's truth.  The goal is a factor <= 1.0 on
 2 cores.  The 1-minute load average is printed: on a shared machine it dominates.
 
     .venv/bin/python benchmarks/bench_calibrate.py [--static 3 --motion 4] [--append]
@@ -37,6 +38,7 @@ def main() -> None:
     from evlcal.clients.robustness import extrinsic_error
     from evlcal.clients.simulate.cache import cached_simulation
     from evlcal.service.io import write_native
+    from evlcal.service.parallel import helper_cpu_s
 
     sim = cached_simulation(args.cache, scene="office", seed=args.seed, static_s=args.static, motion_s=args.motion,
                             lidar="avia")
@@ -47,10 +49,10 @@ def main() -> None:
         write_native(path, sim.recording)
         out = Path(d) / "result.json"
         load = os.getloadavg()[0]
-        c0, w0 = time.process_time(), time.perf_counter()
+        c0, w0, h0 = time.process_time(), time.perf_counter(), helper_cpu_s()
         with contextlib.redirect_stdout(io.StringIO()):
             rc = cli(["calibrate", str(path), "--out", str(out), "--quiet"])
-        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        wall, cpu, cpu_h = time.perf_counter() - w0, time.process_time() - c0, helper_cpu_s() - h0
         load_end = os.getloadavg()[0]
         doc = json.loads(out.read_text())
     e = extrinsic_error(doc["T_lidar_camera"], sim.truth.T_lidar_camera)
@@ -58,8 +60,9 @@ def main() -> None:
     lines = [
         f"office seed {args.seed}, {args.static:g} s static + {args.motion:g} s motion (recording {length_s:.2f} s), "
         f"from the nominal; exit {rc}, status {doc['status']}",
-        f"wall {wall:.1f} s -> real-time factor {wall / length_s:.2f}; process CPU {cpu:.1f} s "
-        f"(CPU / length {cpu / length_s:.2f}); 1-min load average at the start {load:.1f}, at the end {load_end:.1f}",
+        f"wall {wall:.1f} s -> real-time factor {wall / length_s:.2f}; CPU {cpu + cpu_h:.1f} s = this process "
+        f"{cpu:.1f} + helper {cpu_h:.1f} (CPU / length {(cpu + cpu_h) / length_s:.2f}); 1-min load average at the "
+        f"start {load:.1f}, at the end {load_end:.1f}",
         "stages (s, wall): " + ", ".join(f"{k[:-2] if k.endswith('_s') else k} {v:.1f}" for k, v in tm.items())
         + (" (relocalisation is part of estimation)" if "relocalisation_s" in tm else ""),
         "starts run: " + ", ".join(f"{s_['start']} ({s_.get('rounds', '?')} rounds)" for s_ in doc["diagnostics"]["starts"])

@@ -150,7 +150,7 @@ class CalibrateParams:
     max_std_rotation_deg: float = 0.2
     max_std_translation_m: float = 0.01
     seed: int = 0
-    workers: int = 2  # threads for the re-deskew/GICP of windows started from their poses (same result as 1)
+    workers: int = 2  # processes (this one + helpers, service/parallel.py) for CMax and deskew/GICP (same result as 1)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "CalibrateParams":
@@ -230,20 +230,30 @@ class _Progress:
 _ROUGH_VOXEL_M = 0.1  # scan voxels of the first, rough localisation pass
 
 
+_CHAINS = 2  # the first pass chains the windows in two independent runs (one per core)
+
+
 def _localise(rec, smap, states, track, X, half_ns, t_static_end, redo_all=True, passes="all",
-              passes_initial="refine", scan_voxel_m=None, workers=1):
-    """Deskew + GICP of every window, chained (:func:`registration.localise_windows`);
-    ``redo_all=False`` starts the windows that are already localised from their estimates,
-    with the GICP passes ``passes_initial`` ("refine": only the narrow gate, the start being
-    a converged pose of the window); ``passes`` for the others."""
+              passes_initial="refine", scan_voxel_m=None, workers=None):
+    """Deskew + GICP of every window (:func:`registration.localise_windows`): with
+    ``redo_all`` chained, in two runs (each started from the rotation track) that a helper
+    process can share; ``redo_all=False`` starts the windows that are already localised from
+    their estimates, with the GICP passes ``passes_initial`` ("refine": only the narrow gate,
+    the start being a converged pose of the window); ``passes`` for the others.
+    ``workers``: processes (this one and helpers; None: up to 2, the cores of the target
+    machine); the poses do not depend on it."""
+    import os
+
     from .registration import localise_windows
 
+    if workers is None:
+        workers = min(2, os.cpu_count() or 1)
     initial = None
     if not redo_all:
         initial = [s.L if (s.L is not None and s.pose is not None and s.pose.ok) else None for s in states]
     poses = localise_windows(rec, smap, [s.t_k for s in states], half_ns, track, X, t_static_end=t_static_end,
                              initial=initial, passes=passes, passes_initial=passes_initial, scan_voxel_m=scan_voxel_m,
-                             workers=workers)
+                             workers=workers, chains=_CHAINS if redo_all else 1)
     for s, pose in zip(states, poses):
         s.pose = pose
         s.L = pose.T_lidar0_lidark.copy()
@@ -431,9 +441,12 @@ def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
     from .edges import static_edges
     from .registration import RegistrationConfig, StaticMap, map_points
 
+    from . import parallel
+
     cfg = params if isinstance(params, CalibrateParams) else CalibrateParams.from_dict(params)
     prog = progress if isinstance(progress, _Progress) else _Progress(progress)
     _check_recording(recording)
+    parallel.warm_up(max(0, int(cfg.workers) - 1))  # the helper starts while the static stage runs
     timings: dict = {}
     diag: dict = {}
     prog(0.0, "static stage: interval, static cloud, edges")

@@ -283,6 +283,57 @@ class RotationTrack:
         Rk = self.absolute(np.array([t_k]))[0]
         return Rk.T[None] @ self.absolute(t)
 
+    def rotate_relative(self, t_k: int, t_ns, vectors: np.ndarray) -> np.ndarray:
+        """``R_camk_camt u`` (N,3) for each time in ``t_ns`` and vector (row) of ``vectors``:
+        :meth:`relative` applied to vectors without forming N rotation matrices (the
+        same rotations to rounding: per point Rodrigues' formula on the vector for the
+        step fraction, then one matrix per grid step).  For the deskew of many points."""
+        t = np.asarray(t_ns, np.int64).reshape(-1)
+        u = np.asarray(vectors, np.float64).reshape(-1, 3)
+        if self.times_ns.size == 1 or t.size == 0:
+            return np.einsum("nij,nj->ni", self.relative(t_k, t), u)
+        self._ensure_grid(int(min(t_k, t.min())), int(max(t_k, t.max())))
+        Rk = self.absolute(np.array([t_k]))[0]
+        i = np.clip((t - self._grid_t0) // self.step_ns, 0, self._grid_R.shape[0] - 2)
+        i0, i1 = int(i.min()), int(i.max())
+        j = i - i0
+        d = (t - (self._grid_t0 + i * self.step_ns)).astype(np.float64) * 1e-9  # s into the step
+        # the angular velocity at the middle of [t_i, t] (as :meth:`absolute`), linear within the
+        # step between the spline's values at its ends (off by ~omega'' step^2 / 8: 1e-7 rad of
+        # rotation at 1000 rad/s^3), evaluated per grid step touched, not per point
+        ends = self.omega_at(self._grid_t0 + self.step_ns * np.arange(i0, i1 + 2, dtype=np.int64))
+        slope = np.diff(ends, axis=0) * (0.5 / (self.step_ns * 1e-9))
+        phi = (ends[j] + slope[j] * d[:, None]) * d[:, None]
+        v = _rodrigues_apply(phi, u)
+        M = Rk.T[None] @ self._grid_R[i0:i1 + 1]  # one matrix per grid step touched
+        return np.einsum("nij,nj->ni", M[j], v)
+
+
+def _rodrigues_apply(phi: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``Exp(phi_i) u_i`` (N,3) for rotation vectors ``phi`` (N,3) and vectors ``u`` (N,3)."""
+    th2 = np.einsum("ni,ni->n", phi, phi)
+    small = th2 < 1e-6
+    th = np.sqrt(np.where(small, 1.0, th2))
+    # series below 1e-3 rad (error ~th^6), closed forms above (as so3_exp)
+    a = np.where(small, 1.0 - th2 / 6.0 + th2 * th2 / 120.0, np.sin(th) / th)
+    b = np.where(small, 0.5 - th2 / 24.0 + th2 * th2 / 720.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
+    c1 = _cross_rows(phi, u)
+    c2 = _cross_rows(phi, c1)
+    c1 *= a[:, None]
+    c2 *= b[:, None]
+    c1 += c2
+    c1 += u
+    return c1
+
+
+def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (N,3) arrays (np.cross is several times slower)."""
+    out = np.empty_like(b)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
 
 def deskew(points: LidarPoints, t_k: int, omega, T_lidar_camera: np.ndarray) -> np.ndarray:
     """Move every point to the window time ``t_k`` (Eq. 5); returns (N,3) float64 in ``lidark``.
@@ -295,10 +346,8 @@ def deskew(points: LidarPoints, t_k: int, omega, T_lidar_camera: np.ndarray) -> 
     X = np.asarray(T_lidar_camera, np.float64)
     R_x, t_x = X[:3, :3], X[:3, 3]
     track = omega if isinstance(omega, RotationTrack) else RotationTrack.constant(t_k, omega)
-    R_c = track.relative(int(t_k), points.t)
-    R = R_x[None] @ R_c @ R_x.T[None]
-    q = points.xyz.astype(np.float64) - t_x
-    return np.einsum("nij,nj->ni", R, q) + t_x
+    q = (points.xyz.astype(np.float64) - t_x) @ R_x  # rows: R_X^T (p_j - t_X)
+    return track.rotate_relative(int(t_k), points.t, q) @ R_x.T + t_x
 
 
 def window_points(recording: Recording, t_k: int, half_window_ns: int, config: RegistrationConfig
@@ -337,6 +386,8 @@ class StaticMap:
         if xyz.shape[0] < 100:
             raise RegistrationError(f"static cloud has only {xyz.shape[0]} finite points; registration needs a dense map")
         self.backend = _backend(self.config)
+        self._xyz = xyz  # what a helper process rebuilds the same map from (localise_windows)
+        self._token = None
         if self.backend == "small_gicp":
             import small_gicp
 
@@ -673,9 +724,18 @@ def localise_window(recording: Recording, map_: StaticMap, t_k: int, half_window
     :func:`deskew_covariance` (angular-velocity error ``omega_rel_sigma |omega| +
     omega_abs_sigma``; unmodelled LiDAR velocity ``deskew_lever_m |omega| +
     deskew_velocity_mps``), times ``covariance_inflation``.  ``passes``, ``scan_voxel_m``: see :func:`register_scan`."""
+    pts, h = window_points(recording, t_k, half_window_ns, map_.config)
+    return _localise_points(map_, pts, h, t_k, omega, T_lidar_camera, init_T_lidar0_lidark, deskew_points,
+                            passes, scan_voxel_m)
+
+
+def _localise_points(map_: StaticMap, pts: LidarPoints, h: int, t_k: int, omega, T_lidar_camera: np.ndarray,
+                     init_T_lidar0_lidark: np.ndarray, deskew_points: bool = True, passes: str = "all",
+                     scan_voxel_m: float | None = None) -> LidarPose:
+    """:func:`localise_window` on the window's points ``pts`` (half width ``h`` ns) already read."""
     cfg = map_.config
     X = np.asarray(T_lidar_camera, np.float64)
-    pts, h = window_points(recording, t_k, half_window_ns, cfg)
+    t_k = int(t_k)
     xyz = deskew(pts, t_k, omega, X) if deskew_points else pts.xyz.astype(np.float64)
     pose = register_scan(map_, xyz, init_T_lidar0_lidark, t_k, passes=passes, scan_voxel_m=scan_voxel_m)
     pose.half_window_ns = h
@@ -698,19 +758,6 @@ def localise_window(recording: Recording, map_: StaticMap, t_k: int, half_window
     return pose
 
 
-class _SerialPoints:
-    """``points(t0, t1)`` of a recording, one call at a time (for :func:`localise_windows`' threads)."""
-
-    def __init__(self, recording: Recording):
-        import threading
-
-        self._rec, self._lock = recording, threading.Lock()
-
-    def points(self, t0: int | None = None, t1: int | None = None) -> LidarPoints:
-        with self._lock:
-            return self._rec.points(t0, t1)
-
-
 def _conjugate(X: np.ndarray, R_c: np.ndarray) -> np.ndarray:
     """LiDAR motion of a camera rotation about the camera centre: ``X [R_c 0; 0 1] X^-1``."""
     T = np.eye(4)
@@ -721,7 +768,7 @@ def _conjugate(X: np.ndarray, R_c: np.ndarray) -> np.ndarray:
 def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_window_ns: int, track: RotationTrack,
                      T_lidar_camera: np.ndarray, *, t_static_end: int | None = None, deskew_points: bool = True,
                      initial: list | None = None, passes: str = "all", passes_initial: str | None = None,
-                     scan_voxel_m: float | None = None, workers: int = 1) -> list[LidarPose]:
+                     scan_voxel_m: float | None = None, workers: int = 1, chains: int = 1) -> list[LidarPose]:
     """:func:`localise_window` for every window centre in ``times_ns`` (sorted), chained.
 
     The first window (and any after which no registration succeeded yet) starts from the
@@ -729,57 +776,155 @@ def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_windo
     first sample; the camera is still before it), carried into the LiDAR by the extrinsic;
     later windows start from the previous successful pose times the camera rotation
     between the two centres, so the integration drift of the track does not accumulate.
+    ``chains`` > 1 cuts the windows into that many contiguous runs, each chained on its own
+    (its first window started from the track): independent, so they can run in parallel.
     ``initial`` (one 4x4 or None per window) overrides the start of the windows it gives
     (e.g. the current estimates when only the extrinsic used for deskewing changed);
     ``passes`` (see :func:`register_scan`) for every window, ``passes_initial`` (default the
     same) for those started from ``initial``: "refine" skips their wide-gate GICP pass;
-    ``scan_voxel_m`` as :func:`register_scan`.  ``workers`` > 1: the windows started from
-    ``initial`` do not depend on one another and are localised by that many threads
-    (small_gicp backend; the track's integration grid is grown beforehand so no thread
-    rebuilds it; the poses are the same as with one worker); the others are chained after.
+    ``scan_voxel_m`` as :func:`register_scan`.  ``workers`` > 1: work that does not depend
+    on other windows (the windows started from ``initial``, the chains) is shared with a
+    helper process (:mod:`.parallel`, small_gicp backend); the poses are the same whatever
+    ``workers`` is (the track's integration grid is grown beforehand, the same way).
     """
+    from . import parallel
+
     X = np.asarray(T_lidar_camera, np.float64)
     times = np.asarray(times_ns, np.int64).reshape(-1)
     if times.size and np.any(np.diff(times) < 0):
         raise RegistrationError("window centres must be sorted in time")
+    if passes not in ("all", "refine", "wide") or (passes_initial is not None
+                                                    and passes_initial not in ("all", "refine", "wide")):
+        raise RegistrationError(f"GICP passes {passes!r} / {passes_initial!r} is not one of all, refine, wide")
     t_ref = int(track.times_ns[0]) if t_static_end is None else int(t_static_end)
-    out: list[LidarPose] = []
-    prev: LidarPose | None = None
-    done: dict[int, LidarPose] = {}
     if times.size and track.times_ns.size > 1:
-        # the integration grid covers every point time of the windows before any thread uses it
-        # (and whatever the number of workers, so the poses do not depend on it)
+        # the integration grid covers every point time of the windows before any window is
+        # localised (and whatever the number of workers, so the poses do not depend on it)
         reach = int(max(half_window_ns, map_.config.max_half_window_ns))
         track._ensure_grid(int(min(times.min(), t_ref)) - reach, int(times.max()) + reach)
+    windows = [window_points(recording, int(t), half_window_ns, map_.config) for t in times]
+    how_given = passes if passes_initial is None else passes_initial
     given = [i for i in range(times.size) if initial is not None and initial[i] is not None]
-    if int(workers) > 1 and len(given) > 1 and map_.backend == "small_gicp":
-        from concurrent.futures import ThreadPoolExecutor
+    use_helper = int(workers) > 1 and map_.backend == "small_gicp"
+    ctx = _PassContext(map_, track, X, deskew_points, scan_voxel_m, t_ref)
+    done: dict[int, LidarPose] = {}
+    if given:
+        tasks = [(int(times[i]), windows[i][0], windows[i][1], np.asarray(initial[i], np.float64), how_given)
+                 for i in given]
+        if use_helper and len(tasks) > 1:
+            key = ctx.send()
+            res = parallel.run_split(tasks, ctx.one, _RemoteOne(key), workers)
+        else:
+            res = [ctx.one(t) for t in tasks]
+        done = dict(zip(given, res))
+    n_ch = max(1, min(int(chains), times.size))
+    bounds = np.linspace(0, times.size, n_ch + 1).round().astype(int)
+    runs = []
+    for c in range(n_ch):
+        idx = list(range(bounds[c], bounds[c + 1]))
+        runs.append([(int(times[i]), windows[i][0], windows[i][1], done.get(i), passes) for i in idx])
+    out_runs: list = [None] * n_ch
+    pending = [c for c in range(n_ch) if any(item[3] is None for item in runs[c])]
+    for c in range(n_ch):
+        if c not in pending:
+            out_runs[c] = [item[3] for item in runs[c]]
+    if len(pending) > 1 and use_helper:
+        key = ctx.send()
+        res = parallel.run_split([runs[c] for c in pending], ctx.chain, _RemoteChain(key), workers)
+    else:
+        res = [ctx.chain(runs[c]) for c in pending]
+    for c, r in zip(pending, res):
+        out_runs[c] = r
+    return [pose for run in out_runs for pose in run]
 
-        how_given = passes if passes_initial is None else passes_initial
-        reader = _SerialPoints(recording)  # readers (bag files) need not be thread-safe
-        with ThreadPoolExecutor(int(workers)) as ex:
-            futs = {i: ex.submit(localise_window, reader, map_, int(times[i]), half_window_ns, track, X,
-                                 np.asarray(initial[i], np.float64), deskew_points=deskew_points, passes=how_given,
-                                 scan_voxel_m=scan_voxel_m) for i in given}
-            done = {i: f.result() for i, f in futs.items()}
-    for i, t_k in enumerate(times):
-        if i in done:
-            pose = done[i]
+
+class _PassContext:
+    """What every window of one :func:`localise_windows` call shares; the per-window and
+    per-chain work, here or (by :meth:`send`, once per helper) in a helper process."""
+
+    def __init__(self, map_, track, X, deskew_points, scan_voxel_m, t_ref):
+        self.map_, self.track, self.X = map_, track, X
+        self.deskew_points, self.scan_voxel_m, self.t_ref = deskew_points, scan_voxel_m, int(t_ref)
+        self._key = None
+
+    def one(self, task) -> LidarPose:
+        t_k, pts, h, init, how = task
+        return _localise_points(self.map_, pts, h, t_k, self.track, self.X, init, self.deskew_points, how,
+                                self.scan_voxel_m)
+
+    def chain(self, run) -> list[LidarPose]:
+        """Windows (t_k, points, h, pose or None, passes) in time order: those without a pose
+        are localised, each started from the last successful pose of the run (or the track)."""
+        out, prev = [], None
+        for t_k, pts, h, pose, how in run:
+            if pose is None:
+                if prev is None:
+                    init = _conjugate(self.X, self.track.relative(self.t_ref, np.array([t_k]))[0])
+                else:
+                    init = prev.T_lidar0_lidark @ _conjugate(self.X, self.track.relative(prev.t_k, np.array([t_k]))[0])
+                pose = self.one((t_k, pts, h, init, how))
             out.append(pose)
             if pose.ok:
                 prev = pose
-            continue
-        how = passes
-        if initial is not None and initial[i] is not None:
-            init = np.asarray(initial[i], np.float64)
-            how = passes if passes_initial is None else passes_initial
-        elif prev is None:
-            init = _conjugate(X, track.relative(t_ref, np.array([t_k]))[0])
-        else:
-            init = prev.T_lidar0_lidark @ _conjugate(X, track.relative(prev.t_k, np.array([t_k]))[0])
-        pose = localise_window(recording, map_, int(t_k), half_window_ns, track, X, init, deskew_points=deskew_points,
-                               passes=how, scan_voxel_m=scan_voxel_m)
-        out.append(pose)
-        if pose.ok:
-            prev = pose
-    return out
+        return out
+
+    def send(self):
+        """Put this context into the helper (the map only when the helper lacks it); its key."""
+        import uuid
+
+        from . import parallel
+
+        if self._key is not None:
+            return self._key
+        self._key = uuid.uuid4().hex
+        if getattr(self.map_, "_token", None) is None:
+            self.map_._token = uuid.uuid4().hex
+        for ex in parallel.helpers(1):
+            has_map = getattr(ex, "_evlcal_map_token", None) == self.map_._token
+            payload = None if has_map else (self.map_._xyz, self.map_.config)
+            f = parallel.submit(ex, _remote_context, self._key, self.map_._token, payload, self.track, self.X,
+                                self.deskew_points, self.scan_voxel_m, self.t_ref)
+            if f is not None:
+                ex._evlcal_map_token = self.map_._token
+        return self._key
+
+
+def _remote_context(key, token, payload, track, X, deskew_points, scan_voxel_m, t_ref) -> None:
+    st = parallel_state()
+    if payload is not None:
+        st["map"] = (token, StaticMap(payload[0], payload[1]))
+    if st.get("map", (None,))[0] != token:
+        st.pop("ctx", None)
+        return
+    st["ctx"] = (key, _PassContext(st["map"][1], track, X, deskew_points, scan_voxel_m, t_ref))
+
+
+def parallel_state() -> dict:
+    from .parallel import helper_state
+
+    return helper_state()
+
+
+def _helper_ctx(key) -> _PassContext:
+    from .parallel import HelperLost
+
+    k, ctx = parallel_state().get("ctx", (None, None))
+    if k != key:
+        raise HelperLost("the helper process lacks the localisation context")  # the caller computes it
+    return ctx
+
+
+class _RemoteOne:
+    def __init__(self, key):
+        self.key = key
+
+    def __call__(self, task):
+        return _helper_ctx(self.key).one(task)
+
+
+class _RemoteChain:
+    def __init__(self, key):
+        self.key = key
+
+    def __call__(self, run):
+        return _helper_ctx(self.key).chain(run)

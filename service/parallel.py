@@ -1,0 +1,199 @@
+"""Helper processes for the calibration's independent per-window work.
+
+On the 2-core target the calibration runs in this process and ONE spawned helper
+process: small_gicp holds the GIL while it registers, and the contrast-maximisation
+objective releases it only in parts, so threads gained nothing (measured: 60 windows of
+GICP, 5.3 s with one thread, 5.7 s with two).  The helpers are spawned once (lazily, or
+early by :func:`warm_up` so their start overlaps other work) and kept for the life of the
+process; each is a single-process executor, so tasks sent to one helper run in order and
+may rely on state an earlier task left there (:func:`helper_state`).
+
+Whatever runs in a helper gives the same result as in this process (the split of the work
+never depends on how many helpers there are); where no helper can be had (a daemonic
+process such as the service's job child cannot have children, or spawning failed) the
+callers run everything here.
+"""
+
+from __future__ import annotations
+
+import atexit
+import multiprocessing as mp
+import threading
+from concurrent.futures import Future, ProcessPoolExecutor
+
+__all__ = ["helpers", "warm_up", "helper_state", "run_split", "helper_cpu_s"]
+
+_lock = threading.Lock()
+_helpers: list[ProcessPoolExecutor] = []
+_disabled = False
+
+
+def _can_spawn() -> bool:
+    return not _disabled and not mp.current_process().daemon
+
+
+def helpers(n: int) -> list[ProcessPoolExecutor]:
+    """Up to ``n`` helper executors (one spawned process each); ``[]`` when none can be had."""
+    if n <= 0 or not _can_spawn():
+        return []
+    with _lock:
+        while len(_helpers) < n:
+            ex = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
+            try:
+                with _main_hidden():
+                    ex.submit(_noop)  # starts the process now, with __main__ hidden
+            except Exception:  # noqa: BLE001 - cannot spawn here: run everything in this process
+                ex.shutdown(wait=False, cancel_futures=True)
+                break
+            _helpers.append(ex)
+        return list(_helpers[:n])
+
+
+class _main_hidden:
+    """Spawning re-runs the parent's ``__main__`` script in the child unless it is guarded by
+    ``if __name__ == "__main__"``; a helper needs nothing from it, so it is hidden meanwhile."""
+
+    def __enter__(self):
+        import sys
+
+        self._main = sys.modules.get("__main__")
+        self._saved = {}
+        for k in ("__file__", "__spec__"):
+            if self._main is not None and hasattr(self._main, k):
+                self._saved[k] = getattr(self._main, k)
+                if k == "__spec__":
+                    setattr(self._main, k, None)
+                else:
+                    delattr(self._main, k)
+        return self
+
+    def __exit__(self, *exc):
+        for k, v in self._saved.items():
+            setattr(self._main, k, v)
+        return False
+
+
+def _noop() -> int:
+    return 0
+
+
+def warm_up(n: int) -> None:
+    """Start ``n`` helpers now (their Python start-up, ~0.5 s, then overlaps the caller's work)."""
+    for ex in helpers(n):
+        try:
+            ex.submit(_noop)
+        except Exception:  # noqa: BLE001 - a broken helper is replaced on the next use
+            _drop(ex)
+
+
+def _drop(ex: ProcessPoolExecutor) -> None:
+    with _lock:
+        if ex in _helpers:
+            _helpers.remove(ex)
+    try:
+        ex.shutdown(wait=False, cancel_futures=True)
+    except Exception:  # noqa: BLE001
+        pass
+
+
+def submit(ex: ProcessPoolExecutor, fn, *args) -> Future | None:
+    """``ex.submit(fn, *args)``, or None when the helper is broken (it is then dropped)."""
+    try:
+        return ex.submit(fn, *args)
+    except Exception:  # noqa: BLE001 - BrokenProcessPool, RuntimeError after shutdown
+        _drop(ex)
+        return None
+
+
+def result(ex: ProcessPoolExecutor, fut: Future | None):
+    """The future's result, or raise :class:`HelperLost` when the helper died (the caller then
+    computes the task itself); exceptions of the task itself propagate."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    if fut is None:
+        raise HelperLost("helper unavailable")
+    try:
+        return fut.result()
+    except BrokenProcessPool as exc:
+        _drop(ex)
+        raise HelperLost(str(exc)) from None
+
+
+class HelperLost(RuntimeError):
+    """The helper process died or could not be started; compute the task locally."""
+
+
+def helper_cpu_s() -> float:
+    """CPU seconds (user + system) used so far by the live helper processes (Linux /proc;
+    0 elsewhere): for benchmarks, whose process CPU time does not include them."""
+    import os
+
+    tot = 0.0
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    with _lock:
+        pids = [pid for ex in _helpers for pid in list(getattr(ex, "_processes", None) or {})]
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            tot += (int(fields[11]) + int(fields[12])) / tick
+        except (OSError, IndexError, ValueError):
+            pass
+    return tot
+
+
+# state kept inside a helper between tasks (e.g. the static map, built once per calibration)
+_STATE: dict = {}
+
+
+def helper_state() -> dict:
+    """The dict a helper keeps between tasks (in this process: an unrelated local dict)."""
+    return _STATE
+
+
+def run_split(tasks: list, local_fn, remote_fn, workers: int) -> list:
+    """Run independent ``tasks`` with ``local_fn(task)`` here and ``remote_fn(task)`` in a
+    helper; returns the results in task order.
+
+    The helper takes tasks from the front, this process from the back; before computing a
+    task this process tries to cancel the helper's copy of it, so the two meet wherever the
+    load puts them.  The results do not depend on where a task ran."""
+    n = len(tasks)
+    exs = helpers(max(0, int(workers) - 1)) if n > 1 else []
+    if not exs:
+        return [local_fn(t) for t in tasks]
+    ex = exs[0]
+    futs = []
+    for t in tasks:
+        f = submit(ex, remote_fn, t)
+        if f is None:
+            break
+        futs.append(f)
+    out: list = [None] * n
+    done = [False] * n
+    for i in range(n - 1, -1, -1):
+        if i < len(futs) and not futs[i].cancel():
+            break  # the helper has started (or finished) this one and so every earlier one
+        out[i] = local_fn(tasks[i])
+        done[i] = True
+    for i in range(n):
+        if done[i]:
+            continue
+        try:
+            out[i] = result(ex, futs[i])
+        except HelperLost:
+            out[i] = local_fn(tasks[i])
+        done[i] = True
+    return out
+
+
+@atexit.register
+def _shutdown() -> None:
+    with _lock:
+        exs = list(_helpers)
+        _helpers.clear()
+    for ex in exs:
+        try:
+            ex.shutdown(wait=False, cancel_futures=True)
+        except Exception:  # noqa: BLE001
+            pass
