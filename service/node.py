@@ -641,6 +641,8 @@ class ServiceNode:
             log.info("rig %s: online preload: %s", rig.name, exc)
         while not self._stop.is_set():
             if not rig.fresh.wait(0.5):
+                if rig.online is not None and not rig.online_reset:
+                    self._publish_online(rig, rig.online.flush())  # the data stopped: a held estimate
                 continue
             if self._stop.is_set():
                 return
@@ -664,24 +666,28 @@ class ServiceNode:
                 est.error = f"internal: {type(exc).__name__}: {exc}"
                 rig.online_reset = True
                 docs = []
-            for doc in docs:
-                if self._stop.is_set() or rig.online_reset:
-                    break
-                doc["rig"] = rig.name
-                received = rig.arrivals.received_at(int(doc["t_ns"]))
-                now = time.time()
-                doc["received_unix_s"] = received
-                if received is not None:
-                    doc["latency_s"] = max(0.0, now - received)
-                doc["published_unix_s"] = now
-                try:
-                    self.publish_estimate(rig.name, doc)
-                    rig.estimates += 1
-                    rig.latencies.append(doc["latency_s"])
-                except Exception as exc:  # session closing
-                    log.info("rig %s: estimate not published (%s)", rig.name, exc)
+            self._publish_online(rig, docs)
             rig.online_busy = False
             self._stop.wait(self._ONLINE_IDLE_S)
+
+    def _publish_online(self, rig: _Rig, docs: list) -> None:
+        """Publish the online estimator's documents, ``latency_s`` set to the service latency."""
+        for doc in docs:
+            if self._stop.is_set() or rig.online_reset:
+                break
+            doc["rig"] = rig.name
+            received = rig.arrivals.received_at(int(doc["t_ns"]))
+            now = time.time()
+            doc["received_unix_s"] = received
+            if received is not None:
+                doc["latency_s"] = max(0.0, now - received)
+            doc["published_unix_s"] = now
+            try:
+                self.publish_estimate(rig.name, doc)
+                rig.estimates += 1
+                rig.latencies.append(doc["latency_s"])
+            except Exception as exc:  # session closing
+                log.info("rig %s: estimate not published (%s)", rig.name, exc)
 
     def _online_status(self, rig: _Rig) -> dict | None:
         est = rig.online
@@ -693,7 +699,8 @@ class ServiceNode:
                     "latency_s": None}
         lat = sorted(rig.latencies)
         return {"stage": est.stage, "windows_integrated": est.integrated, "windows_skipped": est.skipped,
-                "published": rig.estimates, "busy": rig.online_busy or rig.fresh.is_set(), "error": est.error[:500],
+                "published": rig.estimates, "busy": rig.online_busy or rig.fresh.is_set() or est.holding,
+                "error": est.error[:500],
                 "latency_s": ({"last": rig.latencies[-1], "median": lat[len(lat) // 2],
                                "max": lat[-1], "n": len(lat)} if lat else None)}
 

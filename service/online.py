@@ -34,13 +34,27 @@ cost of a step does not grow with how far behind the worker was.
    poses; in that step the :class:`~evlcal.factors.graph.IncrementalCalibrationGraph`
    starts there with all warm-up windows at once, associated at 12 px then re-associated
    at 3 px until X stops moving (the batch calibrator's gates: the graph recovers a
-   hand-eye start 1-2.7 deg off); that step (~1 s) publishes the first estimate;
+   hand-eye start 1-2.7 deg off); that step (~1 s, 2 s under load) holds its document
+   back (``warmup_silent``): the next step's estimate, about a window completed just before
+   it, is the first published (the held one only if no newer window comes: :meth:`flush`);
 5. each later step: the newest window associated at the current estimate (3 px) and
    added (point-to-edge and GICP pose prior; the camera rotation with its hand-eye and
    rotation-between factors only next to an adjacent window: the between measurement is
    a two-omega trapezoid, wrong across left-out windows), the last
    ``reassociate_windows`` windows and the ``refresh_windows`` associated longest ago
-   re-associated (``replace_association``), one document published.
+   (``refresh_unsettled`` while the estimate has not settled) re-associated
+   (``replace_association``), one document published;
+6. sweeps: once ``sweep_first`` windows are integrated (then ``sweep_factor`` times as
+   many, ...), the next steps re-associate every window of the graph, one gate of
+   ``sweep_gates_px`` per step, instead of the recent ones (the batch outer loop, spread
+   over steps);
+7. the document: the covariance is the larger (per direction) of iSAM2's marginal plus the
+   systematic floor and the batch calibrator's window-clustered covariance at the last
+   quality report, plus the spread of the last ``settle_windows`` estimates about the
+   current one; the status is ``warming_up`` until ``ok_windows`` are integrated AND the
+   estimate has settled (each of the last ``settle_windows`` estimates within
+   ``settle_nees`` of the current one under that covariance): the first estimates were
+   measured 4-8 cm off while the marginal said 0.6-0.8 cm.
 
 Frames and units as the calibrator: ``X = T_lidar_camera``, ``L_k = T_lidar0_lidark``,
 ``R_k = R_cam0_camk``, int64 ns, rad inside, covariance [rot(3) rad, trans(3) m], right
@@ -112,7 +126,10 @@ class OnlineParams:
     rotation vectors span a second axis by this much (second singular value, deg), or
     until ``3 * warmup_windows`` windows are localised; ``reassociate_windows``: recent windows
     re-associated after each new one; ``ok_windows``: windows integrated before the status may
-    be "ok"; after that it is "ill_conditioned" when the graph's observability report says so.
+    be "ok"; ``settle_windows`` / ``settle_nees``: and only once the estimate has settled: each
+    of the previous ``settle_windows`` estimates within ``settle_nees`` (squared Mahalanobis
+    distance under the current covariance) of the current one; after that it is
+    "ill_conditioned" when the graph's observability report says so.
     ``max_backlog``: complete windows localised per step, newest first (the others are left
     out and counted; None: all of them, in order - the worker then falls behind on a slow
     machine); ``track_quick``: the track's windows (those only sampled for the rotation track)
@@ -133,9 +150,17 @@ class OnlineParams:
     min_axis_spread_deg: float = 6.0  # rotation about a second axis before the hand-eye rotation
     reassociate_windows: int = 3
     refresh_windows: int = 2  # and this many of the windows associated longest ago, each step
-    gates_px: tuple = (12.0, 3.0)  # as the batch calibrator: 6 / 4 px pulled the estimate away first
+    refresh_unsettled: int = 8  # ... this many while the estimate has not settled (status warming_up)
+    sweep_first: int | None = 10  # with this many windows integrated, every window re-associated at
+    sweep_gates_px: tuple = (6.0, 3.0, 3.0)  # each of these gates in turn, one per step (instead of
+    sweep_factor: float = 2.0  # the recent ones); again at sweep_factor times as many windows
+    doubt_predictive_ppre_px: float = 0.7  # and whenever new windows fit this badly (median of 5, before integration)
+    restart_predictive_ppre_px: float = 1.1  # a warm-up this wrong is dropped and done again (see _check_restart)
+    gates_px: tuple = (12.0, 3.0)  # warm-up batch gates (12 / 6 / 3 px: one short run ended 4.9 cm off instead of 1.1)
     gate_every: int = 1  # windows integrated per gate step
     ok_windows: int = 6
+    settle_windows: int = 4  # status stays warming_up until the last this many estimates agree
+    settle_nees: float = 4.0  # ... to within this squared Mahalanobis distance (2 sigma along one direction)
     sigma_px: float = 1.0
     hand_eye_sigma_rad: float = 2e-3
     association_m: int = 10
@@ -155,7 +180,7 @@ class OnlineParams:
     warmup_updates: int = 4  # iSAM2 relinearisations per gate of the warm-up batch
     warmup_final_rounds: int = 5  # association rounds at the narrowest gate in that batch, at most (until X moves < 0.01 deg / 1 mm)
     quality_every_s: float = 2.0  # ppre_px / ill_conditioned / weak_directions recomputed at most this often
-    warmup_silent: bool = False  # True: the step integrating the warm-up batch publishes nothing (at the end of the data nothing at all)
+    warmup_silent: bool = True  # the step integrating the warm-up batch holds its document back (see step)
     pair_max_s: float = 0.6  # hand-eye rotation pairs: consecutive localised windows at most this far apart
     max_track_windows: int | None = 6  # more new windows in a step: every other older one left out
     max_between_dt_s: float = 0.075  # graph rotation-between factors only for adjacent windows
@@ -198,6 +223,14 @@ class OnlineEstimator:
         self._gate_step = 0  # windows integrated, for the gate schedule
         self._assoc_step: dict = {}  # window index -> step of its last association
         self._quality = None  # (monotonic time, ppre_px, ill_conditioned, weak_directions) of the last report
+        self._cov_quality = None  # the batch calibrator's covariance of X (clustered + floor) at that report
+        self._recent: deque = deque(maxlen=max(1, int(self.p.settle_windows)))  # X of the last documents
+        self._settled = False  # the last document's estimate had settled
+        self._sweep: list = []  # gates of the re-association sweep over all windows still to run
+        self._next_sweep = int(self.p.sweep_first or 0)  # windows integrated at the next sweep
+        self._last_sweep = -10**9  # windows integrated when the last sweep began
+        self._held = None  # the warm-up batch's document, held back (warmup_silent)
+        self._predictive: deque = deque(maxlen=5)  # PPRE (px) of the last new windows before their integration
         self.skipped = 0
         self.steps = 0
         self._tried_at = None
@@ -506,6 +539,10 @@ class OnlineEstimator:
             return False
         a = self._associate([s], gate).get(s.k)
         self._assoc_step[s.k] = self.steps
+        if a is not None and len(a) >= 10 and gate is None and self.graph.windows:
+            # before the window enters the graph (not in the warm-up batch, which adds its
+            # windows at the widest gate): a held-out score of the current estimate
+            self._predictive.append(float(np.mean(np.abs(a.residual))))
         if a is None or len(a) < 10:
             pts, c, n = np.empty((0, 3)), np.empty((0, 2)), np.empty((0, 2))
         else:
@@ -530,17 +567,67 @@ class OnlineEstimator:
         self.X = self.graph.estimate()
         return True
 
+    def _check_restart(self) -> bool:
+        """Drop the graph and warm up again (from the nominal/given start, on new windows) when
+        the new windows do not fit the estimate at all: the median of the last 3 predictive
+        PPREs above ``restart_predictive_ppre_px``.  Measured: a warm-up hand-eye rotation 6 deg
+        off (3-4 pairs over the first second of motion) gave 1.3-5 px, converged runs 0.38-0.9."""
+        if len(self._predictive) < 3 or float(np.median(list(self._predictive)[-3:])) <= self.p.restart_predictive_ppre_px:
+            return False
+        self.diag.setdefault("restarts", []).append(
+            {"windows_integrated": int(self.integrated), "ppre_predictive_px": float(np.median(self._predictive))})
+        self.graph = None
+        self.states = []
+        self._warm_ready = False
+        self.stage = "warming_up"
+        self.X = self.X0.copy()
+        self.integrated = 0
+        self._gate_step = 0
+        self._assoc_step = {}
+        self._quality = self._cov_quality = None
+        self._recent.clear()
+        self._predictive.clear()
+        self._sweep = []
+        self._next_sweep = int(self.p.sweep_first or 0)
+        self._last_sweep = -10**9
+        self._settled = False
+        self.error = "warming up again: the new windows did not fit the estimate (predictive PPRE above " \
+                     f"{self.p.restart_predictive_ppre_px} px)"
+        return True
+
     def _integrate(self, new: list) -> bool:
         """Add the windows ``new`` (in time order), re-associate the recent ones, update."""
         added = [s for s in new if self._add(s)]
-        if not added:
+        if not added or self._check_restart():
             return False
         inside = [w for w in self.states if w.k in self.graph.windows]
+        doubtful = (len(self._predictive) >= 3 and float(np.median(self._predictive)) > self.p.doubt_predictive_ppre_px
+                    and self.integrated >= self._last_sweep + len(self.p.sweep_gates_px) + 3)
+        if not self._sweep and self.p.sweep_first and (self.integrated >= self._next_sweep or doubtful):
+            # the batch outer loop's gates again over every window, one round per step: with only
+            # the recent windows re-associated at 3 px the estimate can sit in the x-rotation /
+            # y-translation valley (measured 5 cm off after 12 windows; one 6 px round over all
+            # of them pulled it to 1.6 cm, three 3 px rounds to 0.5 cm)
+            self._sweep = [float(g) for g in self.p.sweep_gates_px]
+            self._last_sweep = self.integrated
+            self.diag["sweeps"] = self.diag.get("sweeps", 0) + 1
+            self._next_sweep = max(self._next_sweep + 1, int(np.ceil(self.integrated * float(self.p.sweep_factor))))
+        if self._sweep:
+            g = self._sweep.pop(0)
+            extra, self.graph.extra_updates = self.graph.extra_updates, 0
+            try:
+                self._reassociate(inside, self._associate(inside, g))
+            finally:
+                self.graph.extra_updates = extra
+            self.graph.update(max(1, extra))
+            self.X = self.graph.estimate()
+            return True
         recent = inside[-self.p.reassociate_windows:]
         # and the windows associated longest ago (round robin): an association made at an
         # estimate since corrected otherwise holds X near where it was
         older = sorted((w for w in inside if w not in recent), key=lambda w: self._assoc_step.get(w.k, -1))
-        recent = recent + older[:max(0, int(self.p.refresh_windows))]
+        n_old = self.p.refresh_windows if self._settled else self.p.refresh_unsettled
+        recent = recent + older[:max(0, int(n_old))]
         assoc = self._associate(recent)
         extra, self.graph.extra_updates = self.graph.extra_updates, 0  # relinearise once after all swaps
         try:
@@ -588,35 +675,88 @@ class OnlineEstimator:
             else:
                 self.graph.replace_association(w.k, w.edge_positions[a.index], a.c, a.n)
 
+    def _quality_report(self) -> tuple:
+        """``(ppre_px, ill_conditioned, weak_directions)`` of the whole graph, recomputed at most
+        every ``quality_every_s`` (its cost grows with the windows); with it the batch
+        calibrator's covariance of X (window-clustered, never below the marginal, plus the
+        systematic floor: :func:`~evlcal.service.covariance.extrinsic_covariance`)."""
+        from .covariance import extrinsic_covariance
+
+        now = time.monotonic()
+        if self._quality is not None and now - self._quality[0] < float(self.p.quality_every_s):
+            return self._quality[1:]
+        try:
+            sol = self.graph.solution()
+        except (EvlcalError, ValueError, AttributeError):  # no edge rows yet
+            return (None, False, [])
+        self._quality = (now, float(sol.reprojection.ppre_px), bool(sol.observability.ill_conditioned),
+                         sol.observability.to_dict().get("weak_directions", []))
+        c = self.p.calib
+        try:
+            self._cov_quality = extrinsic_covariance(sol, c.systematic_floor_deg, c.systematic_floor_m)[0]
+        except (EvlcalError, ValueError, np.linalg.LinAlgError):
+            self._cov_quality = None
+        return self._quality[1:]
+
+    @staticmethod
+    def _tangent(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        """Y as a right perturbation of X: [Log(R_X^T R_Y) rad, R_X^T (t_Y - t_X) m]."""
+        return np.concatenate([_rotvec(X[:3, :3].T @ Y[:3, :3]), X[:3, :3].T @ (Y[:3, 3] - X[:3, 3])])
+
+    def _covariance(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """``(covariance, marginal, settle_nees)`` of the current X.
+
+        The statistical part is the larger (per direction) of iSAM2's marginal plus the
+        systematic floor and the batch calibrator's covariance at the last quality report
+        (window-clustered: residuals within a window are correlated; a few windows old, so
+        larger, never smaller); to it is added the spread of the recent estimates about the
+        current one (mean of d d^T over the last ``settle_windows`` documents, d the tangent
+        from X to each): an estimate still moving is that much less certain (measured:
+        the first estimates were 4-8 cm off with a marginal 1-sigma of 0.6-0.8 cm).
+        ``settle_nees``: the largest d^T C^-1 d over those estimates under the statistical
+        part C (inf with fewer than ``settle_windows`` of them)."""
+        marg = np.asarray(self.graph.covariance(), np.float64)
+        marg = 0.5 * (marg + marg.T)
+        c = self.p.calib
+        floor = np.diag(np.concatenate([np.full(3, np.radians(c.systematic_floor_deg) ** 2),
+                                        np.full(3, c.systematic_floor_m ** 2)]))
+        stat = marg + floor
+        if self._cov_quality is not None:
+            ev, V = np.linalg.eigh(stat)
+            q = V.T @ self._cov_quality @ V
+            stat = self._cov_quality + V @ np.diag(np.maximum(ev - np.diag(q), 0.0)) @ V.T
+            stat = 0.5 * (stat + stat.T)
+        D = np.array([self._tangent(self.X, Xj) for Xj in self._recent]).reshape(-1, 6)
+        move = D.T @ D / len(D) if len(D) else np.zeros((6, 6))
+        settle = np.inf
+        if len(D) >= max(1, int(self.p.settle_windows)):
+            settle = float(np.max(np.einsum("ij,ij->i", D, np.linalg.solve(stat, D.T).T)))
+        return stat + move, marg, settle
+
     def _document(self, s: WindowState, t_seen: float) -> dict:
         import gtsam
 
-        marg = np.asarray(self.graph.covariance(), np.float64)
-        marg = 0.5 * (marg + marg.T)
-        # plus the batch calibrator's floor for systematic error no window statistics can see
-        c = self.p.calib
-        cov = marg + np.diag(np.concatenate([np.full(3, np.radians(c.systematic_floor_deg) ** 2),
-                                             np.full(3, c.systematic_floor_m ** 2)]))
+        cov, marg, settle = self._covariance()
         sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-        ppre, ill, weak = None, False, []
-        now = time.monotonic()
-        if self._quality is not None and now - self._quality[0] < float(self.p.quality_every_s):
-            ppre, ill, weak = self._quality[1:]  # the whole-graph report costs O(windows): not every step
-        else:
-            try:
-                sol = self.graph.solution()
-                ppre = float(sol.reprojection.ppre_px)
-                ill = bool(sol.observability.ill_conditioned)
-                weak = sol.observability.to_dict().get("weak_directions", [])
-                self._quality = (now, ppre, ill, weak)
-            except (EvlcalError, ValueError, AttributeError):  # no edge rows yet
-                pass
+        ppre, ill, weak = self._quality_report()
+        reason = ""
         if self.integrated < self.p.ok_windows:
+            status, reason = "warming_up", f"{self.integrated} of {self.p.ok_windows} windows integrated"
+        elif not settle <= float(self.p.settle_nees):
             status = "warming_up"
+            reason = (f"not settled: the last {len(self._recent)} estimates differ from this one by up to "
+                      f"{np.sqrt(settle):.1f} sigma" if np.isfinite(settle) else
+                      f"not settled: {len(self._recent)} of {self.p.settle_windows} estimates to compare")
+        elif self._predictive and float(np.median(self._predictive)) > self.p.doubt_predictive_ppre_px:
+            status = "warming_up"
+            reason = (f"new windows fit badly: predictive PPRE {np.median(self._predictive):.2f} px > "
+                      f"{self.p.doubt_predictive_ppre_px} px (a valley of the cost; sweeps are re-associating)")
         elif ill:
-            status = "ill_conditioned"
+            status, reason = "ill_conditioned", "weak directions: " + "; ".join(str(w.get("name", w)) for w in weak)
         else:
             status = "ok"
+        self._settled = status != "warming_up"
+        self._recent.append(self.X.copy())
         q = gtsam.Rot3(self.X[:3, :3]).toQuaternion()
         dt = time.monotonic() - t_seen
         return json_safe({
@@ -637,6 +777,9 @@ class OnlineEstimator:
             "gate_px": self._gate(),
             "ppre_px": ppre,
             "status": status,
+            "status_reason": reason,
+            "settle_sigma": float(np.sqrt(settle)) if np.isfinite(settle) else None,
+            "ppre_predictive_px": float(np.median(self._predictive)) if self._predictive else None,
             "weak_directions": weak,
             "latency_s": dt,
             "compute_s": dt,
@@ -696,19 +839,39 @@ class OnlineEstimator:
                 else:
                     new = []
             if self.stage == "integrating" and new and (self._integrate_warmup(new) if warm_start else self._integrate(new)):
-                # warmup_silent: the warm-up batch step (~1 s) publishes nothing, its estimate
-                # being that much older; but when the data ends there, nothing is published
-                if not (warm_start and self.p.warmup_silent):
-                    docs.append(self._document(new[-1], t_seen))
+                doc = self._document(new[-1], t_seen)
+                if warm_start and self.p.warmup_silent:
+                    # the warm-up batch step (~1 s, 2 s under load) holds its estimate back: the
+                    # next step's, about a window completed ~0.1 s before it, comes sooner after
+                    # its data; the held one is published only if no new window comes
+                    self._held = doc
+                else:
+                    docs.append(doc)
+                    self._held = None
                 self.error = ""
         except (EvlcalError, ValueError) as exc:  # ValueError: FactorInputError
             self.error = f"window {new[-1].k if new else '?'}: {exc}"
+        if not docs and self._held is not None and not warm_start and not new:
+            docs.append(self._held)  # no newer window came: the warm-up estimate after all
+            self._held = None
         tm["graph"] = time.monotonic() - t
         tm["total"] = time.monotonic() - t_seen
         self.timings = tm
         self.history.append({"stage": self.stage, "docs": len(docs), "new_windows": self._last_new,
                              "error": self.error[:80], **{k: round(v, 4) for k, v in tm.items()}})
         return docs
+
+    @property
+    def holding(self) -> bool:
+        """A document is held back (see :meth:`flush`)."""
+        return self._held is not None
+
+    def flush(self) -> list[dict]:
+        """The document held back by the warm-up batch step (``warmup_silent``) when no newer
+        one followed it: call when the data has stopped (the service does after 0.5 s without
+        new data).  Empty when nothing is held."""
+        held, self._held = self._held, None
+        return [] if held is None else [held]
 
     @staticmethod
     def _data_end(rec: Recording) -> int:

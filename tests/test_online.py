@@ -42,6 +42,16 @@ def _check_document(doc: dict) -> None:
     assert doc["ppre_px"] is None or doc["ppre_px"] >= 0
 
 
+def _nees(doc, X_true) -> float:
+    """Squared error of the estimate against the truth under its covariance, in the document's
+    tangent: [Log(R_true^T R) rad, R_true^T (t - t_true) m] (right perturbation)."""
+    import gtsam
+
+    D = np.linalg.inv(np.asarray(X_true)) @ np.asarray(doc["T_lidar_camera"], np.float64)
+    e = np.concatenate([gtsam.Rot3.Logmap(gtsam.Rot3(D[:3, :3])), D[:3, 3]])
+    return float(e @ np.linalg.solve(np.asarray(doc["covariance"]), e))
+
+
 def test_no_estimate_without_a_static_stage():
     """Data that is moving all the time (random events, LiDAR scans of noise): the estimator
     waits for a static stage, says why, and publishes nothing."""
@@ -168,8 +178,9 @@ def test_each_step_integrates_the_newest_complete_window(sim_office):
         docs += out
         t += int(0.2e9)
     assert warm_steps >= 2 and len(docs) >= 2, (warm_steps, len(docs), est.error)
-    first = next(h for h in est.history if h["stage"] == "integrating")
-    assert first["docs"] == 1  # the step integrating the warm-up batch publishes its estimate
+    integ = [h for h in est.history if h["stage"] == "integrating"]
+    # the step integrating the warm-up batch holds its estimate back; the next one publishes
+    assert integ[0]["docs"] == 0 and integ[1]["docs"] == 1, integ[:2]
     n_windows = (est._next_tk - (est.m0 + est.duration_ns // 2)) // est.p.window_spacing_ns
     assert est.skipped + len(est.states) == n_windows and est.skipped > len(est.states)
     assert docs[-1]["windows_skipped"] == est.skipped
@@ -181,11 +192,13 @@ def test_each_step_integrates_the_newest_complete_window(sim_office):
 
 @pytest.mark.e2e
 def test_replay_publishes_converging_estimates(sim_office_long):
-    """The 3 s-motion simulator recording replayed through an in-process service (at a quarter
-    of real time, so a loaded test machine still gets well past the warm-up; the latency at real
-    time is benchmarks/bench_online.py's business): estimates about ever newer
-    windows, documents valid, the service latency consistent with the receipt and publication
-    times, the last within 0.5 deg / 3 cm of the truth and closer than the start."""
+    """The 3 s-motion simulator recording replayed through an in-process service (at 0.15x real
+    time, so a loaded test machine still integrates ~20 windows: with 10-14 an estimate can sit
+    in the x-rotation / y-translation valley 4 cm off; the latency at real time is
+    benchmarks/bench_online.py's business): estimates about ever newer windows, documents
+    valid, the service latency consistent with the receipt and publication times, every
+    estimate called ``ok`` covered by its covariance, the last within 0.5 deg / 3 cm of the
+    truth and closer than the start."""
     rec = sim_office_long.recording
     X_true = sim_office_long.truth.T_lidar_camera
     with loopback_service() as (node, cli):
@@ -193,7 +206,7 @@ def test_replay_publishes_converging_estimates(sim_office_long):
         try:
             rig.wait_for_service()
             watch = rig.watch(timeout=5.0)
-            replay(rec, rig, rate=0.25, progress=False)
+            replay(rec, rig, rate=0.15, progress=False)
             # until the online thread is idle and has published everything it will
             watch.count = rig.wait_online_idle(timeout=80.0)["published"]
             docs = list(watch)
@@ -217,12 +230,19 @@ def test_replay_publishes_converging_estimates(sim_office_long):
     # convergence is measured from the start the service began at (the nominal extrinsic)
     r0, t0 = _err(nominal_extrinsic(), X_true)
     r1, t1 = _err(docs[-1]["T_lidar_camera"], X_true)
-    trail = [(d["windows_integrated"], *np.round(_err(d["T_lidar_camera"], X_true), 4)) for d in docs]
+    nees = [_nees(d, X_true) for d in docs]
+    trail = [(d["windows_integrated"], *np.round(_err(d["T_lidar_camera"], X_true), 4), d["status"], round(e, 1))
+             for d, e in zip(docs, nees)]
     assert r1 < 0.5 and t1 < 0.03, (trail, st["online"])
     assert r1 < r0 and t1 < t0, ((r0, t0), (r1, t1))
-    assert docs[-1]["status"] == "ok"
-    # the covariance shrinks as windows are integrated
-    assert np.trace(docs[-1]["covariance"]) < np.trace(docs[0]["covariance"])
+    # an estimate the service calls ok is covered by its covariance (chi-square, 6 DoF, 99 %);
+    # one still moving or fitting new windows badly is reported warming_up, with the reason
+    assert all(e < 16.8 for d, e in zip(docs, nees) if d["status"] == "ok"), trail
+    assert all(d["status_reason"] for d in docs if d["status"] != "ok"), trail
+    assert any(d["status"] == "ok" for d in docs), trail
+    # the graph's marginal shrinks as windows are integrated (the reported covariance also holds
+    # the spread of the recent estimates, which need not)
+    assert np.sum(np.square(docs[-1]["marginal_std"])) < np.sum(np.square(docs[0]["marginal_std"]))
 
 
 def test_service_reports_the_online_stage_and_reset_restarts_it():
