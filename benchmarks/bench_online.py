@@ -15,7 +15,9 @@ motion; cached like the tests' recordings) through an in-process service on 127.
 * ``compute_s``: the worker step that produced it (start -> document ready);
 * the error against the simulator's truth.
 
-The first estimate (the warm-up windows integrated at once) is reported apart from the rest.
+The first estimate is reported apart from the rest: the step after the one that integrated the
+warm-up windows at once (that step holds its own estimate back, ``OnlineParams.warmup_silent``;
+with ``--params '{"warmup_silent": false}'`` the first is the warm-up batch's).
 Goal: < 1 s.
 """
 
@@ -102,7 +104,7 @@ def main() -> None:
     print(f"first estimate at data time {(d0['t_window_ns'] - lo) / 1e9:.2f} s (motion from 1.0 s), "
           f"{d0['windows_integrated']} windows; last: {dl['windows_integrated']} integrated, "
           f"{dl['windows_skipped']} left out; online status {st}")
-    stats(first, "first (warm-up windows at once)")
+    stats(first, "first estimate")
     stats(rest, "after it")
     stats(rows, "all")
     r0, t0 = _err(d0["T_lidar_camera"], X_true)
