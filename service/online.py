@@ -539,10 +539,12 @@ class OnlineEstimator:
             return False
         a = self._associate([s], gate).get(s.k)
         self._assoc_step[s.k] = self.steps
-        if a is not None and len(a) >= 10 and gate is None and self.graph.windows:
+        if gate is None and self.graph.windows:
             # before the window enters the graph (not in the warm-up batch, which adds its
-            # windows at the widest gate): a held-out score of the current estimate
-            self._predictive.append(float(np.mean(np.abs(a.residual))))
+            # windows at the widest gate): a held-out score of the current estimate; a window
+            # with fewer than 10 matches counts as the gate (a wrong estimate matches little)
+            fit = float(np.mean(np.abs(a.residual))) if a is not None and len(a) >= 10 else self._gate()
+            self._predictive.append(fit)
         if a is None or len(a) < 10:
             pts, c, n = np.empty((0, 3)), np.empty((0, 2)), np.empty((0, 2))
         else:

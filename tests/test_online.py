@@ -272,3 +272,46 @@ def test_service_reports_the_online_stage_and_reset_restarts_it():
             assert rig.status()["online"] is None
         finally:
             rig.close()
+
+
+def test_a_wrong_warm_up_is_detected_and_done_again(sim_office_long, monkeypatch):
+    """The first hand-eye rotation is forced 6 deg off (as measured once from 3-4 pairs of the
+    first second of motion): the new windows then fit the estimate at > 1.1 px, the warm-up is
+    dropped and done again on later windows; no estimate in between is called ok, and the
+    estimate of the second warm-up is far closer to the truth (the 3 s recording ends soon
+    after it: still warming up)."""
+    import evlcal.factors.rotation as rotation
+
+    rec = sim_office_long.recording
+    X_true = sim_office_long.truth.T_lidar_camera
+    real = rotation.hand_eye_rotation
+    calls = []
+
+    def biased(RL, RC, weights=None):
+        R = real(RL, RC, weights)
+        calls.append(1)
+        if len(calls) == 1:
+            c, s_ = np.cos(np.radians(6.0)), np.sin(np.radians(6.0))
+            R = R @ np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])  # 6 deg about camera x
+        return R
+
+    monkeypatch.setattr(rotation, "hand_eye_rotation", biased)
+    est = OnlineEstimator()
+    lo, hi = rec.time_range()
+    docs, t = [], lo + int(1.2e9)
+    restarted_at = None
+    while t <= hi + int(0.2e9):
+        docs += est.step(CroppedRecording(rec, None, min(t, hi + 1)))
+        if restarted_at is None and est.diag.get("restarts"):
+            restarted_at = len(docs)
+        t += int(0.2e9)
+    assert len(calls) >= 2 and restarted_at is not None, (est.diag, est.error)
+    before, after = docs[:restarted_at], docs[restarted_at:]
+    assert before and all(d["status"] != "ok" for d in before), [d["status"] for d in before]
+    assert before[-1]["ppre_predictive_px"] > 1.1
+    r_b, t_b = _err(before[-1]["T_lidar_camera"], X_true)
+    assert r_b > 2.0 and t_b > 0.1, (r_b, t_b)  # the wrong warm-up really was wrong
+    assert after, est.error
+    r1, t1 = _err(after[-1]["T_lidar_camera"], X_true)
+    assert r1 < r_b / 3 and t1 < t_b / 3, ((r_b, t_b), (r1, t1))
+    assert after[0]["windows_integrated"] <= est.p.warmup_windows + 1  # a new graph
