@@ -79,7 +79,13 @@ class CalibrateParams:
     ``motion_translation``: also try the rotation pivot seen in the GICP poses as the
     translation start (the camera centre for rotation centred on the camera).
     ``joint``: the full graph (GICP priors with L_k free, hand-eye and between factors);
-    False = the paper's pipeline (edge factors only, L_k fixed from GICP, no re-deskew).
+    False = the paper's pipeline (edge factors only, L_k fixed from GICP, no re-deskew): the
+    L_k are then those of the first localisation pass, deskewed with the start extrinsic -
+    with ``motion_rotation`` the rough pass (one wide-gate GICP pass on 10 cm voxels); the
+    starts (motion rotation, pivot) and the outer loop are the same.  Measured on seeds 0-3
+    of office and lab, 1 s + 1.5 s and 3 s + 4 s (benchmarks/RESULTS.md): the joint graph was the
+    more accurate in 7 of 16 in rotation and 6 of 16 in translation - neither is reliably better;
+    the motion factors carry 0.2-3.4 % of the edges' information on the rotation of X.
     ``starts``: at most this many starts (the given/nominal one and the motion pivot);
     a further start runs only while the best so far is doubtful: its held-out PPRE above
     ``doubt_holdout_ppre_px`` (the x-rotation / y-translation trade-off of large initial
@@ -138,11 +144,14 @@ class CalibrateParams:
     hand_eye_sigma_rad: float = 2e-3  # per window: how strongly the motion ties the extrinsic rotation
     omega_rel_sigma: float = 0.02  # angular-velocity noise, relative (measured on the simulator)
     omega_abs_sigma: float = 0.02  # rad/s floor
-    # systematic error no statistics over windows can see (event edges lag the intensity edges,
-    # edge-cloud localisation): measured on the simulator as 0.1-0.26 deg / 0.2-0.9 cm from the truth
-    # with windows agreeing among themselves to ~0.04 deg / 3 mm
-    systematic_floor_deg: float = 0.1
-    systematic_floor_m: float = 0.004
+    # a floor added to every axis of X's covariance (service/covariance.py), on top of the
+    # window-clustered estimate times covariance.CLUSTERED_INFLATION (3.0: errors against the truth
+    # are ~3x the spread between windows, on 1 s + 1.5 s and 3 s + 4 s recordings alike): what the
+    # outer loop does not resolve (it stops at moves < 0.02 deg / 2 mm; rounds jitter by
+    # 0.01-0.015 deg / 0.7-1.3 mm).  It was 0.1 deg / 4 mm with no inflation: that floor was the whole
+    # covariance (mean NEES 1.8 on 3 s + 4 s recordings, 4.0 on 1 s + 1.5 s)
+    systematic_floor_deg: float = 0.02
+    systematic_floor_m: float = 0.001
     # converged simulator runs: 0.43-0.58 px at the final 3 px gate; associations at random
     # inside that gate score ~0.75 px and more, so a result above this is not trusted
     max_holdout_ppre_px: float = 0.75

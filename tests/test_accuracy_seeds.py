@@ -14,6 +14,9 @@ import pytest
 from evlcal.service.calibrator import calibrate
 
 RUNS = [("office", 0), ("office", 1), ("lab", 0), ("lab", 1)]
+# seeds the covariance's constants (service/covariance.py) were not fitted on: they were fitted on
+# seeds 0-1 of office and lab, at these lengths and at 3 s + 4 s
+HELD_OUT = [("office", 2), ("office", 3), ("lab", 2), ("lab", 3)]
 
 
 def _simulation(request, scene, seed):
@@ -30,14 +33,23 @@ def _error(doc, truth):
     return np.concatenate([gtsam.Rot3.Logmap(gtsam.Rot3(E[:3, :3])), E[:3, 3]])
 
 
-@pytest.fixture(scope="module")
-def seed_results(request):
+def _results(request, runs):
     out = []
-    for scene, seed in RUNS:
+    for scene, seed in runs:
         sim = _simulation(request, scene, seed)
         doc = calibrate(sim.recording).document
         out.append((scene, seed, doc, _error(doc, np.asarray(sim.truth.T_lidar_camera))))
     return out
+
+
+@pytest.fixture(scope="module")
+def seed_results(request):
+    return _results(request, RUNS)
+
+
+@pytest.fixture(scope="module")
+def held_out_results(request):
+    return _results(request, HELD_OUT)
 
 
 @pytest.mark.e2e
@@ -52,11 +64,28 @@ def test_accuracy_over_seeds_and_presets(seed_results):
     assert rot.max() < 0.35 and trans.max() < 0.015, (rot, trans)
 
 
+def _nees(results):
+    return np.array([float(e @ np.linalg.solve(np.asarray(doc["covariance"]), e)) for _, _, doc, e in results])
+
+
 @pytest.mark.e2e
-def test_covariance_is_honest_over_seeds(seed_results):
-    """Mean NEES of X over the seeds within the chi2(6) band the issue asks for ([3, 12])."""
-    nees = [float(e @ np.linalg.solve(np.asarray(doc["covariance"]), e)) for _, _, doc, e in seed_results]
-    assert 3.0 <= np.mean(nees) <= 12.0, nees
+def test_covariance_is_honest_over_seeds(seed_results, held_out_results):
+    """Mean NEES of X over the seeds within the band the issue asks for ([3, 12]; chi2(6): 6),
+    over 8 recordings of which 4 (seeds 2-3) were held out of fitting the covariance's constants.
+    Measured: fitted seeds 6.7 (1.6-12.3), held out 10.5 (lab seed 2: 31.7, its 1.98 cm error having a
+    4.6-sigma part along the best-constrained direction; 2.5-5.4 for the other three); all 8: 8.6,
+    median 4.1."""
+    fitted, held = _nees(seed_results), _nees(held_out_results)
+    nees = np.concatenate([fitted, held])
+    assert 3.0 <= np.mean(nees) <= 12.0, (fitted, held)
+    # not carried by one recording: the median is in chi2(6)'s central band too (its median 5.3)
+    assert 1.5 <= np.median(nees) <= 10.0, (fitted, held)
+    # the held-out seeds say ill_conditioned where their uncertainty exceeds 0.2 deg / 1 cm, and an
+    # ok one is within 3 sigma of what it says along every axis
+    for scene, seed, doc, e in held_out_results:
+        if doc["status"] == "ok":
+            sd = np.concatenate([np.radians(doc["std_rotation_deg"]), doc["std_translation_m"]])
+            assert np.all(np.abs(e) < 3.0 * sd), (scene, seed, e, sd)
 
 
 @pytest.mark.e2e
