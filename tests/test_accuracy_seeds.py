@@ -72,8 +72,8 @@ def _nees(results):
 def test_covariance_is_honest_over_seeds(seed_results, held_out_results):
     """Mean NEES of X over the seeds within the band the issue asks for ([3, 12]; chi2(6): 6),
     over 8 recordings of which 4 (seeds 2-3) were held out of fitting the covariance's constants.
-    Measured: fitted seeds 6.7 (1.6-12.3), held out 10.5 (lab seed 2: 31.7, its 1.98 cm error having a
-    4.6-sigma part along the best-constrained direction; 2.5-5.4 for the other three); all 8: 8.6,
+    Measured: fitted seeds 6.7 (1.6-12.3), held out 10.5 (lab seed 2: 31.7, its 1.98 cm error 2.8-3.5 sigma
+    along three of the covariance's six eigen-directions; 2.5-5.4 for the other three); all 8: 8.6,
     median 4.1."""
     fitted, held = _nees(seed_results), _nees(held_out_results)
     nees = np.concatenate([fitted, held])
