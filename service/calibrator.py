@@ -44,7 +44,7 @@ from .estimation import (WindowState, associate_windows, json_safe, omega_inform
 from .association import EventIndex
 from .errors import CalibrationError, EvlcalError
 from .covariance import extrinsic_covariance
-from .motion_stage import run_motion_stage
+from .motion_stage import finish_motion_stage, start_motion_stage
 from .recording import Recording
 
 __all__ = ["CalibrateParams", "CalibrationResult", "Prepared", "prepare", "calibrate", "service_engine", "PARAMETERS", "nominal_extrinsic",
@@ -115,6 +115,11 @@ class CalibrateParams:
     window_duration_ns: int | None = None  # None: chosen from the event rate (event_window.plan_windows)
     max_windows: int = 60
     cmax_max_events: int = 400_000  # contrast maximisation uses at most this many events per window (time-uniform stride)
+    # ... and fits omega on at most this many (the sharp image and its edges from cmax_max_events):
+    # 30 k of the ~60 k of a 50 ms window took CMax from 6.3 to 2.7 s CPU (81 windows; median omega error
+    # 1.34 -> 1.41 %) but sent office seed 0 (3 s + 4 s) into the second minimum (0.255 deg / 2.5 cm; 0.075 /
+    # 0.13 with all events), so all by default
+    cmax_fit_events: int = 400_000
     holdout_every: int = 5
     gates_px: tuple = (12.0, 6.0, 3.0)
     max_rounds: int = 8
@@ -123,6 +128,13 @@ class CalibrateParams:
     joint: bool = True
     redeskew_deg: float = 0.2
     redeskew_m: float = 0.02
+    # the first rough_rounds rounds run on the rough first-pass poses (deskewed with the start; unless X
+    # has moved from it more than rough_keep_*): 2 instead of 1 saves one deskew/GICP pass of every
+    # window (3 -> 2 passes on office and lab seeds 0-1, 3 s + 4 s, from the nominal, whose rough poses
+    # are deskewed 2.5-3 deg / 5 cm off; errors within 0.01 deg / 0.2 mm of 1's)
+    rough_rounds: int = 2
+    rough_keep_deg: float = 5.0
+    rough_keep_m: float = 0.1
     # rounds at the 3 px gate jitter by 0.010-0.015 deg / 0.7-1.3 mm (re-association; office
     # 3 s + 4 s), and move by a third of the previous move before that: 0.02 deg / 2 mm leaves
     # < 0.01 deg / 1 mm, a tenth / a quarter of the systematic floor below
@@ -319,13 +331,15 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
 
     ``X_deskew``: the extrinsic the states' scans were deskewed with (default ``X``);
     ``rough``: their poses are the first quick pass (wide gate, coarse voxels), so deskew/GICP
-    is redone after the first round whatever it moved.  ``timings`` accumulates
+    is redone after round ``cfg.rough_rounds`` whatever it moved (sooner when X moved more
+    than ``cfg.rough_keep_deg`` / ``cfg.rough_keep_m``).  ``timings`` accumulates
     ``relocalisation_s``."""
     X_deskew = X.copy() if X_deskew is None else np.asarray(X_deskew, np.float64).copy()
     rounds = []
     sol = None
     lag = float(cfg.event_lag_px)
     settled = lag_done = False
+    rough_left = bool(rough)  # the states still hold the rough first-pass poses
     for r in range(cfg.max_rounds):
         gate = float(cfg.gates_px[min(r, len(cfg.gates_px) - 1)])
         while True:
@@ -349,7 +363,15 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
                 if s.k in sol.lidar_poses:
                     s.L = np.asarray(sol.lidar_poses[s.k], np.float64)
             dd, dm = _delta(X_deskew, X)
-            if dd > cfg.redeskew_deg or dm > cfg.redeskew_m or (rough and r == 0):
+            if rough_left:
+                # the rough poses serve the first rough_rounds rounds, unless X moved so far that
+                # their deskew is off (its lever arm: a 5 cm error moves points 50 ms from t_k at
+                # 3 rad/s by 7 mm); then every window is deskewed again and refined
+                redo = r + 1 >= cfg.rough_rounds or dd > cfg.rough_keep_deg or dm > cfg.rough_keep_m
+            else:
+                redo = dd > cfg.redeskew_deg or dm > cfg.redeskew_m
+            if redo:
+                rough_left = False
                 t_l = time.perf_counter()
                 # from the current poses: the narrow gate alone, unless the extrinsic rotation
                 # moved so far that the deskew changed more than it is sure to cover (at 3 rad/s
@@ -413,7 +435,7 @@ def calibrate(recording: Recording, params: CalibrateParams | dict | None = None
 
 
 _PREPARED_KEYS = ("static_interval_ns", "motion_interval_ns", "window_spacing_ns", "window_duration_ns",
-                  "max_windows", "cmax_max_events", "min_edge_linearity")
+                  "max_windows", "cmax_max_events", "cmax_fit_events", "min_edge_linearity")
 
 
 @dataclass
@@ -449,6 +471,7 @@ def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
     """Stages 1-2 (static stage, edges, map, contrast maximisation) for :func:`calibrate`'s ``prepared=``."""
     from .edges import static_edges
     from .registration import RegistrationConfig, StaticMap, map_points
+    from .static_stage import find_static_interval
 
     from . import parallel
 
@@ -460,21 +483,29 @@ def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
     diag: dict = {}
     prog(0.0, "static stage: interval, static cloud, edges")
     t = time.perf_counter()
-    se = static_edges(recording, tuple(cfg.static_interval_ns) if cfg.static_interval_ns else None)
-    edges = se.result.edges
-    if cfg.min_edge_linearity > 0:
-        edges = edges[edges.linearity >= cfg.min_edge_linearity]
-    if len(edges) < 50:
-        raise CalibrationError(f"only {len(edges)} edge points in the static cloud; the scene has too few edges")
-    timings["static_stage_s"] = time.perf_counter() - t
+    iv = find_static_interval(recording, tuple(cfg.static_interval_ns) if cfg.static_interval_ns else None)
+    # the motion stage's helper starts on its windows while this process extracts the edges
+    job = start_motion_stage(recording, cfg, iv.t1_ns)
+    t_job = time.perf_counter() - t
+    try:
+        se = static_edges(recording, found=iv)
+        edges = se.result.edges
+        if cfg.min_edge_linearity > 0:
+            edges = edges[edges.linearity >= cfg.min_edge_linearity]
+        if len(edges) < 50:
+            raise CalibrationError(f"only {len(edges)} edge points in the static cloud; the scene has too few edges")
+    except BaseException:
+        job.cancel()
+        raise
+    timings["static_stage_s"] = time.perf_counter() - t - t_job
     diag["static_stage"] = se.summary()
     diag["static_stage"].pop("params", None)
     smap = StaticMap(se.cloud.xyz, RegistrationConfig())
     occ = map_points(smap)  # z-buffer occluders: the voxel-downsampled static cloud
     prog(0.15, f"static stage: {len(se.cloud)} points, {len(edges)} edge points")
     t = time.perf_counter()
-    plan, motions, track, R_abs, mi = run_motion_stage(recording, cfg, se.interval.t1_ns, prog)
-    timings["motion_stage_s"] = time.perf_counter() - t
+    plan, motions, track, R_abs, mi = finish_motion_stage(job, prog)
+    timings["motion_stage_s"] = time.perf_counter() - t + t_job
     diag["motion_stage"] = {"plan": plan.to_dict(), "windows_converged": len(motions),
                             "windows_planned": len(plan.windows)}
     key = {k: getattr(cfg, k) for k in _PREPARED_KEYS}

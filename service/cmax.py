@@ -104,6 +104,9 @@ class CmaxConfig:
     polarity          vote with the polarity (Eq. 1) instead of counting events.
     margin_px         canvas margin around the undistorted sensor (pixels).
     max_events        at most this many events per window are used (time-uniform stride).
+    image_max_events  the sharp image (and its edge pixels) of a solved window from at most this
+                      many events (0: the same as ``max_events``): omega can be fitted on fewer
+                      events than the edge map is made of.
     coarse_events     size of the subsample on which BFGS runs before the full refinement.
     subsample_scale   pyramid level (canvas downscale) of that BFGS (the refinement is at 1).
     coarse_scales     pyramid levels (canvas downscale factors) for (re-)initialisation.
@@ -116,6 +119,9 @@ class CmaxConfig:
     newton_tol_px     converged only if the Newton step left at the end is below this (px).
     direct_newton_px  a warm start whose Newton refinement moves less than this (px) skips
                       the subsample stage.
+    direct_newton     try that direct refinement at all (False: a warm start always runs the
+                      subsample stage first - cheaper where warm starts are often a few pixels
+                      off, when the attempt's four full evaluations are mostly wasted).
     hessian_step_px   finite-difference step for the curvature (pixels at rms tau).
     min_events        fewer usable events than this: solved, but not reported converged.
     max_reversal      second pass: a window whose angular velocity changes by more than this
@@ -129,6 +135,7 @@ class CmaxConfig:
     polarity: bool = False
     margin_px: int = 8
     max_events: int = 400_000
+    image_max_events: int = 0
     coarse_events: int = 8_000
     subsample_scale: int = 2
     coarse_scales: tuple[int, ...] = (4,)
@@ -139,6 +146,7 @@ class CmaxConfig:
     newton_steps: int = 6
     newton_tol_px: float = 0.25
     direct_newton_px: float = 1.0
+    direct_newton: bool = True
     hessian_step_px: float = 0.4
     min_events: int = 5000
     max_reversal: float = 0.8
@@ -148,6 +156,7 @@ class CmaxConfig:
     def __post_init__(self):
         checks = {"sigma_px": self.sigma_px > 0, "margin_px": self.margin_px >= 0,
                   "max_events": self.max_events >= 100, "coarse_events": self.coarse_events >= 100,
+                  "image_max_events": self.image_max_events == 0 or self.image_max_events >= 100,
                   "subsample_scale": self.subsample_scale >= 1, "omega_max": self.omega_max > 0, "max_iters": self.max_iters >= 1,
                   "xtol_px": self.xtol_px > 0, "sub_xtol_px": self.sub_xtol_px > 0, "newton_steps": self.newton_steps >= 0,
                   "hessian_step_px": self.hessian_step_px > 0, "edge_sigmas": self.edge_sigmas >= 0,
@@ -815,7 +824,7 @@ class ContrastMaximizer:
         else:
             w = np.asarray(omega0, np.float64)
             message.append("warm start")
-            if not quick:
+            if not quick and cfg.direct_newton:
                 # close warm starts: Newton on all events straight away (no subsample stage)
                 direct = self._refine(full, w)
                 moved = float(np.linalg.norm(direct[0] - w)) / self._unit(full)
@@ -860,10 +869,14 @@ class ContrastMaximizer:
         res = WindowMotion(int(t_k), t0, t1, w, f, H, full.n, converged, evals, "; ".join(message),
                            accel=None if accel is None else np.asarray(accel, np.float64), optimised=optimised)
         if with_images or with_edges:
-            sharp = full.image(w)
+            img_obj = full
+            img_stride = max(1, math.ceil(n_in / cfg.image_max_events)) if cfg.image_max_events else full_stride
+            if img_stride != full_stride:
+                img_obj = self.objective(events, t_k, stride=img_stride, accel=accel)
+            sharp = img_obj.image(w)
             if with_images:
                 res.sharp_image = sharp
-                res.blurred_image = full.image(np.zeros(3))
+                res.blurred_image = img_obj.image(np.zeros(3))
             if with_edges:
                 res.edges = self.edge_pixels(sharp)
         return res

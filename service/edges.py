@@ -1324,16 +1324,18 @@ class StaticEdges:
 
 
 def static_edges(rec, interval: tuple[int, int] | None = None, *, max_points: int = 10_000_000,
-                 detect: dict | None = None, **edge_kwargs) -> StaticEdges:
+                 detect: dict | None = None, found=None, **edge_kwargs) -> StaticEdges:
     """Find (or take) the static interval of ``rec``, accumulate P_s, extract P_e.
 
     ``interval`` (t0_ns, t1_ns) overrides the detection; ``detect`` holds keyword
     arguments of :func:`~evlcal.service.static_stage.detect_static_intervals`;
-    ``edge_kwargs`` go to :func:`extract_edges`.
+    ``found``: the :class:`~evlcal.service.static_stage.StaticInterval` already found by
+    :func:`~evlcal.service.static_stage.find_static_interval` (then ``interval`` and
+    ``detect`` are not used); ``edge_kwargs`` go to :func:`extract_edges`.
     """
     from .static_stage import accumulate_static_cloud, find_static_interval
 
-    iv = find_static_interval(rec, interval, **(detect or {}))
+    iv = found if found is not None else find_static_interval(rec, interval, **(detect or {}))
     cloud = accumulate_static_cloud(rec, iv, max_points=max_points)
     res = extract_edges(cloud.xyz, cloud.reflectivity, cloud.lidar, **edge_kwargs)
     return StaticEdges(iv, cloud, res)

@@ -10,7 +10,7 @@ import numpy as np
 from .errors import CalibrationError
 from .recording import Recording
 
-__all__ = ["run_motion_stage"]
+__all__ = ["run_motion_stage", "start_motion_stage", "finish_motion_stage", "MotionJob"]
 
 _CHAINS = 2  # contrast maximisation runs in this many independent warm-started runs of windows
 
@@ -20,14 +20,26 @@ def _solve_run(cm, items, step=None) -> list:
     from the previous window's omega when that converged (else from the coarse initialisation).
     Returns every window's :class:`~evlcal.service.cmax.WindowMotion` (edge pixels included)."""
     out = []
-    omega = None
+    last = []  # (t_k ns, omega) of the last converged windows, newest last, while they run on
     for i, (ev, t_k, t0, t1) in enumerate(items):
-        res = cm.solve(ev, t_k, omega, t0=t0, t1=t1, with_edges=True)
-        omega = res.omega if res.converged and np.all(np.isfinite(res.omega)) else None
+        guess = None
+        if last:
+            guess = last[-1][1]
+            if len(last) == 2:
+                # hand-held motion is smooth: extrapolated linearly from the last two windows, the
+                # warm start is close enough for the direct Newton refinement more often
+                (ta, wa), (tb, wb) = last
+                guess = wb + (wb - wa) * ((t_k - tb) / (tb - ta))
+        res = cm.solve(ev, t_k, guess, t0=t0, t1=t1, with_edges=True)
+        if res.converged and np.all(np.isfinite(res.omega)):
+            last = (last + [(int(t_k), res.omega)])[-2:]
+        else:
+            last = []  # re-initialise the next window
         out.append(res)
         if step is not None:
             step(i)
     return out
+
 
 
 def _remote_run(camera, cmax_cfg, items) -> list:
@@ -69,17 +81,37 @@ def run_motion_stage(rec: Recording, cfg, t_static_end: int, progress: Callable[
 
     ``cfg`` is a :class:`~evlcal.service.calibrator.CalibrateParams` (its fields
     ``motion_interval_ns``, ``window_duration_ns``, ``window_spacing_ns``,
-    ``cmax_max_events``, ``max_windows`` and ``workers`` are read; with ``workers`` > 1 the
-    second half of the windows is solved by a helper process, the same result). The motion interval is
-    ``cfg.motion_interval_ns`` or, by default, from ``t_static_end`` (ns) to the end of
-    the recording. Returns ``(plan, motions, track, R_abs, (m0, m1))``: the window plan,
-    the converged :class:`CmaxResult` of at most ``max_windows`` windows (evenly
-    spread), the :class:`RotationTrack` through all converged omegas (camera body
-    frame, rad/s), ``R_abs[k] = R_cam(m0)_cam(t_k)`` and the interval in ns.
-    Raises :class:`CalibrationError` when fewer than four windows converge."""
-    from .cmax import CmaxConfig, ContrastMaximizer
+    ``cmax_max_events``, ``cmax_fit_events``, ``max_windows`` and ``workers`` are read; with
+    ``workers`` > 1 the second half of the windows is solved by a helper process, the same
+    result). The motion interval is ``cfg.motion_interval_ns`` or, by default, from
+    ``t_static_end`` (ns) to the end of the recording. Returns ``(plan, motions, track, R_abs,
+    (m0, m1))``: the window plan, the converged :class:`CmaxResult` of at most
+    ``max_windows`` windows (evenly spread), the :class:`RotationTrack` through all
+    converged omegas (camera body frame, rad/s), ``R_abs[k] = R_cam(m0)_cam(t_k)`` and the
+    interval in ns.  Raises :class:`CalibrationError` when fewer than four windows converge.
+    :func:`start_motion_stage` + :func:`finish_motion_stage` do the same in two steps, so
+    that other work (the static stage's edges) runs here while the helper solves its half."""
+    return finish_motion_stage(start_motion_stage(rec, cfg, t_static_end), progress)
+
+
+class MotionJob:
+    """A started motion stage (:func:`start_motion_stage`): the plan, the runs of windows, the
+    helper's futures."""
+
+    def __init__(self, rec, cfg, plan, m0, m1, cmax_cfg, runs, futs):
+        self.rec, self.cfg, self.plan, self.m0, self.m1 = rec, cfg, plan, m0, m1
+        self.cmax_cfg, self.runs, self.futs = cmax_cfg, runs, futs
+
+    def cancel(self) -> None:
+        """Drop the helper's work not yet started (the caller gave up, e.g. on an error)."""
+        for _ex, f in self.futs:
+            f.cancel()
+
+
+def start_motion_stage(rec: Recording, cfg, t_static_end: int) -> MotionJob:
+    """Plan the windows and send the later runs to a helper process (when ``cfg.workers`` > 1)."""
+    from .cmax import CmaxConfig
     from .event_window import plan_windows
-    from .registration import RotationTrack
 
     if cfg.motion_interval_ns is not None:
         m0, m1 = (int(v) for v in cfg.motion_interval_ns)
@@ -93,29 +125,47 @@ def run_motion_stage(rec: Recording, cfg, t_static_end: int, progress: Callable[
     else:
         plan = plan_windows(rec, m0, m1, spacing_ns=cfg.window_spacing_ns)
     wins = list(plan.windows)  # all of them: the rotation track needs dense angular velocities
-    cmax_cfg = CmaxConfig(max_events=int(cfg.cmax_max_events))
-    cm = ContrastMaximizer(rec.camera, cmax_cfg)
+    # omega fitted on at most cmax_fit_events events, the sharp image (edge pixels) from up to
+    # cmax_max_events; warm starts always refine a subsample first (the direct Newton attempt on
+    # all events failed in 34 of 57 warm-started windows of office seed 0, 4 full evaluations
+    # each; with it off and the warm start extrapolated CMax took 6.3 s CPU instead of 8.4)
+    fit = int(min(cfg.cmax_max_events, getattr(cfg, "cmax_fit_events", cfg.cmax_max_events)))
+    cmax_cfg = CmaxConfig(max_events=fit, image_max_events=int(cfg.cmax_max_events), direct_newton=False)
     # the windows in _CHAINS contiguous runs, each warm-started along itself (its first window
     # from the coarse initialisation): independent, so a helper process solves the later runs
     # while this one solves the first; the split does not depend on the number of workers
     bounds = np.linspace(0, len(wins), min(_CHAINS, max(1, len(wins))) + 1).round().astype(int)
     runs = [[(w.t_k, w.t0, w.t1) for w in wins[bounds[c]:bounds[c + 1]]] for c in range(len(bounds) - 1)]
     futs = _submit_runs(rec, cmax_cfg, runs[1:], int(getattr(cfg, "workers", 1)))
-    n_all = len(wins)
+    return MotionJob(rec, cfg, plan, m0, m1, cmax_cfg, runs, futs)
+
+
+def finish_motion_stage(job: MotionJob, progress: Callable[[float, str], None]):
+    """Solve the first run here, collect the helper's (or solve them here), build the track;
+    returns what :func:`run_motion_stage` returns."""
+    from .cmax import ContrastMaximizer
+    from .registration import RotationTrack
+
+    rec, cfg, m0, m1 = job.rec, job.cfg, job.m0, job.m1
+    cm = ContrastMaximizer(rec.camera, job.cmax_cfg)
+    n_all = sum(len(r) for r in job.runs)
 
     def step(i):
         progress(0.15 + 0.35 * (i + 1) / n_all, f"contrast maximisation {i + 1}/{n_all}")
 
-    results = _solve_run(cm, [(rec.events(t0, t1), t_k, t0, t1) for t_k, t0, t1 in runs[0]], step)
-    for c, run in enumerate(runs[1:], start=1):
-        got = _collect(futs[c - 1]) if c - 1 < len(futs) else None
+    results = _solve_run(cm, [(rec.events(t0, t1), t_k, t0, t1) for t_k, t0, t1 in job.runs[0]], step) \
+        if job.runs else []
+    done = len(results)
+    for c, run in enumerate(job.runs[1:], start=1):
+        got = _collect(job.futs[c - 1]) if c - 1 < len(job.futs) else None
         if got is None:  # no helper (or it died): solve the run here, with the same result
             got = _solve_run(cm, [(rec.events(t0, t1), t_k, t0, t1) for t_k, t0, t1 in run])
         results.extend(got)
-        step(bounds[c + 1] - 1)
+        done += len(run)
+        step(done - 1)
     motions = [r for r in results if r.converged and np.all(np.isfinite(r.omega))]
     if len(motions) < 4:
-        raise CalibrationError(f"contrast maximisation converged in only {len(motions)} of {len(wins)} motion "
+        raise CalibrationError(f"contrast maximisation converged in only {len(motions)} of {n_all} motion "
                                f"windows over [{m0}, {m1}) ns; the motion stage is unusable")
     times = np.array([m.t_k for m in motions], np.int64)
     track = RotationTrack(times, np.array([m.omega for m in motions]))
@@ -126,4 +176,4 @@ def run_motion_stage(rec: Recording, cfg, t_static_end: int, progress: Callable[
         times = times[pick]
     # camera rotation relative to the static stage (the camera is still before m0)
     R_abs = track.relative(int(m0), times)
-    return plan, motions, track, R_abs, (m0, m1)
+    return job.plan, motions, track, R_abs, (m0, m1)
