@@ -541,10 +541,11 @@ class OnlineEstimator:
         self._assoc_step[s.k] = self.steps
         if gate is None and self.graph.windows:
             # before the window enters the graph (not in the warm-up batch, which adds its
-            # windows at the widest gate): a held-out score of the current estimate; a window
-            # with fewer than 10 matches counts as the gate (a wrong estimate matches little)
-            fit = float(np.mean(np.abs(a.residual))) if a is not None and len(a) >= 10 else self._gate()
-            self._predictive.append(fit)
+            # windows at the widest gate): a held-out score of the current estimate, from windows
+            # with 10 matches or more (good windows have 20-50 at 3 px; scoring those with fewer
+            # as the gate restarted a good warm-up)
+            if a is not None and len(a) >= 10:
+                self._predictive.append(float(np.mean(np.abs(a.residual))))
         if a is None or len(a) < 10:
             pts, c, n = np.empty((0, 3)), np.empty((0, 2)), np.empty((0, 2))
         else:
