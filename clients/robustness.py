@@ -80,13 +80,14 @@ def run_trials(recording, starts: np.ndarray, params: dict | None = None, *, cen
         p = dict(params or {})
         p["init"] = X0.tolist()
         t = time.perf_counter()
+        c0 = time.process_time()
         cb = None if progress is None else (lambda f, m, i=i: progress(i, f, m))
         rec = {"trial": i, "start": X0.tolist(), "start_deviation": deviation(X0, center).tolist()}
         try:
             res = calibrate(recording, p, progress=cb, prepared=prepared)
         except EvlcalError as exc:
             rec.update(status="error", error=str(exc), result=None, result_deviation=None,
-                       elapsed_s=time.perf_counter() - t)
+                       elapsed_s=time.perf_counter() - t, cpu_s=time.process_time() - c0)
             if truth is not None:
                 e0 = extrinsic_error(X0, truth)
                 rec.update(start_error_deg=e0[0], start_error_m=e0[1], error_deg=None, error_m=None,
@@ -94,11 +95,14 @@ def run_trials(recording, starts: np.ndarray, params: dict | None = None, *, cen
             trials.append(rec)
             continue
         doc = res.document
+        diag = doc.get("diagnostics", {})
         X = np.asarray(res.T_lidar_camera, np.float64)
         rec.update(status=res.status, result=X.tolist(), result_deviation=deviation(X, center).tolist(),
                    std_rotation_deg=doc.get("std_rotation_deg"), std_translation_m=doc.get("std_translation_m"),
                    ppre_px=doc.get("ppre_px"), ppre_holdout_px=doc.get("ppre_holdout_px"),
-                   elapsed_s=time.perf_counter() - t)
+                   starts_run=[s_.get("start") for s_ in diag.get("starts", [])],
+                   doubtful=diag.get("doubtful"),
+                   elapsed_s=time.perf_counter() - t, cpu_s=time.process_time() - c0)
         if truth is not None:
             e0, e1 = extrinsic_error(X0, truth), extrinsic_error(X, truth)
             rec.update(start_error_deg=e0[0], start_error_m=e0[1], error_deg=e1[0], error_m=e1[1],
@@ -127,6 +131,17 @@ def summarise(trials: list[dict], *, truth: np.ndarray | None = None, center: np
         errs = np.array([extrinsic_error(t["result"], med) for t in done])
         out["max_from_median_deg"] = float(errs[:, 0].max())
         out["max_from_median_m"] = float(errs[:, 1].max())
+    runs = [t for t in trials if t.get("starts_run") is not None]
+    if runs:
+        # starts beyond the first (the motion pivot or the given start, restarts from the best)
+        out["trials_with_extra_starts"] = int(sum(1 for t in runs if len(t["starts_run"]) > 1))
+        out["trials_with_restarts"] = int(sum(1 for t in runs if any(str(n).startswith("restart")
+                                                                     for n in t["starts_run"])))
+        out["doubtful"] = int(sum(1 for t in runs if t.get("doubtful")))
+    cpu = [t["cpu_s"] for t in trials if t.get("cpu_s") is not None]
+    if cpu:
+        out["cpu_s_median"] = float(np.median(cpu))
+        out["cpu_s_mean"] = float(np.mean(cpu))
     if truth is not None:
         out["tolerance"] = {"rotation_deg": tol_deg, "translation_m": tol_m}
         out["within_tolerance"] = int(sum(1 for t in trials if t.get("within_tolerance")))

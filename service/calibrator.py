@@ -89,7 +89,11 @@ class CalibrateParams:
     ``starts``: at most this many starts (the given/nominal one and the motion pivot);
     a further start runs only while the best so far is doubtful: its held-out PPRE above
     ``doubt_holdout_ppre_px`` (the x-rotation / y-translation trade-off of large initial
-    errors shows as a larger residual spread), or it failed.
+    errors shows as a larger residual spread), or it failed.  ``doubt_restarts``: when the
+    best of those is still doubtful, at most this many further starts from the best
+    estimate itself (scans deskewed and registered afresh with it, the event lag started at
+    its estimate); the lowest held-out cost wins, and ``diagnostics.doubtful`` says when the
+    winner is still above the threshold.
     ``gates_px``: the first round's gate (widened up to 4x when it finds no edges), then
     the later rounds'; the last one repeats.  Gates (6, 4, 3, 3) after the first were measured
     to pull both starts 0.2 deg / 1.5 cm away before slowly coming back (office 3 s + 4 s); going
@@ -144,6 +148,8 @@ class CalibrateParams:
     # converged runs score 0.29-0.41 px held out with the event lag (0.43-0.58 without); the 3 deg /
     # 0.2 m protocol's 4 trials in a second minimum (0.22-0.30 deg / 2.4-3.1 cm off) scored 0.50-0.59
     doubt_holdout_ppre_px: float = 0.45
+    # restarts from the best estimate while it is still doubtful (_restarts_while_doubtful)
+    doubt_restarts: int = 2
     association_m: int = 10
     event_lag_px: float = 0.0  # event edges trail intensity edges along the flow (association.associate): the start
     estimate_event_lag: bool = True  # ... estimated in the outer loop (event_lag.update_lag), once the gate is
@@ -420,6 +426,53 @@ def _update_event_lag(states, assoc, sol, edges, X, K, lag):
     return update_lag(lag, np.concatenate(res), np.concatenate(sgn))
 
 
+def _score(c) -> tuple[float, float]:
+    """(held-out cost, held-out PPRE) of a tried start, NaN as +inf (never the best, always doubtful)."""
+    hc, hp = c["holdout"][0], c["holdout"][1]
+    return (float(hc) if np.isfinite(hc) else np.inf), (float(hp) if np.isfinite(hp) else np.inf)
+
+
+def _restarts_while_doubtful(tried, recording, smap, states, track, edges, occ, K, cam, cfg, half_ns, t_ref,
+                             progress, gate_final, timings):
+    """Step 5b: while the best start so far is doubtful (held-out PPRE above
+    ``cfg.doubt_holdout_ppre_px``), at most ``cfg.doubt_restarts`` further starts from the best
+    extrinsic itself: every window deskewed and registered afresh with it (full GICP), the
+    event lag started at the best start's estimate, the gates from the widest again.
+
+    Why: from 10 deg / 0.5 m (and 1 in 40 from 3 deg / 0.2 m) both the given start and the
+    motion pivot can end 2-2.7 cm along camera y / 0.2-0.25 deg about camera x off (a flat
+    valley of the point-to-edge cost, with the event lag estimated low, 0.26 px instead of
+    0.38, there), with poses first localised under the far-off start.  Restarted from that
+    estimate the outer loop came back to 0.3-1.0 cm in 6 of 6 tries (office 3 s + 4 s);
+    a restart from a good estimate can also slide into the valley, which the held-out
+    cost (unmatched points counting as the gate) ranks below.  Returns ``tried`` with the
+    restarts appended (named ``restart_1``, ...); the caller keeps the lowest held-out cost."""
+    best = min(tried, key=lambda c_: _score(c_)[0])
+    n_done = 0
+    while n_done < max(0, int(cfg.doubt_restarts)) and _score(best)[1] > cfg.doubt_holdout_ppre_px:
+        n_done += 1
+        name = f"restart_{n_done}"
+        X_b = np.asarray(best["X"], np.float64).copy()
+        t_l = time.perf_counter()
+        st = [replace(s_) for s_ in states]
+        _localise(recording, smap, st, track, X_b, half_ns, t_ref, workers=max(1, int(cfg.workers)))
+        timings["relocalisation_s"] = timings.get("relocalisation_s", 0.0) + time.perf_counter() - t_l
+        cfg_r = replace(cfg, event_lag_px=float(best["lag"]))
+        try:
+            X_fin, sol_i, rounds_i, lag_i = _refine(recording, smap, st, track, edges, occ, K, cam, X_b, cfg_r, half_ns,
+                                                    t_ref, progress, 0, 1, X_deskew=X_b, rough=False, timings=timings)
+        except CalibrationError:
+            break  # the best start's own neighbourhood gives nothing to fit: keep what we have
+        cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m, lag_i)
+        cand = {"start": name, "X": X_fin, "sol": sol_i, "rounds": rounds_i, "states": st, "holdout": cost,
+                "lag": lag_i}
+        tried.append(cand)
+        if _score(cand)[0] >= _score(best)[0]:
+            break  # no better: a further restart from the same estimate would repeat this one
+        best = cand
+    return tried
+
+
 def calibrate(recording: Recording, params: CalibrateParams | dict | None = None,
               progress: ProgressFn | None = None, *, prepared: "Prepared | None" = None) -> CalibrationResult:
     """Calibrate ``T_lidar_camera`` from one recording (see the module doc).
@@ -618,6 +671,8 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     diag["starts_skipped"] = skipped
     if not tried:
         raise CalibrationError("; ".join(f"start {e['start']}: {e['error']}" for e in start_errors))
+    tried = _restarts_while_doubtful(tried, recording, smap, states, track, edges, occ, K, cam, cfg, half_ns, t_ref,
+                                     progress, gate_final, timings)
     diag["start_errors"] = start_errors
     diag["starts"] = [{"start": c_["start"], "holdout_cost": c_["holdout"][0], "holdout_ppre_px": c_["holdout"][1],
                        "ppre_px": float(c_["sol"].reprojection.ppre_px), "rounds": len(c_["rounds"]),
@@ -628,6 +683,8 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     # only the extrinsic differs between the two costs (and with the lag the refinement found)
     hold_start = _holdout_cost(states, edges, occ, K, cam, X_start, gate_final, cfg.association_m, best["lag"])
     diag["event_lag_px"] = best["lag"]
+    doubtful = _score(best)[1] > cfg.doubt_holdout_ppre_px
+    diag["doubtful"] = bool(doubtful)
     timings["estimation_s"] = time.perf_counter() - t
     rejected = bool(np.isfinite(hold_start[0]) and np.isfinite(hold_end[0]) and hold_end[0] > hold_start[0])
 

@@ -37,6 +37,16 @@ def run(args) -> int:
     center = read_extrinsic(args.center)
     truth = read_extrinsic(args.truth) if args.truth else None
     starts = perturbed_starts(center, args.trials, args.rot_deg, args.trans_m, args.seed)
+    first, stop = 0, args.trials
+    if args.trial_range:
+        try:
+            first, stop = (int(v) for v in args.trial_range.split(":"))
+        except ValueError:
+            raise CalibrationError(f"--trial-range {args.trial_range!r}: expected FIRST:STOP (e.g. 0:20)") from None
+        if not 0 <= first < stop <= args.trials:
+            raise CalibrationError(f"--trial-range {args.trial_range!r}: need 0 <= FIRST < STOP <= --trials "
+                                   f"({args.trials})")
+        starts = starts[first:stop]
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -44,7 +54,7 @@ def run(args) -> int:
         raise CalibrationError(f"output directory {out}: {exc.strerror}") from None
     rec = open_from_args(args)
 
-    outer = tqdm(total=args.trials, desc="trials", file=sys.stderr, disable=args.quiet, position=0)
+    outer = tqdm(total=len(starts), desc="trials", file=sys.stderr, disable=args.quiet, position=0)
     inner = tqdm(total=1000, desc="trial 1", file=sys.stderr, disable=args.quiet, position=1, leave=False,
                  bar_format="{percentage:3.0f}%|{bar}| {desc}")
     state = {"i": 0}
@@ -59,14 +69,16 @@ def run(args) -> int:
     try:
         trials = run_trials(rec, starts, params, center=center, truth=truth, tol_deg=args.tol_deg, tol_m=args.tol_m,
                             progress=progress)
-        outer.update(args.trials - state["i"])
+        outer.update(len(starts) - state["i"])
+        for t in trials:  # numbered as in the full seeded set
+            t["trial"] += first
     finally:
         inner.close()
         outer.close()
     summary = summarise(trials, truth=truth, center=center, tol_deg=args.tol_deg, tol_m=args.tol_m)
     doc = {"schema": SCHEMA, "source": str(args.recording), "center": center.tolist(),
            "truth": None if truth is None else truth.tolist(), "rot_deg": args.rot_deg, "trans_m": args.trans_m,
-           "seed": args.seed, "params": params,
+           "seed": args.seed, "trial_range": [first, stop], "params": params,
            "deviation": "[roll, pitch, yaw] deg = Log(R R_center^T) (LiDAR frame); [x, y, z] m = t - t_center",
            "summary": summary, "trials": trials}
     (out / "trials.json").write_text(json.dumps(doc, indent=1))
@@ -78,7 +90,7 @@ def run(args) -> int:
         ok = np.array([bool(t.get("within_tolerance")) for t in trials])
     else:
         ok = np.array([t["status"] in ("ok", "ill_conditioned") for t in trials])
-    title = (f"{args.trials} trials from {Path(str(args.recording)).name}: start {args.rot_deg:g} deg / "
+    title = (f"{len(trials)} trials from {Path(str(args.recording)).name}: start {args.rot_deg:g} deg / "
              f"{args.trans_m:g} m off the centre (seed {args.seed})")
     if truth is not None:
         title += f"; {summary['within_tolerance']}/{len(trials)} within {args.tol_deg:g} deg / {args.tol_m:g} m of truth"
@@ -99,6 +111,10 @@ def run(args) -> int:
         print(f"within {args.tol_deg:g} deg / {args.tol_m:g} m of the truth: {summary['within_tolerance']} of "
               f"{len(trials)}" + (f" (median error {summary['median_error_deg']:.3f} deg / "
                                   f"{100 * summary['median_error_m']:.2f} cm)" if summary["with_result"] else ""))
+    if "trials_with_extra_starts" in summary:
+        print(f"starts: {summary['trials_with_extra_starts']} trials ran more than one, "
+              f"{summary['trials_with_restarts']} restarted from a doubtful best, {summary['doubtful']} still doubtful "
+              f"at the end; CPU per trial median {summary['cpu_s_median']:.1f} s")
     print(f"written to {out / 'trials.json'} and {out / 'robustness.png'}")
     all_ok = summary["with_result"] == len(trials) and (truth is None or summary["within_tolerance"] == len(trials))
     return 0 if all_ok else 4
@@ -117,6 +133,8 @@ def register(sub) -> None:
     p.add_argument("--rot-deg", type=float, default=3.0, help="start rotation error about a random axis, deg (3)")
     p.add_argument("--trans-m", type=float, default=0.2, help="start translation error in a random direction, m (0.2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random starts (0)")
+    p.add_argument("--trial-range", metavar="FIRST:STOP",
+                   help="run only these of the --trials seeded starts (to split one protocol over processes)")
     p.add_argument("--center", default="nominal", metavar="FILE|nominal",
                    help="extrinsic the starts are drawn around (default: the nominal)")
     p.add_argument("--truth", metavar="FILE", help="true T_lidar_camera (e.g. a simulator *.truth.json)")
