@@ -26,9 +26,22 @@ __all__ = ["run_in_child"]
 
 
 def _child(conn, engine, recording, params) -> None:
+    import signal
+    import sys
+
+    from . import parallel
+
     def progress(fraction: float, message: str = "") -> None:
         conn.send(("progress", float(fraction), str(message)))
 
+    terminated = []
+
+    def on_term(*_):
+        terminated.append(True)
+        sys.exit(143)
+
+    # terminate() sends SIGTERM: unwind, so the finally below stops the engine's helper process
+    signal.signal(signal.SIGTERM, on_term)
     try:
         result = engine(recording, params, progress)
         if not isinstance(result, dict) and callable(getattr(result, "to_dict", None)):
@@ -39,6 +52,8 @@ def _child(conn, engine, recording, params) -> None:
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which fails the job
         conn.send(("crash", f"{type(exc).__name__}: {exc}"))
     finally:
+        # a multiprocessing child skips atexit and joins its children at exit: stop the helper
+        parallel.shutdown(wait=True, kill=bool(terminated))
         conn.close()
 
 
@@ -52,7 +67,10 @@ def run_in_child(engine: Callable, recording, params: dict, progress: Callable[[
     """``engine(recording, params, progress)`` in a child process; returns its result."""
     ctx = mp.get_context("spawn")
     receive, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(send, engine, recording, params), name="evlcal-job", daemon=True)
+    # not daemonic: a daemonic process cannot have children, and the engine shares its
+    # per-window work with a helper process (service/parallel.py); the finally below always
+    # joins or terminates it
+    proc = ctx.Process(target=_child, args=(send, engine, recording, params), name="evlcal-job", daemon=False)
     try:
         proc.start()
     except Exception as exc:  # e.g. an engine or recording that cannot be pickled

@@ -10,8 +10,7 @@ may rely on state an earlier task left there (:func:`helper_state`).
 
 Whatever runs in a helper gives the same result as in this process (the split of the work
 never depends on how many helpers there are); where no helper can be had (a daemonic
-process such as the service's job child cannot have children, or spawning failed) the
-callers run everything here.
+process cannot have children, or spawning failed) the callers run everything here.
 """
 
 from __future__ import annotations
@@ -21,7 +20,7 @@ import multiprocessing as mp
 import threading
 from concurrent.futures import Future, ProcessPoolExecutor
 
-__all__ = ["helpers", "warm_up", "helper_state", "run_split", "helper_cpu_s"]
+__all__ = ["helpers", "warm_up", "helper_state", "run_split", "helper_cpu_s", "shutdown"]
 
 _lock = threading.Lock()
 _helpers: list[ProcessPoolExecutor] = []
@@ -188,12 +187,19 @@ def run_split(tasks: list, local_fn, remote_fn, workers: int) -> list:
 
 
 @atexit.register
-def _shutdown() -> None:
+def shutdown(wait: bool = False, kill: bool = False) -> None:
+    """Stop the helpers (at exit).  A multiprocessing child, which skips atexit and joins its
+    own children before it exits, calls it itself with ``wait=True`` (the helper processes are
+    gone on return), or ``kill=True`` when it is being terminated (a busy helper is killed
+    rather than waited for)."""
     with _lock:
         exs = list(_helpers)
         _helpers.clear()
     for ex in exs:
         try:
-            ex.shutdown(wait=False, cancel_futures=True)
+            if kill:
+                for p in list(getattr(ex, "_processes", {}).values()):  # the executor's worker
+                    p.kill()
+            ex.shutdown(wait=wait or kill, cancel_futures=True)
         except Exception:  # noqa: BLE001
             pass
