@@ -210,10 +210,11 @@ def _median_error(poses, truth):
     return float(np.median([r[0] for r in rows])), float(np.median([r[1] for r in rows])), len(rows)
 
 
-def test_rough_pass_then_narrow_gate_matches_the_full_registration_and_threads_change_nothing(office_windows):
+def test_rough_pass_then_narrow_gate_matches_the_full_registration_and_the_helper_changes_nothing(office_windows):
     """The calibrator's path: a rough pass (wide gate only, 10 cm voxels), then each window
     refined from it with the narrow gate alone - as close to the truth as both passes from
-    the chained start; and the refinement run by two threads gives exactly the same poses."""
+    the chained start; and the refinement shared with the helper process (workers=2) gives
+    exactly the same poses."""
     from evlcal.service.registration import localise_windows
 
     rec, smap, track, times, t_static_end, truth = office_windows
