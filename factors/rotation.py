@@ -43,7 +43,6 @@ __all__ = [
     "HandEyeFactor",
     "hand_eye_residual",
     "hand_eye_rotation",
-    "robust_hand_eye_rotation",
     "omega_between_measurement",
     "rotation_between_factor",
 ]
@@ -159,47 +158,3 @@ def hand_eye_rotation(lidar_rotations, camera_rotations, weights=None) -> np.nda
             "the motion does not determine the extrinsic rotation")
     u, _, vt = np.linalg.svd(B)
     return u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
-
-
-def robust_hand_eye_rotation(lidar_rotations, camera_rotations, min_residual_rad: float = np.radians(1.0),
-                             k: float = 3.0, min_pairs: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`hand_eye_rotation` that drops pairs which disagree with the others.
-
-    Each kept pair is predicted from a fit to the other kept pairs (leave one out: a wrong
-    pair drags a fit that includes it by degrees, so its own residual there is not telling);
-    the worst-predicted pair is dropped while its residual ``|Log(R_Lk^T R_X R_k R_X^T)|``
-    (rad) exceeds ``max(min_residual_rad, k * median)`` of the other pairs' residuals under
-    the fit without it, and more than ``min_pairs`` remain.  A
-    bad GICP pose or contrast-maximisation window makes one pair wrong by degrees; honest
-    pairs agree to ~0.1-0.3 deg.  Returns ``(R_X, inliers)``, ``inliers`` a boolean mask over
-    the pairs.  Raises as :func:`hand_eye_rotation` when the kept pairs span one axis only."""
-    RL = as_array("lidar_rotations", lidar_rotations, (-1, 3, 3))
-    RC = as_array("camera_rotations", camera_rotations, (RL.shape[0], 3, 3))
-    keep = np.ones(RL.shape[0], bool)
-    while keep.sum() > min_pairs:
-        idx = np.flatnonzero(keep)
-        res = np.full(idx.size, np.inf)
-        for j, i in enumerate(idx):  # K <= a few dozen pairs: K closed-form fits
-            others = keep.copy()
-            others[i] = False
-            try:
-                RX = hand_eye_rotation(RL[others], RC[others])
-            except FactorInputError:  # the others span one axis: this pair is needed
-                res[j] = 0.0
-                continue
-            res[j] = _pair_residuals(RX, RL[i:i + 1], RC[i:i + 1])[0]
-        worst = int(np.argmax(res))
-        rest = keep.copy()
-        rest[idx[worst]] = False
-        RX = hand_eye_rotation(RL[rest], RC[rest])
-        r_rest = _pair_residuals(RX, RL[rest], RC[rest])  # how well the others agree without it
-        if res[worst] <= max(min_residual_rad, k * float(np.median(r_rest))):
-            break
-        keep[idx[worst]] = False
-    return hand_eye_rotation(RL[keep], RC[keep]), keep
-
-
-def _pair_residuals(RX, RL, RC) -> np.ndarray:
-    """|Log(R_Lk^T R_X R_k R_X^T)| (rad) per pair."""
-    rel = np.einsum("kji,kjl->kil", RL, RX @ RC @ RX.T)
-    return np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))

@@ -450,7 +450,7 @@ class OnlineEstimator:
     def _hand_eye(self, rec: Recording) -> bool:
         """Hand-eye rotation + pivot from the localised warm-up windows, which are then
         re-localised with it.  True when done (the graph starts in the next step)."""
-        from evlcal.factors.rotation import robust_hand_eye_rotation
+        from evlcal.factors.rotation import hand_eye_rotation
         from .registration import localise_window
 
         ok = [s for s in self.states if s.pose.ok]
@@ -486,11 +486,11 @@ class OnlineEstimator:
             return False
         X = self.X0.copy()
         try:
-            X[:3, :3], inl = robust_hand_eye_rotation(np.array(RL), np.array(RC))
+            X[:3, :3] = hand_eye_rotation(np.array(RL), np.array(RC))
         except (EvlcalError, ValueError) as exc:
             self.error = f"warming up: hand-eye rotation not determined yet ({exc})"
             return False
-        self.diag["motion_rotation"] = {"pairs": len(RC), "pairs_dropped": int(np.count_nonzero(~inl)), "moved_deg": rotation_angle_deg(self.X0[:3, :3].T @ X[:3, :3])}
+        self.diag["motion_rotation"] = {"pairs": len(RC), "moved_deg": rotation_angle_deg(self.X0[:3, :3].T @ X[:3, :3])}
         if self.p.warmup_relocalise:  # deskew again with the new extrinsic, from the current poses
             for s in self.states:
                 init = s.L if s.pose.ok else _conjugate(X, s.R_cam)

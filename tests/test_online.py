@@ -290,18 +290,18 @@ def test_a_wrong_warm_up_is_detected_and_done_again(sim_office_5s, monkeypatch):
 
     rec = sim_office_5s.recording
     X_true = sim_office_5s.truth.T_lidar_camera
-    real = rotation.robust_hand_eye_rotation
+    real = rotation.hand_eye_rotation
     calls = []
 
-    def biased(RL, RC):
-        R, keep = real(RL, RC)
+    def biased(RL, RC, weights=None):
+        R = real(RL, RC, weights)
         calls.append(1)
         if len(calls) == 1:
             c, s_ = np.cos(np.radians(6.0)), np.sin(np.radians(6.0))
             R = R @ np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])  # 6 deg about camera x
-        return R, keep
+        return R
 
-    monkeypatch.setattr(rotation, "robust_hand_eye_rotation", biased)
+    monkeypatch.setattr(rotation, "hand_eye_rotation", biased)
     est = OnlineEstimator()
     lo, hi = rec.time_range()
     docs, t = [], lo + int(1.2e9)
