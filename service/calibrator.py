@@ -17,14 +17,18 @@ Stages (paper III-B..E, plus the joint graph):
 5. outer loop: associate edge points to event edges (12 px gate, then 3 px), solve the
    factor graph (point-to-edge, GICP pose priors, hand-eye, rotation between factors;
    staged rotation -> translation -> all in the first round), redo deskew/GICP after
-   the first round (from the current poses, narrow gate only) and whenever the extrinsic
-   moved more than a threshold, stop when the extrinsic stops moving (a round moving it
-   < 0.02 deg / 2 mm); a second start (the motion pivot, or the given start) runs only
-   when the first is doubtful (held-out PPRE above 0.6 px) or failed;
+   the first ``rough_rounds`` (2) rounds (from the current poses, narrow gate only;
+   earlier if the extrinsic moved > 5 deg / 10 cm) and whenever the extrinsic moved more
+   than a threshold, stop when the extrinsic stops moving (a round moving it < 0.02 deg /
+   2 mm); a second start (the motion pivot, or the given start) runs only when the first
+   is doubtful (held-out PPRE above ``doubt_holdout_ppre_px``, 0.45 px) or failed; while
+   the best is still doubtful, up to ``doubt_restarts`` (2) restarts from it, every window
+   deskewed and registered afresh (the x-rotation / y-translation valley);
 6. held-out windows decide: a refinement whose held-out cost is worse than its start
    (both scored on the final LiDAR poses) is not returned;
-7. covariance: the window-clustered sandwich estimate, never smaller than the graph's
-   marginal, plus a floor for systematic error; observability report.
+7. covariance (:mod:`~evlcal.service.covariance`): the window-clustered sandwich estimate
+   scaled by 3 (sd), never smaller than the graph's marginal, plus a small floor;
+   observability report.
 
 Frames: ``X = T_lidar_camera``; ``L_k = T_lidar0_lidark``; ``R_k = R_cam0_camk``;
 omega in the camera body frame.  All times int64 ns.
