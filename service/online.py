@@ -53,8 +53,12 @@ cost of a step does not grow with how far behind the worker was.
    quality report, plus the spread of the last ``settle_windows`` estimates about the
    current one; the status is ``warming_up`` until ``ok_windows`` are integrated AND the
    estimate has settled (each of the last ``settle_windows`` estimates within
-   ``settle_nees`` of the current one under that covariance): the first estimates were
-   measured 4-8 cm off while the marginal said 0.6-0.8 cm.
+   ``settle_nees`` of the current one under that covariance) AND new windows fit it (the
+   predictive PPRE: each new window scored at the current estimate before it is
+   integrated, median of the last 5 at most ``doubt_predictive_ppre_px``): the first
+   estimates were measured 4-8 cm off while the marginal said 0.6-0.8 cm;
+8. a warm-up whose new windows fit at more than ``restart_predictive_ppre_px`` (median of
+   3) is dropped and done again on later windows (:meth:`OnlineEstimator._check_restart`).
 
 Frames and units as the calibrator: ``X = T_lidar_camera``, ``L_k = T_lidar0_lidark``,
 ``R_k = R_cam0_camk``, int64 ns, rad inside, covariance [rot(3) rad, trans(3) m], right
