@@ -162,7 +162,7 @@ class OnlineParams:
     restart_predictive_ppre_px: float = 1.1  # a warm-up this wrong is dropped and done again (see _check_restart)
     gates_px: tuple = (12.0, 3.0)  # warm-up batch gates (12 / 6 / 3 px: one short run ended 4.9 cm off instead of 1.1)
     gate_every: int = 1  # windows integrated per gate step
-    ok_windows: int = 6
+    ok_windows: int = 20  # with 10-16 windows the x-rotation / y-translation valley held settled estimates 4-5 cm off (NEES 13-23); they left it by 20-25
     settle_windows: int = 4  # status stays warming_up until the last this many estimates agree
     settle_nees: float = 4.0  # ... to within this squared Mahalanobis distance (2 sigma along one direction)
     sigma_px: float = 1.0

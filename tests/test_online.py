@@ -237,7 +237,7 @@ def test_replay_publishes_converging_estimates(sim_office_long):
     assert r1 < r0 and t1 < t0, ((r0, t0), (r1, t1))
     # an estimate the service calls ok is covered by its covariance (chi-square, 6 DoF, 99 %);
     # one still moving or fitting new windows badly is reported warming_up, with the reason
-    assert all(e < 16.8 for d, e in zip(docs, nees) if d["status"] == "ok"), trail
+    assert all(e < 16.8 for d, e in zip(docs, nees) if d["status"] == "ok"), [t for t in trail if t[3] == "ok"]
     assert all(d["status_reason"] for d in docs if d["status"] != "ok"), trail
     # the graph's marginal shrinks as windows are integrated (the reported covariance also holds
     # the spread of the recent estimates, which need not)
