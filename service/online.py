@@ -858,9 +858,8 @@ class OnlineEstimator:
                 self.error = ""
         except (EvlcalError, ValueError) as exc:  # ValueError: FactorInputError
             self.error = f"window {new[-1].k if new else '?'}: {exc}"
-        if not docs and self._held is not None and not warm_start and not new:
-            docs.append(self._held)  # no newer window came: the warm-up estimate after all
-            self._held = None
+        if not docs and not warm_start and not new:
+            docs += self.flush()  # no newer window came: the held warm-up estimate after all
         tm["graph"] = time.monotonic() - t
         tm["total"] = time.monotonic() - t_seen
         self.timings = tm
