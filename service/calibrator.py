@@ -180,6 +180,9 @@ class CalibrateParams:
     # status ill_conditioned when some direction's 1-sigma exceeds these: the accuracy asked for
     max_std_rotation_deg: float = 0.2
     max_std_translation_m: float = 0.01
+    # a re-deskew after an earlier one starts each window's GICP from its last GICP pose, not from the
+    # graph's pose (fewer iterations; see _localise)
+    refine_from_gicp: bool = True
     seed: int = 0
     workers: int = 2  # processes (this one + helpers, service/parallel.py) for CMax and deskew/GICP (same result as 1)
 
@@ -265,12 +268,16 @@ _CHAINS = 2  # the first pass chains the windows in two independent runs (one pe
 
 
 def _localise(rec, smap, states, track, X, half_ns, t_static_end, redo_all=True, passes="all",
-              passes_initial="refine", scan_voxel_m=None, workers=None):
+              passes_initial="refine", scan_voxel_m=None, workers=None, from_gicp=False):
     """Deskew + GICP of every window (:func:`registration.localise_windows`): with
     ``redo_all`` chained, in two runs (each started from the rotation track) that a helper
     process can share; ``redo_all=False`` starts the windows that are already localised from
     their estimates, with the GICP passes ``passes_initial`` ("refine": only the narrow gate,
-    the start being a converged pose of the window); ``passes`` for the others.
+    the start being a converged pose of the window); ``passes`` for the others.  The estimate
+    is the graph's pose ``L`` or, with ``from_gicp``, the window's last GICP pose (when that was
+    a full-resolution narrow-gate one: it lies nearer the new GICP optimum than the graph's pose,
+    which the other factors pulled away: office 3 s + 4 s, 2.1 instead of 5.3 GICP iterations per
+    window, the poses within 0.002 deg / 0.13 mm (median) of those from the graph's pose).
     ``workers``: processes (this one and helpers; None: up to 2, the cores of the target
     machine); the poses do not depend on it."""
     import os
@@ -281,7 +288,8 @@ def _localise(rec, smap, states, track, X, half_ns, t_static_end, redo_all=True,
         workers = min(2, os.cpu_count() or 1)
     initial = None
     if not redo_all:
-        initial = [s.L if (s.L is not None and s.pose is not None and s.pose.ok) else None for s in states]
+        initial = [(s.pose.T_lidar0_lidark if from_gicp else s.L)
+                   if (s.L is not None and s.pose is not None and s.pose.ok) else None for s in states]
     poses = localise_windows(rec, smap, [s.t_k for s in states], half_ns, track, X, t_static_end=t_static_end,
                              initial=initial, passes=passes, passes_initial=passes_initial, scan_voxel_m=scan_voxel_m,
                              workers=workers, chains=_CHAINS if redo_all else 1)
@@ -290,11 +298,118 @@ def _localise(rec, smap, states, track, X, half_ns, t_static_end, redo_all=True,
         s.L = pose.T_lidar0_lidark.copy()
 
 
-def _holdout_cost(states, edges, occluders, K, cam, X, gate, m, lag_px=0.0) -> tuple[float, float, int]:
+class _AssociationShare:
+    """The point-to-edge association of a round (:func:`estimation.associate_windows`), its
+    windows shared with the helper process (:mod:`.parallel`): the outer rounds are otherwise
+    serial here while the helper idles (association is ~40 % of a round).  The helper gets the
+    edge cloud, the occluders and every window's edge event pixels and angular velocity once
+    (per calibration); a round sends it X, the gate, the lag and the poses of its windows.
+    The associations are those of :func:`associate_windows` (the same code on the same inputs),
+    in window order, wherever they ran; without a helper (or with ``workers`` 1) all run here."""
+
+    _CHUNK = 4  # windows per task: the helper takes tasks from the front, this process from the back
+
+    def __init__(self, states, edges, occluders, K, cam, workers: int):
+        self.edges, self.occ, self.K, self.cam = edges, occluders, K, cam
+        self.workers = max(1, int(workers))
+        self._states = {s.k: s for s in states}
+        self._key = None
+
+    def _send(self) -> bool:
+        import uuid
+
+        from . import parallel
+
+        if self._key is not None:
+            return True
+        exs = parallel.helpers(self.workers - 1)
+        if not exs:
+            return False
+        key = uuid.uuid4().hex
+        windows = {k: (np.asarray(s.edge_px, np.float64), np.asarray(s.motion.omega, np.float64))
+                   for k, s in self._states.items()}
+        payload = (np.asarray(self.edges.positions, np.float64),
+                   None if self.edges.direction is None else np.asarray(self.edges.direction, np.float64),
+                   np.asarray(self.occ, np.float64), np.asarray(self.K, np.float64), int(self.cam.width),
+                   int(self.cam.height), windows)
+        if parallel.submit(exs[0], _remote_association_context, key, payload) is None:
+            return False
+        self._key = key
+        return True
+
+    def __call__(self, states, X, gate, m, use_holdout, lag_px=0.0) -> dict:
+        from . import parallel
+
+        eligible = [s for s in states
+                    if s.holdout == use_holdout and s.L is not None and not (s.pose is not None and not s.pose.ok)]
+        if self.workers <= 1 or len(eligible) <= self._CHUNK or any(s.k not in self._states for s in eligible) \
+                or not self._send():
+            return associate_windows(states, self.edges, self.occ, self.K, self.cam, X, gate, m,
+                                     use_holdout=use_holdout, lag_px=lag_px)
+        by_k = {s.k: s for s in eligible}
+        X = np.asarray(X, np.float64)
+        tasks = [([(s.k, np.asarray(s.L, np.float64)) for s in eligible[i:i + self._CHUNK]], X, float(gate), int(m),
+                  bool(use_holdout), float(lag_px)) for i in range(0, len(eligible), self._CHUNK)]
+
+        def local(task):
+            wins, X_, gate_, m_, hold_, lag_ = task
+            return associate_windows([by_k[k] for k, _L in wins], self.edges, self.occ, self.K, self.cam, X_, gate_,
+                                     m_, use_holdout=hold_, lag_px=lag_)
+
+        parts = parallel.run_split(tasks, local, _RemoteAssociation(self._key), self.workers)
+        out = {}
+        for part in parts:
+            out.update(part)
+        return out
+
+
+class _Lite:
+    """The few fields of a window state / pose / camera / edge cloud that association reads."""
+
+    def __init__(self, **kw):
+        self.__dict__.update(kw)
+
+
+def _remote_association_context(key, payload) -> None:
+    from .parallel import helper_state
+
+    positions, direction, occ, K, width, height, windows = payload
+    states = {}
+    for k, (edge_px, omega) in windows.items():
+        st = WindowState(k, 0, _Lite(omega=omega), edge_px, np.eye(3))
+        st.pose = _Lite(ok=True)
+        states[k] = st
+    helper_state()["association"] = (key, _Lite(edges=_Lite(positions=positions, direction=direction), occ=occ, K=K,
+                                                cam=_Lite(width=width, height=height), states=states))
+
+
+class _RemoteAssociation:
+    def __init__(self, key):
+        self.key = key
+
+    def __call__(self, task) -> dict:
+        from .parallel import HelperLost, helper_state
+
+        k_, ctx = helper_state().get("association", (None, None))
+        if k_ != self.key:
+            raise HelperLost("the helper process lacks the association context")  # the caller computes it
+        wins, X, gate, m, hold, lag = task
+        sts = []
+        for k, L in wins:
+            st = ctx.states[k]
+            st.L, st.holdout = L, hold
+            sts.append(st)
+        return associate_windows(sts, ctx.edges, ctx.occ, ctx.K, ctx.cam, X, gate, m, use_holdout=hold, lag_px=lag)
+
+
+def _holdout_cost(states, edges, occluders, K, cam, X, gate, m, lag_px=0.0, share=None) -> tuple[float, float, int]:
     """Held-out score at X: mean of min(|d|, gate) over in-view edge points, unmatched
     points counting as the gate (so losing matches cannot look like a better fit);
     and the plain PPRE of the matched ones."""
-    assoc = associate_windows(states, edges, occluders, K, cam, X, gate, m, use_holdout=True, lag_px=lag_px)
+    if share is not None:
+        assoc = share(states, X, gate, m, use_holdout=True, lag_px=lag_px)
+    else:
+        assoc = associate_windows(states, edges, occluders, K, cam, X, gate, m, use_holdout=True, lag_px=lag_px)
     tot, n, res = 0.0, 0, []
     for a in assoc.values():
         in_view = a.counts.get("in_view", 0) - a.counts.get("hidden", 0)
@@ -336,14 +451,14 @@ def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool):
 
 
 def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns, t_ref, progress, i_start, n_starts,
-            X_deskew=None, rough=False, timings=None):
+            X_deskew=None, rough=False, timings=None, share=None):
     """The outer loop from one start: associate (gate shrinking), solve, re-deskew, until X settles.
 
     ``X_deskew``: the extrinsic the states' scans were deskewed with (default ``X``);
     ``rough``: their poses are the first quick pass (wide gate, coarse voxels), so deskew/GICP
     is redone after round ``cfg.rough_rounds`` whatever it moved (sooner when X moved more
     than ``cfg.rough_keep_deg`` / ``cfg.rough_keep_m``).  ``timings`` accumulates
-    ``relocalisation_s``."""
+    ``relocalisation_s``; ``share``: an :class:`_AssociationShare` for the association of the rounds."""
     X_deskew = X.copy() if X_deskew is None else np.asarray(X_deskew, np.float64).copy()
     rounds = []
     sol = None
@@ -353,8 +468,11 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
     for r in range(cfg.max_rounds):
         gate = float(cfg.gates_px[min(r, len(cfg.gates_px) - 1)])
         while True:
-            assoc = associate_windows(states, edges, occ, K, cam, X, gate, cfg.association_m, use_holdout=False,
-                                   lag_px=lag)
+            if share is not None:
+                assoc = share(states, X, gate, cfg.association_m, use_holdout=False, lag_px=lag)
+            else:
+                assoc = associate_windows(states, edges, occ, K, cam, X, gate, cfg.association_m, use_holdout=False,
+                                          lag_px=lag)
             try:
                 sol, n_rows = _solve_round(states, assoc, K, X, cfg, staged=(r == 0))
                 break
@@ -381,13 +499,15 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
             else:
                 redo = dd > cfg.redeskew_deg or dm > cfg.redeskew_m
             if redo:
-                rough_left = False
                 t_l = time.perf_counter()
                 # from the current poses: the narrow gate alone, unless the extrinsic rotation
                 # moved so far that the deskew changed more than it is sure to cover (at 3 rad/s
-                # a 5 deg change moves points 50 ms from t_k by ~1.3 cm per metre of range)
+                # a 5 deg change moves points 50 ms from t_k by ~1.3 cm per metre of range); once
+                # the poses are refined ones, from those (cfg.refine_from_gicp)
                 _localise(recording, smap, states, track, X, half_ns, t_ref, redo_all=False,
-                          passes_initial="refine" if dd <= 5.0 else "all", workers=max(1, int(cfg.workers)))
+                          passes_initial="refine" if dd <= 5.0 else "all", workers=max(1, int(cfg.workers)),
+                          from_gicp=bool(cfg.refine_from_gicp) and not rough_left and dd <= 5.0)
+                rough_left = False
                 if timings is not None:
                     timings["relocalisation_s"] = timings.get("relocalisation_s", 0.0) + time.perf_counter() - t_l
                 X_deskew = X.copy()
@@ -437,7 +557,7 @@ def _score(c) -> tuple[float, float]:
 
 
 def _restarts_while_doubtful(tried, recording, smap, states, track, edges, occ, K, cam, cfg, half_ns, t_ref,
-                             progress, gate_final, timings):
+                             progress, gate_final, timings, share=None):
     """Step 5b: while the best start so far is doubtful (held-out PPRE above
     ``cfg.doubt_holdout_ppre_px``), at most ``cfg.doubt_restarts`` further starts from the best
     extrinsic itself: every window deskewed and registered afresh with it (full GICP), the
@@ -464,10 +584,11 @@ def _restarts_while_doubtful(tried, recording, smap, states, track, edges, occ, 
         cfg_r = replace(cfg, event_lag_px=float(best["lag"]))
         try:
             X_fin, sol_i, rounds_i, lag_i = _refine(recording, smap, st, track, edges, occ, K, cam, X_b, cfg_r, half_ns,
-                                                    t_ref, progress, 0, 1, X_deskew=X_b, rough=False, timings=timings)
+                                                    t_ref, progress, 0, 1, X_deskew=X_b, rough=False, timings=timings,
+                                                    share=share)
         except CalibrationError:
             break  # the best start's own neighbourhood gives nothing to fit: keep what we have
-        cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m, lag_i)
+        cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m, lag_i, share=share)
         cand = {"start": name, "X": X_fin, "sol": sol_i, "rounds": rounds_i, "states": st, "holdout": cost,
                 "lag": lag_i}
         tried.append(cand)
@@ -527,7 +648,7 @@ def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
             progress: ProgressFn | None = None) -> Prepared:
     """Stages 1-2 (static stage, edges, map, contrast maximisation) for :func:`calibrate`'s ``prepared=``."""
     from .edges import static_edges
-    from .registration import RegistrationConfig, StaticMap, map_points
+    from .registration import RegistrationConfig, StaticMap, map_points, share_map
     from .static_stage import find_static_interval
 
     from . import parallel
@@ -558,6 +679,7 @@ def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
     diag["static_stage"] = se.summary()
     diag["static_stage"].pop("params", None)
     smap = StaticMap(se.cloud.xyz, RegistrationConfig())
+    share_map(smap, cfg.workers)  # the helper builds its copy after its contrast maximisation
     occ = map_points(smap)  # z-buffer occluders: the voxel-downsampled static cloud
     prog(0.15, f"static stage: {len(se.cloud)} points, {len(edges)} edge points")
     t = time.perf_counter()
@@ -654,6 +776,7 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
             diag["motion_translation"] = {"pivot_lidar_m": c.tolist(),
                                           "moved_m": float(np.linalg.norm(c - X_start[:3, 3]))}
     tried, start_errors, skipped = [], [], []
+    share = _AssociationShare(states, edges, occ, K, cam, cfg.workers)
     n_starts = min(len(starts), max(1, cfg.starts))
     for i_start, (name, X_init) in enumerate(starts[:n_starts]):
         if tried:
@@ -665,18 +788,18 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
         try:
             X_fin, sol_i, rounds_i, lag_i = _refine(recording, smap, st, track, edges, occ, K, cam, X_init, cfg, half_ns,
                                              t_ref, progress, i_start, n_starts, X_deskew=X0, rough=rough,
-                                             timings=timings)
+                                             timings=timings, share=share)
         except CalibrationError as exc:  # this start found nothing to fit; another one may
             start_errors.append({"start": name, "error": str(exc)})
             continue
-        cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m, lag_i)
+        cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m, lag_i, share=share)
         tried.append({"start": name, "X": X_fin, "sol": sol_i, "rounds": rounds_i, "states": st, "holdout": cost,
                       "lag": lag_i})
     diag["starts_skipped"] = skipped
     if not tried:
         raise CalibrationError("; ".join(f"start {e['start']}: {e['error']}" for e in start_errors))
     tried = _restarts_while_doubtful(tried, recording, smap, states, track, edges, occ, K, cam, cfg, half_ns, t_ref,
-                                     progress, gate_final, timings)
+                                     progress, gate_final, timings, share=share)
     diag["start_errors"] = start_errors
     diag["starts"] = [{"start": c_["start"], "holdout_cost": c_["holdout"][0], "holdout_ppre_px": c_["holdout"][1],
                        "ppre_px": float(c_["sol"].reprojection.ppre_px), "rounds": len(c_["rounds"]),
@@ -685,7 +808,8 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     X, sol, rounds, states, hold_end = best["X"], best["sol"], best["rounds"], best["states"], best["holdout"]
     # the start scored on the same LiDAR poses as the end (the refined, re-deskewed ones), so
     # only the extrinsic differs between the two costs (and with the lag the refinement found)
-    hold_start = _holdout_cost(states, edges, occ, K, cam, X_start, gate_final, cfg.association_m, best["lag"])
+    hold_start = _holdout_cost(states, edges, occ, K, cam, X_start, gate_final, cfg.association_m, best["lag"],
+                               share=share)
     diag["event_lag_px"] = best["lag"]
     doubtful = _score(best)[1] > cfg.doubt_holdout_ppre_px
     diag["doubtful"] = bool(doubtful)

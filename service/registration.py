@@ -91,6 +91,7 @@ __all__ = [
     "localise_window",
     "localise_windows",
     "map_points",
+    "share_map",
     "scan_covariance",
     "deskew_covariance",
     "cov_max",
@@ -877,16 +878,45 @@ class _PassContext:
         if self._key is not None:
             return self._key
         self._key = uuid.uuid4().hex
-        if getattr(self.map_, "_token", None) is None:
-            self.map_._token = uuid.uuid4().hex
         for ex in parallel.helpers(1):
-            has_map = getattr(ex, "_evlcal_map_token", None) == self.map_._token
-            payload = None if has_map else (self.map_._xyz, self.map_.config)
+            payload = _map_payload(self.map_, ex)
             f = parallel.submit(ex, _remote_context, self._key, self.map_._token, payload, self.track, self.X,
                                 self.deskew_points, self.scan_voxel_m, self.t_ref)
             if f is not None:
                 ex._evlcal_map_token = self.map_._token
         return self._key
+
+
+def _map_payload(map_: StaticMap, ex):
+    """What the helper ``ex`` needs to rebuild ``map_``: None when it has it already."""
+    import uuid
+
+    if getattr(map_, "_token", None) is None:
+        map_._token = uuid.uuid4().hex
+    has_map = getattr(ex, "_evlcal_map_token", None) == map_._token
+    return None if has_map else (map_._xyz, map_.config)
+
+
+def share_map(map_: StaticMap, workers: int = 2) -> None:
+    """Have the helper process (:mod:`.parallel`) build its copy of ``map_`` now, after the work it
+    was given before, instead of at the first :func:`localise_windows` that shares windows with it
+    (where this process would wait for it: the 5 cm map of a 3 s static stage takes ~0.3 s).
+    Does nothing without a helper or with the open3d backend."""
+    from . import parallel
+
+    if int(workers) <= 1 or map_.backend != "small_gicp":
+        return
+    for ex in parallel.helpers(1):
+        payload = _map_payload(map_, ex)
+        if payload is not None and parallel.submit(ex, _remote_map, map_._token, payload) is not None:
+            ex._evlcal_map_token = map_._token
+
+
+def _remote_map(token, payload) -> None:
+    st = parallel_state()
+    if st.get("map", (None,))[0] != token:
+        st.pop("ctx", None)
+        st["map"] = (token, StaticMap(payload[0], payload[1]))
 
 
 def _remote_context(key, token, payload, track, X, deskew_points, scan_voxel_m, t_ref) -> None:
