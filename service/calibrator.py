@@ -10,8 +10,9 @@ Stages (paper III-B..E, plus the joint graph):
    image, edge event pixels), a rotation track from the omegas;
 3. LiDAR localisation: every window's scan deskewed along the rotation track with the
    current extrinsic and registered to P_s by GICP (pose L_k + information); with the
-   motion rotation (default) this first pass is rough (one wide-gate GICP pass, 10 cm
-   scan voxels): it only feeds step 4, the pivot and the first outer round;
+   motion rotation (default) this first pass is rough (one wide-gate GICP pass, 15 cm
+   scan voxels; 10 cm for the paper's pipeline, which keeps these poses): it only feeds
+   step 4, the pivot and the first outer rounds;
 4. rotation first, from the motion: hand-eye rotation between the GICP and the CMax
    rotations (closed form);
 5. outer loop: associate edge points to event edges (12 px gate, then 3 px), solve the
@@ -261,7 +262,14 @@ class _Progress:
 
 # --------------------------------------------------------------------------- stages
 
-_ROUGH_VOXEL_M = 0.1  # scan voxels of the first, rough localisation pass
+# scan voxels of the first, rough localisation pass.  The joint graph only starts from its poses (the
+# hand-eye rotation, the pivot, the first rough_rounds rounds; then every window is refined at full
+# resolution): 15 cm instead of 10 took that pass from 2.9-3.4 to 2.1-2.3 s CPU (office 3 s + 4 s, 60
+# windows), its poses 0.104 deg / 7.7 mm off the truth (median) instead of 0.100 / 7.0, 59 of 60 ok
+# instead of 60, and bench_accuracy's four 3 s + 4 s recordings ended 0.071 deg / 0.43 cm (median)
+# instead of 0.069 / 0.44.  The paper's pipeline (joint=False) keeps these poses as its L_k: 10 cm.
+_ROUGH_VOXEL_M = 0.15
+_ROUGH_VOXEL_FIXED_M = 0.1
 
 
 _CHAINS = 2  # the first pass chains the windows in two independent runs (one per core)
@@ -722,17 +730,18 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
 
     # 3. LiDAR localisation ---------------------------------------------------------
     # With the motion rotation this first pass feeds the closed-form hand-eye rotation, the
-    # pivot and the first outer round only: one wide-gate GICP pass per window on 10 cm
-    # voxels; after the first round every window is deskewed again and refined (narrow gate,
-    # full resolution) from these poses.
+    # pivot and the first rough_rounds outer rounds only: one wide-gate GICP pass per window on
+    # 15 cm voxels (10 cm for the paper's pipeline, which keeps them); after those rounds every
+    # window is deskewed again and refined (narrow gate, full resolution) from these poses.
     half_ns = 50_000_000
     t = time.perf_counter()
     t_ref = prepared.motion_interval[0]
     rough = bool(cfg.motion_rotation)
     if rough:
-        _localise(recording, smap, states, track, X0, half_ns, t_ref, passes="wide", scan_voxel_m=_ROUGH_VOXEL_M)
+        _localise(recording, smap, states, track, X0, half_ns, t_ref, passes="wide",
+                  scan_voxel_m=_ROUGH_VOXEL_M if cfg.joint else _ROUGH_VOXEL_FIXED_M, workers=max(1, int(cfg.workers)))
     else:
-        _localise(recording, smap, states, track, X0, half_ns, t_ref)
+        _localise(recording, smap, states, track, X0, half_ns, t_ref, workers=max(1, int(cfg.workers)))
     progress(0.6, "LiDAR scans deskewed and registered")
 
     # 4. rotation from the motion ---------------------------------------------------
