@@ -44,10 +44,13 @@ cost of a step does not grow with how far behind the worker was.
    ``reassociate_windows`` windows and the ``refresh_windows`` associated longest ago
    (``refresh_unsettled`` while the estimate has not settled) re-associated
    (``replace_association``), one document published;
-6. sweeps: once ``sweep_first`` windows are integrated (then ``sweep_factor`` times as
-   many, ...), the next steps re-associate every window of the graph, one gate of
-   ``sweep_gates_px`` per step, instead of the recent ones (the batch outer loop, spread
-   over steps);
+6. rebuilds: once ``sweep_first`` windows are integrated (then ``sweep_factor`` times as
+   many, ...), and when new windows fit badly, the graph is built again over every window
+   from the current estimate and solved as the warm-up batch, then probed across the
+   x-rotation / y-translation (and y-rotation / x-translation) valleys of the cost; the
+   result is kept only when it fits the windows better (:meth:`OnlineEstimator._rebuild`;
+   with ``rebuild`` False: sweeps, every window re-associated one gate of
+   ``sweep_gates_px`` per step);
 7. the document: the covariance is the larger (per direction) of iSAM2's marginal plus the
    systematic floor and the batch calibrator's window-clustered covariance at the last
    quality report, plus the spread of the last ``settle_windows`` estimates about the
@@ -158,6 +161,9 @@ class OnlineParams:
     sweep_first: int | None = 10  # with this many windows integrated, every window re-associated at
     sweep_gates_px: tuple = (6.0, 3.0, 3.0)  # each of these gates in turn, one per step (instead of
     sweep_factor: float = 2.0  # the recent ones); again at sweep_factor times as many windows
+    rebuild: bool = True  # a sweep rebuilds the graph over every window instead (see _rebuild)
+    valley_probe_m: tuple = (0.025, 0.05)  # and probes across the valleys of the cost (see _probe_valley)
+    valley_probe_gain_px: float = 0.02
     doubt_predictive_ppre_px: float = 0.7  # and whenever new windows fit this badly (median of 5, before integration)
     restart_predictive_ppre_px: float = 1.1  # a warm-up this wrong is dropped and done again (see _check_restart)
     gates_px: tuple = (12.0, 3.0)  # warm-up batch gates (12 / 6 / 3 px: one short run ended 4.9 cm off instead of 1.1)
@@ -234,6 +240,7 @@ class OnlineEstimator:
         self._next_sweep = int(self.p.sweep_first or 0)  # windows integrated at the next sweep
         self._last_sweep = -10**9  # windows integrated when the last sweep began
         self._held = None  # the warm-up batch's document, held back (warmup_silent)
+        self._rebuilt = False  # this step rebuilt the graph (its document is held back as the warm-up's)
         self._predictive: deque = deque(maxlen=5)  # PPRE (px) of the last new windows before their integration
         self.skipped = 0
         self.steps = 0
@@ -584,6 +591,7 @@ class OnlineEstimator:
         self.diag.setdefault("restarts", []).append(
             {"windows_integrated": int(self.integrated), "ppre_predictive_px": float(np.median(self._predictive))})
         self.graph = None
+        self._held = None  # a held document of the dropped graph is stale
         self.states = []
         self._warm_ready = False
         self.stage = "warming_up"
@@ -615,10 +623,13 @@ class OnlineEstimator:
             # the recent windows re-associated at 3 px the estimate can sit in the x-rotation /
             # y-translation valley (measured 5 cm off after 12 windows; one 6 px round over all
             # of them pulled it to 1.6 cm, three 3 px rounds to 0.5 cm)
-            self._sweep = [float(g) for g in self.p.sweep_gates_px]
             self._last_sweep = self.integrated
             self.diag["sweeps"] = self.diag.get("sweeps", 0) + 1
             self._next_sweep = max(self._next_sweep + 1, int(np.ceil(self.integrated * float(self.p.sweep_factor))))
+            if self.p.rebuild:
+                self._rebuild(inside)
+                return True
+            self._sweep = [float(g) for g in self.p.sweep_gates_px]
         if self._sweep:
             g = self._sweep.pop(0)
             extra, self.graph.extra_updates = self.graph.extra_updates, 0
@@ -644,6 +655,102 @@ class OnlineEstimator:
         self.graph.update(max(1, extra))
         self.X = self.graph.estimate()
         return True
+
+    def _fit_cost(self, states: list, X: np.ndarray, n_ref: int | None = None) -> tuple[float, int]:
+        """``(cost, matches)`` of ``X`` on ``states`` at the narrowest gate g: the mean of |d| (px)
+        over ``n_ref`` (default: the matches) candidate points, each point not matched costing
+        g (a truncated point-to-edge cost: an estimate that fits fewer points pays for them)."""
+        g = float(self.p.gates_px[-1])
+        a = associate_windows(states, self.edges, self.occ, self.cam.K, self.cam, X, g, self.p.association_m,
+                              use_holdout=False)
+        res = [np.abs(v.residual) for v in a.values() if len(v)]
+        n = int(sum(len(r) for r in res))
+        n_ref = max(n, int(n_ref or 0), 1)
+        total = float(sum(r.sum() for r in res)) + g * (n_ref - n)
+        return total / n_ref, n
+
+    def _rebuild(self, inside: list) -> None:
+        """A fresh graph over every integrated window, started at the current estimate and solved
+        as the warm-up batch (the batch calibrator's outer loop: ``gates_px``, then rounds at the
+        narrowest gate until X stops moving); kept when it fits the windows at least as well
+        (:meth:`_fit_cost`), else the old graph goes on.  Its step's document is held back as
+        the warm-up's (1-2 s of work for 20 windows).  Measured: an iSAM2 graph grown window by
+        window sat 4-5 cm off in the x-rotation / y-translation valley from 10 to 25 windows
+        (1 replay in 4 on a loaded machine) while a batch solve on the same 25 windows from that
+        valley point went to 0.7 cm: iSAM2's few relinearisations per new window, with
+        associations made at old estimates, do not get out of it."""
+        old = (self.graph, self.X.copy(), self.integrated, self._gate_step)
+        self._rebuilt = True
+        t0 = time.monotonic()
+        self._start_graph()
+        self.integrated = 0
+        try:
+            added = self._integrate_warmup(inside)
+        except (EvlcalError, ValueError):
+            added = False
+        kept = False
+        c_old = c_new = None
+        if added:
+            c_new, n_new = self._fit_cost(inside, self.X)
+            c_old, n_old = self._fit_cost(inside, old[1], n_new)
+            if n_old > n_new:
+                c_new = self._fit_cost(inside, self.X, n_old)[0]
+            kept = c_new <= c_old
+        if not kept:
+            self.graph, self.X = old[0], old[1]
+        best = c_new if kept else c_old
+        probe = self._probe_valley(inside, best) if best is not None and self.p.valley_probe_m else None
+        if probe is not None:
+            graph_b, X_b = self.graph, self.X.copy()
+            self.X = probe[0]
+            self._start_graph()
+            self.integrated = 0
+            try:
+                ok_p = self._integrate_warmup(inside)
+            except (EvlcalError, ValueError):
+                ok_p = False
+            c_p = self._fit_cost(inside, self.X)[0] if ok_p else np.inf
+            if c_p < best:
+                kept, best = True, c_p
+            else:
+                self.graph, self.X = graph_b, X_b
+        moved = rotation_angle_deg(old[1][:3, :3].T @ self.X[:3, :3]), float(np.linalg.norm(self.X[:3, 3] - old[1][:3, 3]))
+        self.diag.setdefault("rebuilds", []).append({
+            "windows": len(inside), "kept": bool(kept), "moved_deg": moved[0], "moved_m": moved[1],
+            "cost_px": [c_old, c_new], "probe": None if probe is None else probe[1:], "best_px": best,
+            "s": time.monotonic() - t0})
+        self.integrated, self._gate_step = old[2], old[3]
+        for w in inside:
+            self._assoc_step[w.k] = self.steps
+
+    def _probe_valley(self, inside: list, cost: float) -> tuple | None:
+        """A start across the valleys of the cost, or None.  A rotation ``a`` about camera x moves
+        the image of a point at depth Z as a translation ``a Z`` along camera y does, so the two
+        trade along ``[1/d, 0, 0, 0, 1, 0]`` (tangent [rad, m]; d the edge cloud's median range)
+        and rotation about y with translation along x along ``[0, -1/d, 0, 1, 0, 0]``; only the
+        spread of depths tells them apart.  The current estimate is moved along each by each of
+        ``valley_probe_m`` (both signs) and scored by :meth:`_fit_cost`; the best probe when it
+        fits better than ``cost`` by ``valley_probe_gain_px``, as ``(X, direction, step_m,
+        cost_px)``.  Measured: on the 22 windows of a replay whose graph sat 5.3 cm off along
+        the first (0.51 deg about x with 5.0 cm along y: d = 5.7 m), a minimum of the
+        re-associating iteration from there whatever the gates, the truth scored 0.53 px
+        against 0.71; the graph's weakest direction was another (rotation about z)."""
+        import gtsam
+
+        d = max(float(np.median(np.linalg.norm(self.edges.positions, axis=1))), 0.5)
+        dirs = {"y": np.array([1.0 / d, 0, 0, 0, 1.0, 0]), "x": np.array([0, -1.0 / d, 0, 1.0, 0, 0])}
+        n_ref = self._fit_cost(inside, self.X)[1]
+        best = None
+        for name, v in dirs.items():
+            for step in self.p.valley_probe_m:
+                for sign in (-1.0, 1.0):
+                    Xp = self.X @ gtsam.Pose3.Expmap(sign * float(step) * v).matrix()
+                    c = self._fit_cost(inside, Xp, n_ref)[0]
+                    if best is None or c < best[3]:
+                        best = (Xp, name, sign * float(step), c)
+        if best is None or best[3] > cost - float(self.p.valley_probe_gain_px):
+            return None
+        return best
 
     def _integrate_warmup(self, states: list) -> bool:
         """The warm-up windows at once: added with associations at the widest gate, then
@@ -757,7 +864,7 @@ class OnlineEstimator:
         elif self._predictive and float(np.median(self._predictive)) > self.p.doubt_predictive_ppre_px:
             status = "warming_up"
             reason = (f"new windows fit badly: predictive PPRE {np.median(self._predictive):.2f} px > "
-                      f"{self.p.doubt_predictive_ppre_px} px (a valley of the cost; sweeps are re-associating)")
+                      f"{self.p.doubt_predictive_ppre_px} px (a valley of the cost; the graph is rebuilt)")
         elif ill:
             status, reason = "ill_conditioned", "weak directions: " + "; ".join(str(w.get("name", w)) for w in weak)
         else:
@@ -832,7 +939,7 @@ class OnlineEstimator:
         tm["localise"] = time.monotonic() - t
         docs = []
         t = time.monotonic()
-        warm_start = False
+        warm_start = self._rebuilt = False
         try:
             if self.stage == "warming_up":
                 if not self._warm_ready:
@@ -847,7 +954,7 @@ class OnlineEstimator:
                     new = []
             if self.stage == "integrating" and new and (self._integrate_warmup(new) if warm_start else self._integrate(new)):
                 doc = self._document(new[-1], t_seen)
-                if warm_start and self.p.warmup_silent:
+                if (warm_start or self._rebuilt) and self.p.warmup_silent:
                     # the warm-up batch step (~1 s, 2 s under load) holds its estimate back: the
                     # next step's, about a window completed ~0.1 s before it, comes sooner after
                     # its data; the held one is published only if no new window comes
@@ -858,7 +965,7 @@ class OnlineEstimator:
                 self.error = ""
         except (EvlcalError, ValueError) as exc:  # ValueError: FactorInputError
             self.error = f"window {new[-1].k if new else '?'}: {exc}"
-        if not docs and not warm_start and not new:
+        if not docs and not warm_start and not self._rebuilt and not new:
             docs += self.flush()  # no newer window came: the held warm-up estimate after all
         tm["graph"] = time.monotonic() - t
         tm["total"] = time.monotonic() - t_seen

@@ -272,6 +272,53 @@ def test_service_reports_the_online_stage_and_reset_restarts_it():
             rig.close()
 
 
+def test_the_valley_probe_steps_back_towards_the_truth(sim_office_long):
+    """The x-rotation / y-translation valley: rotating about camera x by a/d moves the image of
+    the edges as translating by a along camera y does at their median range d.  On the windows
+    of a deterministic run: the truncated fit cost scores the truth better than a point 5 cm
+    along the valley; from that point the probe across the valley steps back towards the
+    truth; a rebuild never fits worse than the graph it replaces."""
+    import gtsam
+
+    rec = sim_office_long.recording
+    X_true = np.asarray(sim_office_long.truth.T_lidar_camera)
+    lo, hi = rec.time_range()
+    est = OnlineEstimator({"sweep_first": None})  # no rebuild while the graph grows
+    t = lo + int(1.2e9)
+    while est.integrated < 14 and t <= hi:
+        est.step(CroppedRecording(rec, None, t))
+        t += int(0.1e9)
+    assert est.integrated >= 14, est.error
+    inside = [w for w in est.states if w.k in est.graph.windows]
+    d = float(np.median(np.linalg.norm(est.edges.positions, axis=1)))
+    X_v = X_true @ gtsam.Pose3.Expmap(0.05 * np.array([1.0 / d, 0, 0, 0, 1.0, 0])).matrix()
+
+    def err_y(X):  # translation error along camera y (m)
+        return float((X_true[:3, :3].T @ (X[:3, 3] - X_true[:3, 3]))[1])
+
+    assert abs(err_y(X_v) - 0.05) < 1e-3 and 0.4 < _err(X_v, X_true)[0] < 1.2
+    c_true, n_true = est._fit_cost(inside, X_true)
+    c_v = est._fit_cost(inside, X_v, n_true)[0]
+    assert c_true < c_v - 0.05, (c_true, c_v)
+    est.X = X_v.copy()
+    probe = est._probe_valley(inside, est._fit_cost(inside, X_v)[0])
+    assert probe is not None and probe[1] == "y" and probe[2] < 0, probe and probe[1:]
+    assert abs(err_y(probe[0])) < 0.03, err_y(probe[0])
+    # a graph holding the associations made at the valley point (3 px, not redone; with these
+    # windows its solve already leaves the valley), then rebuilt: never a worse fit, and near the truth
+    est.p.gates_px, est.p.warmup_final_rounds = (3.0,), 0
+    est._start_graph()
+    est.integrated = 0
+    assert est._integrate_warmup(inside)
+    est.integrated = len(inside)
+    est.p.gates_px, est.p.warmup_final_rounds = OnlineEstimator().p.gates_px, OnlineEstimator().p.warmup_final_rounds
+    est._rebuild(inside)
+    rb = est.diag["rebuilds"][-1]
+    assert rb["best_px"] <= rb["cost_px"][0] and rb["windows"] == len(inside), rb
+    assert _err(est.X, X_true)[1] < 0.02, (_err(est.X, X_true), rb)
+    assert est.integrated == len(inside) == len(est.graph.windows)
+
+
 @pytest.fixture(scope="module")
 def sim_office_5s(request):
     """The office recording with 5 s of motion: room for a second warm-up."""
