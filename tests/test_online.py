@@ -193,11 +193,11 @@ def test_each_step_integrates_the_newest_complete_window(sim_office):
 @pytest.mark.e2e
 def test_replay_publishes_converging_estimates(sim_office_long):
     """The 3 s-motion simulator recording replayed through an in-process service (at 0.12x real
-    time, so a loaded test machine still integrates ~20 windows: with 10-14 an estimate can sit
-    in the x-rotation / y-translation valley 4 cm off; the latency at real time is
+    time, so a loaded test machine still integrates ~20 windows; the latency at real time is
     benchmarks/bench_online.py's business): estimates about ever newer windows, documents
     valid, the service latency consistent with the receipt and publication times, the
-    rotation converged from the nominal, every estimate that is not ``ok`` saying why."""
+    estimate converged from the nominal to within 0.7 deg / 3 cm, every estimate called ``ok``
+    covered by its covariance and every other one saying why."""
     rec = sim_office_long.recording
     X_true = sim_office_long.truth.T_lidar_camera
     with loopback_service() as (node, cli):
@@ -227,16 +227,16 @@ def test_replay_publishes_converging_estimates(sim_office_long):
     assert st["online"]["latency_s"]["n"] == len(docs)
     # the first estimate already holds every warm-up window (integrated at once), so the
     # convergence is measured from the start the service began at (the nominal extrinsic)
-    r0 = _err(nominal_extrinsic(), X_true)[0]
-    r1 = _err(docs[-1]["T_lidar_camera"], X_true)[0]
-    nees = [_nees(d, X_true) for d in docs]  # for the failure message
+    r0, t0 = _err(nominal_extrinsic(), X_true)
+    r1, t1 = _err(docs[-1]["T_lidar_camera"], X_true)
+    nees = [_nees(d, X_true) for d in docs]
     trail = [(d["windows_integrated"], *np.round(_err(d["T_lidar_camera"], X_true), 4), d["status"], round(e, 1))
              for d, e in zip(docs, nees)]
-    # The online estimate does NOT reliably reach 3 cm on this 3 s recording: in two clean-clone
-    # CI runs it sat in the x-rotation / y-translation valley, 4.2-4.7 cm off after 16-31
-    # windows (issue 8 stays open for it).  What holds: the rotation converges from the
-    # nominal, and an estimate that is not ok says why.
-    assert r1 < 0.7 < r0, (r1, r0, trail)
+    # converged from the nominal (2.56 deg / 5.1 cm off), out of the x-rotation / y-translation
+    # valley that held 2 of 14 replays under load at 3.8-4.7 cm before the rebuilds; an estimate
+    # called ok is covered by its covariance (chi-square 6 DoF, 99.9 %), one that is not says why
+    assert r1 < 0.7 < r0 and t1 < 0.03 < t0, (r1, r0, t1, trail)
+    assert all(e <= 22.5 for d, e in zip(docs, nees) if d["status"] == "ok"), trail
     assert all(d["status_reason"] for d in docs if d["status"] != "ok"), trail
     # the graph's marginal shrinks as windows are integrated (the reported covariance also holds
     # the spread of the recent estimates, which need not)
