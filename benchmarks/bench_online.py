@@ -1,6 +1,6 @@
 """Latency of the online refinement: a window's last needed packet -> its published estimate.
 
-    .venv/bin/python benchmarks/bench_online.py [--rate 1.0] [--motion-s 6] [--cache DIR] [--params JSON]
+    .venv/bin/python benchmarks/bench_online.py [--rate 1.0] [--motion-s 6] [--cache DIR] [--params JSON] [--hogs N]
 
 Replays the simulator's office recording (Livox Avia-like, seed 0, 1 s static + ``--motion-s``
 motion; cached like the tests' recordings) through an in-process service on 127.0.0.1 at
@@ -13,7 +13,8 @@ motion; cached like the tests' recordings) through an in-process service on 127.
 * end-to-end: receipt of the estimate by the client minus the wall time replay sent data
   time ``t_ns`` (``wall0 + (t_ns - t_first) / rate``; includes zenoh both ways and ingest);
 * ``compute_s``: the worker step that produced it (start -> document ready);
-* the error against the simulator's truth.
+* the error against the simulator's truth (of the first and last estimates), and how many of the
+  estimates called ``ok`` are not covered by their covariance.
 
 The first estimate is reported apart from the rest: the step after the one that integrated the
 warm-up windows at once (that step holds its own estimate back, ``OnlineParams.warmup_silent``;
@@ -37,12 +38,28 @@ def _err(X, X_true):
             float(np.linalg.norm(D[:3, 3])))
 
 
+def _nees(doc, X_true) -> float:
+    """e^T C^-1 e, e = [Log(R_true^T R) rad, R_true^T (t - t_true) m] (the document's tangent)."""
+    import gtsam
+
+    D = np.linalg.inv(X_true) @ np.asarray(doc["T_lidar_camera"], np.float64)
+    e = np.concatenate([gtsam.Rot3.Logmap(gtsam.Rot3(D[:3, :3])), D[:3, 3]])
+    return float(e @ np.linalg.solve(np.asarray(doc["covariance"]), e))
+
+
+def _hog() -> None:
+    while True:
+        pass
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rate", type=float, default=1.0)
     ap.add_argument("--motion-s", type=float, default=6.0)
     ap.add_argument("--cache", default=".pytest_cache/d/evlcal-sim")
     ap.add_argument("--params", default="{}", help="OnlineParams fields as JSON")
+    ap.add_argument("--hogs", type=int, default=0,
+                    help="busy-loop processes running during the replay (a loaded machine: 2 on 2 cores)")
     a = ap.parse_args()
 
     from evlcal.clients.remote import loopback_service
@@ -55,6 +72,11 @@ def main() -> None:
     lo = rec.time_range()[0]
     load0 = os.getloadavg()[0]
     rows = []
+    import multiprocessing as mp
+
+    hogs = [mp.get_context("spawn").Process(target=_hog, daemon=True) for _ in range(a.hogs)]
+    for h in hogs:
+        h.start()
     with loopback_service(online_params=json.loads(a.params)) as (node, cli):
         rig = Rig(cli, "bench")
         rig.wait_for_service()
@@ -70,6 +92,8 @@ def main() -> None:
             d = json.loads(data)
             rows.append((d, now - (wall0 + (d["t_ns"] - lo) / 1e9 / a.rate)))
         rig.close()
+    for h in hogs:
+        h.terminate()
     load1 = os.getloadavg()[0]
     print(f"rate {a.rate}, motion {a.motion_s} s, params {a.params}, load average {load0:.1f} -> {load1:.1f}")
     if not rows:
@@ -112,6 +136,13 @@ def main() -> None:
     print(f"error first {r0:.3f} deg / {t0 * 100:.2f} cm, last {r1:.3f} deg / {t1 * 100:.2f} cm "
           f"(std {np.round(dl['std_rotation_deg'], 3)} deg, "
           f"{np.round(np.array(dl['std_translation_m']) * 100, 2)} cm), status {dl['status']}")
+    ok = [_nees(r[0], X_true) for r in rows if r[0]["status"] == "ok"]
+    print(f"estimates called ok: {len(ok)}; not covered by their covariance (NEES > 16.8, chi-square 6 DoF "
+          f"99 %): {sum(n > 16.8 for n in ok)}; max NEES {max(ok) if ok else float('nan'):.1f}")
+    if est is not None and est.diag.get("rebuilds"):
+        print("rebuilds (windows, kept, moved cm, probe, s):",
+              [(r["windows"], r["kept"], round(100 * r["moved_m"], 2), r["probe"] and r["probe"][:2], round(r["s"], 2))
+               for r in est.diag["rebuilds"]])
 
 
 if __name__ == "__main__":
