@@ -123,6 +123,13 @@ class CmaxConfig:
                       subsample stage first - cheaper where warm starts are often a few pixels
                       off, when the attempt's four full evaluations are mostly wasted).
     hessian_step_px   finite-difference step for the curvature (pixels at rms tau).
+    hessian_stride    the curvature from every n-th of the refinement's events, times n^2 (the
+                      variance of a count image scales with the square of the events voting;
+                      1: all events).  Measured on 10 windows of the office 3 s + 4 s (20-98 k
+                      events): with 2 the trace came out 0.97-1.03 of the all-event one and its
+                      shape (Frobenius-normalised) 0.5-3 % off; 4: 0.98-1.05 and 1.5-8 %.
+                      Used when at least ``hessian_min_events`` events remain.
+    hessian_min_events  see ``hessian_stride``.
     min_events        fewer usable events than this: solved, but not reported converged.
     max_reversal      second pass: a window whose angular velocity changes by more than this
                       fraction of its magnitude over half the window (|accel| T/2 > r |omega|:
@@ -148,6 +155,8 @@ class CmaxConfig:
     direct_newton_px: float = 1.0
     direct_newton: bool = True
     hessian_step_px: float = 0.4
+    hessian_stride: int = 1
+    hessian_min_events: int = 10_000
     min_events: int = 5000
     max_reversal: float = 0.8
     edge_sigmas: float = 2.0
@@ -160,6 +169,7 @@ class CmaxConfig:
                   "subsample_scale": self.subsample_scale >= 1, "omega_max": self.omega_max > 0, "max_iters": self.max_iters >= 1,
                   "xtol_px": self.xtol_px > 0, "sub_xtol_px": self.sub_xtol_px > 0, "newton_steps": self.newton_steps >= 0,
                   "hessian_step_px": self.hessian_step_px > 0, "edge_sigmas": self.edge_sigmas >= 0,
+                  "hessian_stride": int(self.hessian_stride) >= 1, "hessian_min_events": self.hessian_min_events >= 0,
                   "min_events": self.min_events >= 0, "max_reversal": self.max_reversal > 0,
                   "edge_min_neighbors": 0 <= self.edge_min_neighbors <= 8}
         for name, ok in checks.items():
@@ -776,16 +786,22 @@ class ContrastMaximizer:
             H[:, j] = (obj.value_and_grad(w + e)[1] - g0) / h
         return 0.5 * (H + H.T)
 
-    def _refine(self, full: WindowObjective, w: np.ndarray):
+    def _refine(self, full: WindowObjective, w: np.ndarray, hess: WindowObjective | None = None):
         """Newton steps on all events with the finite-difference Hessian taken at the start.
 
+        ``hess``: an objective on every n-th of ``full``'s events (``CmaxConfig.hessian_stride``)
+        whose curvature, times ``(full.n / hess.n)^2``, stands for ``full``'s (None: ``full``'s own).
         Returns (omega, f, grad, H, ok, rest_px): ``ok`` False when H is not negative
         definite; ``rest_px`` the length of the Newton step still left at the end (pixels).
         """
         cfg = self.config
         unit = self._unit(full)
         f, g = full.value_and_grad(w)
-        H = self.curvature(full, w, g)
+        if hess is None or hess.n == 0:
+            H = self.curvature(full, w, g)
+        else:
+            # the finite-difference step in pixels is set by the rms tau of the objective it is taken on
+            H = self.curvature(hess, w) * (float(full.n) / float(hess.n)) ** 2
         if not np.all(np.linalg.eigvalsh(H) < 0):
             return w, f, g, H, False, np.inf
         w, f, _, g = self._bfgs(full, w, hessian=H, fg0=(f, g), max_iters=cfg.newton_steps)
@@ -816,6 +832,10 @@ class ContrastMaximizer:
         evals = 0
         message = []
         full = None if quick else self.objective(events, t_k, stride=full_stride, accel=accel)
+        hess = None
+        hs = max(1, int(cfg.hessian_stride))
+        if full is not None and hs > 1 and full.n >= hs * max(1, int(cfg.hessian_min_events)):
+            hess = self.objective(events, t_k, stride=full_stride * hs, accel=accel)
         direct = None
         if omega0 is None or not np.all(np.isfinite(omega0)):
             w, e = self._initial_guess(events, t_k, sub_stride, accel)
@@ -826,7 +846,7 @@ class ContrastMaximizer:
             message.append("warm start")
             if not quick and cfg.direct_newton:
                 # close warm starts: Newton on all events straight away (no subsample stage)
-                direct = self._refine(full, w)
+                direct = self._refine(full, w, hess)
                 moved = float(np.linalg.norm(direct[0] - w)) / self._unit(full)
                 if direct[4] and direct[5] < cfg.newton_tol_px and moved < cfg.direct_newton_px:
                     message.append("Newton on all events")
@@ -849,7 +869,7 @@ class ContrastMaximizer:
             evals += sub.evaluations
             if not conv_sub:
                 message.append("BFGS on the subsample did not converge")
-            w, f, g, H, newton_ok, rest_px = self._refine(full, w)
+            w, f, g, H, newton_ok, rest_px = self._refine(full, w, hess)
         else:
             conv_sub = True
             w, f, g, H, newton_ok, rest_px = direct

@@ -130,7 +130,11 @@ def start_motion_stage(rec: Recording, cfg, t_static_end: int) -> MotionJob:
     # all events failed in 34 of 57 warm-started windows of office seed 0, 4 full evaluations
     # each; with it off and the warm start extrapolated CMax took 6.3 s CPU instead of 8.4)
     fit = int(min(cfg.cmax_max_events, getattr(cfg, "cmax_fit_events", cfg.cmax_max_events)))
-    cmax_cfg = CmaxConfig(max_events=fit, image_max_events=int(cfg.cmax_max_events), direct_newton=False)
+    # the curvature (3 of ~7 evaluations on all events per window) from every 2nd event: CMax of the 81
+    # windows of the office 3 s + 4 s 5.3-6.1 -> 4.7-4.9 s CPU, the same 78 windows converged, median
+    # omega error against the truth 1.34 % either way (CmaxConfig.hessian_stride)
+    cmax_cfg = CmaxConfig(max_events=fit, image_max_events=int(cfg.cmax_max_events), direct_newton=False,
+                          hessian_stride=2)
     # the windows in _CHAINS contiguous runs, each warm-started along itself (its first window
     # from the coarse initialisation): independent, so a helper process solves the later runs
     # while this one solves the first; the split does not depend on the number of workers

@@ -139,11 +139,16 @@ def test_warm_start_converges_to_the_same_answer(cam):
     assert warm.evaluations < cold.evaluations
 
 
-def test_curvature_matches_second_differences_of_the_objective(cam):
+@pytest.mark.parametrize("hessian_stride", [1, 2])
+def test_curvature_matches_second_differences_of_the_objective(cam, hessian_stride):
+    """The reported curvature against second differences of the objective on ALL events - also
+    when it is taken on every 2nd event and scaled (CmaxConfig.hessian_stride, the calibrator's)."""
     omega = np.array([1.0, 0.7, -0.5])
     sim, ev = _window(cam, omega, seed=9)
-    solver = ContrastMaximizer(cam)
+    solver = ContrastMaximizer(cam, CmaxConfig(hessian_stride=hessian_stride, hessian_min_events=10_000))
     res = solver.solve(ev, T_K)
+    assert res.converged, res.message
+    assert _rel_err(res.omega, omega) < 0.02
     obj = solver.objective(ev, T_K, dtype=np.float64)
     h = solver.config.hessian_step_px * solver._unit(obj)
     w = res.omega
