@@ -168,6 +168,31 @@ def run_latency(rig: Rig, ev: EventArray, scans, seconds: float, packet_ms: floa
             "max_behind_real_time_ms": round(late * 1e3, 1), "rejected": st["rejected"]}
 
 
+def _start_online_replay(session) -> Rig:
+    """Replay the cached simulator recording to rig "online" at 0.25x in a thread; returns once its
+    online estimator integrates (the static stage and warm-up behind it)."""
+    import threading
+
+    from evlcal.clients.replay import replay
+    from evlcal.clients.simulate.cache import cached_simulation
+
+    sim = cached_simulation(str(ROOT / ".pytest_cache" / "d" / "evlcal-sim"), scene="office", seed=0, static_s=1.0,
+                            motion_s=6.0, lidar="avia")
+    rig = Rig(session, "online")
+    rig.wait_for_service(20)
+    def stream():
+        try:
+            replay(sim.recording, rig, rate=0.25, progress=False)
+        except Exception:  # the session closes under it at the end of the benchmark
+            pass
+
+    threading.Thread(target=stream, daemon=True).start()
+    deadline = time.monotonic() + 60
+    while (rig.status()["online"] or {}).get("stage") != "integrating" and time.monotonic() < deadline:
+        time.sleep(0.2)
+    return rig
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="data seconds per run (12 M events/s)")
@@ -178,6 +203,10 @@ def main() -> int:
                     help="keep a pure-Python (GIL-holding) calibration job running in the service meanwhile")
     ap.add_argument("--job-process", action="store_true",
                     help="the service runs calibration jobs in a child process (evlcal serve --job-process)")
+    ap.add_argument("--online", action="store_true",
+                    help="meanwhile the simulator's office recording (1 s static + 6 s motion) is replayed to another "
+                         "rig at 0.25x real time, its online estimator integrating windows (and rebuilding its graph) "
+                         "in the service during the runs")
     ap.add_argument("--append", action="store_true", help="append the results to benchmarks/RESULTS.md")
     args = ap.parse_args()
     load = os.getloadavg()[0]
@@ -208,10 +237,14 @@ def main() -> int:
                 raise SystemExit(f"service did not start: {(tmp / 'serve.stderr').read_text()}")
             time.sleep(0.05)
         session = zenoh.open(loopback_config(connect=[endpoint]))
+        online_note = ""
         if args.busy:
             busy = Rig(session, "busy")
             busy.wait_for_service(20)
             busy.start_calibration(max_iterations=600)
+        online = None
+        if args.online:
+            online = _start_online_replay(session)
         for k, pm in enumerate(float(x) for x in args.packet_ms.split(",")):
             rig = Rig(session, f"bench{k}", packet_events=1 << 20)
             rig.wait_for_service(20)
@@ -230,6 +263,11 @@ def main() -> int:
             rig.reset()
             rig.close()
             print(json.dumps(latency), flush=True)
+        if online is not None:
+            on = online.status()["online"]
+            online_note = (f"; meanwhile the online rig was at {on['windows_integrated']} windows integrated, "
+                           f"{on['published']} estimates published, stage {on['stage']}")
+            print(json.dumps({"online": on}), flush=True)
     finally:
         if session is not None:
             session.close()
@@ -248,6 +286,7 @@ def main() -> int:
                  f"other engineers' jobs share the 2 cores (1-min load average at the start: {load:.1f})"
                  + "; online refinement on (each bench rig's estimator looks for a static stage in the random data)"
                  + ("; meanwhile the service runs a pure-Python (GIL-holding) calibration job" if args.busy else "")
+                 + (online_note if args.online else "")
                  + (" in a child process (--job-process)" if args.job_process else "")
                  + ".\n",
                  "| packet (ms of data) | packets | events/s accepted | points/s | x real time | rejected/dropped |",
