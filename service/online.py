@@ -656,108 +656,102 @@ class OnlineEstimator:
         self.X = self.graph.estimate()
         return True
 
-    def _fit_cost(self, states: list, X: np.ndarray, n_ref: int | None = None) -> tuple[float, int]:
-        """``(cost, matches)`` of ``X`` on ``states`` at the narrowest gate g: the mean of |d| (px)
-        over ``n_ref`` (default: the matches) candidate points, each point not matched costing
-        g (a truncated point-to-edge cost: an estimate that fits fewer points pays for them)."""
+    def _fit_costs(self, states: list, Xs: list) -> np.ndarray:
+        """Truncated point-to-edge cost (px) of each extrinsic of ``Xs`` on ``states`` at the
+        narrowest gate g: the sum of |d| over its matches, plus g for each match it has fewer
+        than the best-matched of ``Xs``, over that largest count (an estimate that fits fewer
+        points pays for them; over the matches alone, losing points would look like a better
+        fit)."""
         g = float(self.p.gates_px[-1])
-        a = associate_windows(states, self.edges, self.occ, self.cam.K, self.cam, X, g, self.p.association_m,
-                              use_holdout=False)
-        res = [np.abs(v.residual) for v in a.values() if len(v)]
-        n = int(sum(len(r) for r in res))
-        n_ref = max(n, int(n_ref or 0), 1)
-        total = float(sum(r.sum() for r in res)) + g * (n_ref - n)
-        return total / n_ref, n
+        sums, counts = [], []
+        for X in Xs:
+            a = associate_windows(states, self.edges, self.occ, self.cam.K, self.cam, X, g, self.p.association_m,
+                                  use_holdout=False)
+            sums.append(float(sum(np.abs(v.residual).sum() for v in a.values())))
+            counts.append(int(sum(len(v) for v in a.values())))
+        n_ref = max(max(counts), 1)
+        return (np.array(sums) + g * (n_ref - np.array(counts))) / n_ref
+
+    def _solve_fresh(self, inside: list, X: np.ndarray, gates: tuple | None = None) -> bool:
+        """A new graph over ``inside`` from ``X``, solved as the warm-up batch (``gates`` or
+        ``gates_px``); False when nothing could be added (the old graph is then gone too: the
+        caller keeps a reference)."""
+        self.X = np.asarray(X, np.float64).copy()
+        self._start_graph()
+        self.integrated = 0
+        try:
+            return self._integrate_warmup(inside, gates)
+        except (EvlcalError, ValueError):
+            return False
 
     def _rebuild(self, inside: list) -> None:
         """A fresh graph over every integrated window, started at the current estimate and solved
         as the warm-up batch (the batch calibrator's outer loop: ``gates_px``, then rounds at the
-        narrowest gate until X stops moving); kept when it fits the windows at least as well
-        (:meth:`_fit_cost`), else the old graph goes on.  Its step's document is held back as
-        the warm-up's (1-2 s of work for 20 windows).  Measured: an iSAM2 graph grown window by
-        window sat 4-5 cm off in the x-rotation / y-translation valley from 10 to 25 windows
-        (1 replay in 4 on a loaded machine) while a batch solve on the same 25 windows from that
-        valley point went to 0.7 cm: iSAM2's few relinearisations per new window, with
-        associations made at old estimates, do not get out of it."""
-        old = (self.graph, self.X.copy(), self.integrated, self._gate_step)
+        narrowest gate until X stops moving), then probed across the valleys of the cost
+        (:meth:`_probe_valley`; a better probe solved again, at the narrowest gate only: from
+        a probe 2.5-5 cm across the valley, a 12 px first gate pulled the estimate back to
+        2.8-2.9 cm, 3 px alone went to 1.3).  Whatever fits the windows best
+        (:meth:`_fit_costs`) is kept, the old graph included.  Its step's document is held
+        back as the warm-up's (0.6-1.6 s of work for 10-20 windows at load 2).  Measured: iSAM2
+        graphs grown window by window sat 3.8-5.3 cm off in the x-rotation / y-translation
+        valley from 10 to 25 windows in 2 of 14 replays at 0.12x under load, called ok."""
+        old_graph, old_X, n_int, gate_step = self.graph, self.X.copy(), self.integrated, self._gate_step
         self._rebuilt = True
         t0 = time.monotonic()
-        self._start_graph()
-        self.integrated = 0
-        try:
-            added = self._integrate_warmup(inside)
-        except (EvlcalError, ValueError):
-            added = False
-        kept = False
-        c_old = c_new = None
-        if added:
-            c_new, n_new = self._fit_cost(inside, self.X)
-            c_old, n_old = self._fit_cost(inside, old[1], n_new)
-            if n_old > n_new:
-                c_new = self._fit_cost(inside, self.X, n_old)[0]
-            kept = c_new <= c_old
-        if not kept:
-            self.graph, self.X = old[0], old[1]
-        best = c_new if kept else c_old
-        probe = self._probe_valley(inside, best) if best is not None and self.p.valley_probe_m else None
-        if probe is not None:
-            graph_b, X_b = self.graph, self.X.copy()
-            self.X = probe[0]
-            self._start_graph()
-            self.integrated = 0
-            try:
-                ok_p = self._integrate_warmup(inside)
-            except (EvlcalError, ValueError):
-                ok_p = False
-            c_p = self._fit_cost(inside, self.X)[0] if ok_p else np.inf
-            if c_p < best:
-                kept, best = True, c_p
-            else:
-                self.graph, self.X = graph_b, X_b
-        moved = rotation_angle_deg(old[1][:3, :3].T @ self.X[:3, :3]), float(np.linalg.norm(self.X[:3, 3] - old[1][:3, 3]))
+        cands = [(old_graph, old_X, "old")]
+        if self._solve_fresh(inside, old_X):
+            cands.append((self.graph, self.X.copy(), "rebuilt"))
+        costs = self._fit_costs(inside, [c[1] for c in cands])
+        i = int(np.argmin(costs))
+        probe = None
+        if self.p.valley_probe_m:
+            probe = self._probe_valley(inside, cands[i][1])
+            if probe is not None and self._solve_fresh(inside, probe[0], tuple(self.p.gates_px[-1:])):
+                cands.append((self.graph, self.X.copy(), "probe"))
+                costs = self._fit_costs(inside, [c[1] for c in cands])
+                i = int(np.argmin(costs))
+        self.graph, self.X = cands[i][0], cands[i][1]
+        self.integrated, self._gate_step = n_int, gate_step
+        D = np.linalg.inv(old_X) @ self.X
         self.diag.setdefault("rebuilds", []).append({
-            "windows": len(inside), "kept": bool(kept), "moved_deg": moved[0], "moved_m": moved[1],
-            "cost_px": [c_old, c_new], "probe": None if probe is None else probe[1:], "best_px": best,
-            "s": time.monotonic() - t0})
-        self.integrated, self._gate_step = old[2], old[3]
+            "windows": len(inside), "kept": cands[i][2], "moved_deg": rotation_angle_deg(D[:3, :3]),
+            "moved_m": float(np.linalg.norm(D[:3, 3])), "cost_px": {c[2]: float(v) for c, v in zip(cands, costs)},
+            "probe": None if probe is None else list(probe[1:]), "s": time.monotonic() - t0})
         for w in inside:
             self._assoc_step[w.k] = self.steps
 
-    def _probe_valley(self, inside: list, cost: float) -> tuple | None:
-        """A start across the valleys of the cost, or None.  A rotation ``a`` about camera x moves
-        the image of a point at depth Z as a translation ``a Z`` along camera y does, so the two
-        trade along ``[1/d, 0, 0, 0, 1, 0]`` (tangent [rad, m]; d the edge cloud's median range)
-        and rotation about y with translation along x along ``[0, -1/d, 0, 1, 0, 0]``; only the
-        spread of depths tells them apart.  The current estimate is moved along each by each of
-        ``valley_probe_m`` (both signs) and scored by :meth:`_fit_cost`; the best probe when it
-        fits better than ``cost`` by ``valley_probe_gain_px``, as ``(X, direction, step_m,
-        cost_px)``.  Measured: on the 22 windows of a replay whose graph sat 5.3 cm off along
-        the first (0.51 deg about x with 5.0 cm along y: d = 5.7 m), a minimum of the
-        re-associating iteration from there whatever the gates, the truth scored 0.53 px
-        against 0.71; the graph's weakest direction was another (rotation about z)."""
+    def _probe_valley(self, inside: list, X: np.ndarray) -> tuple | None:
+        """A start across the valleys of the cost from ``X``, or None.  A
+        rotation ``a`` about camera x moves the image of a point at depth Z as a translation
+        ``a Z`` along camera y does, so the two trade along ``[1/d, 0, 0, 0, 1, 0]`` (tangent
+        [rad, m]; d the edge cloud's median range) and rotation about y with translation along
+        x along ``[0, -1/d, 0, 1, 0, 0]``; only the spread of depths tells them apart.  ``X`` is
+        moved along each by each of ``valley_probe_m`` (both signs) and scored by
+        :meth:`_fit_costs`; the best probe when it fits better than ``cost`` by
+        ``valley_probe_gain_px``, as ``(X, direction, step_m, cost_px)``.  Measured: on the 22
+        windows of a replay whose graph sat 5.3 cm off along the first (0.51 deg about x with
+        5.0 cm along y: d = 5.7 m), a minimum of the re-associating iteration from there
+        whatever the gates, the truth scored 0.53 px against 0.71; the graph's weakest
+        direction was another (rotation about z)."""
         import gtsam
 
         d = max(float(np.median(np.linalg.norm(self.edges.positions, axis=1))), 0.5)
         dirs = {"y": np.array([1.0 / d, 0, 0, 0, 1.0, 0]), "x": np.array([0, -1.0 / d, 0, 1.0, 0, 0])}
-        n_ref = self._fit_cost(inside, self.X)[1]
-        best = None
-        for name, v in dirs.items():
-            for step in self.p.valley_probe_m:
-                for sign in (-1.0, 1.0):
-                    Xp = self.X @ gtsam.Pose3.Expmap(sign * float(step) * v).matrix()
-                    c = self._fit_cost(inside, Xp, n_ref)[0]
-                    if best is None or c < best[3]:
-                        best = (Xp, name, sign * float(step), c)
-        if best is None or best[3] > cost - float(self.p.valley_probe_gain_px):
+        probes = [(name, sign * float(step)) for name in dirs for step in self.p.valley_probe_m for sign in (-1.0, 1.0)]
+        Xs = [X @ gtsam.Pose3.Expmap(a * dirs[name]).matrix() for name, a in probes]
+        costs = self._fit_costs(inside, [X] + Xs)  # X rescored with the probes: a common count
+        j = int(np.argmin(costs[1:]))
+        self.diag["last_probe_px"] = [round(float(c), 4) for c in costs]
+        if costs[1 + j] > costs[0] - float(self.p.valley_probe_gain_px):
             return None
-        return best
+        return Xs[j], probes[j][0], probes[j][1], float(costs[1 + j])
 
-    def _integrate_warmup(self, states: list) -> bool:
+    def _integrate_warmup(self, states: list, gates: tuple | None = None) -> bool:
         """The warm-up windows at once: added with associations at the widest gate, then
-        re-associated at each narrower gate of ``gates_px`` in turn and ``warmup_final_rounds``
-        more times at the narrowest (the batch calibrator's outer loop on a few windows),
-        ``warmup_updates`` relinearisations per gate."""
-        gates = [float(g) for g in self.p.gates_px]
+        re-associated at each narrower gate of ``gates`` (default ``gates_px``) in turn and
+        ``warmup_final_rounds`` more times at the narrowest (the batch calibrator's outer loop
+        on a few windows), ``warmup_updates`` relinearisations per gate."""
+        gates = [float(g) for g in (self.p.gates_px if gates is None else gates)]
         extra = self.graph.extra_updates
         added = [s for s in states if self._add(s, gates[0])]
         if not added:

@@ -297,11 +297,9 @@ def test_the_valley_probe_steps_back_towards_the_truth(sim_office_long):
         return float((X_true[:3, :3].T @ (X[:3, 3] - X_true[:3, 3]))[1])
 
     assert abs(err_y(X_v) - 0.05) < 1e-3 and 0.4 < _err(X_v, X_true)[0] < 1.2
-    c_true, n_true = est._fit_cost(inside, X_true)
-    c_v = est._fit_cost(inside, X_v, n_true)[0]
+    c_true, c_v = est._fit_costs(inside, [X_true, X_v])
     assert c_true < c_v - 0.05, (c_true, c_v)
-    est.X = X_v.copy()
-    probe = est._probe_valley(inside, est._fit_cost(inside, X_v)[0])
+    probe = est._probe_valley(inside, X_v)
     assert probe is not None and probe[1] == "y" and probe[2] < 0, probe and probe[1:]
     assert abs(err_y(probe[0])) < 0.03, err_y(probe[0])
     # a graph holding the associations made at the valley point (3 px, not redone; with these
@@ -314,7 +312,7 @@ def test_the_valley_probe_steps_back_towards_the_truth(sim_office_long):
     est.p.gates_px, est.p.warmup_final_rounds = OnlineEstimator().p.gates_px, OnlineEstimator().p.warmup_final_rounds
     est._rebuild(inside)
     rb = est.diag["rebuilds"][-1]
-    assert rb["best_px"] <= rb["cost_px"][0] and rb["windows"] == len(inside), rb
+    assert rb["cost_px"][rb["kept"]] == min(rb["cost_px"].values()) and rb["windows"] == len(inside), rb
     assert _err(est.X, X_true)[1] < 0.02, (_err(est.X, X_true), rb)
     assert est.integrated == len(inside) == len(est.graph.windows)
 
