@@ -19,7 +19,7 @@ import zenoh
 from evlcal.service.node import Engine, ServiceNode
 from evlcal.service.recording import Recording
 
-from .replay import replay
+from .replay import replay, wait_accepted
 from .sdk import Result, Rig
 from .zenoh_config import loopback_config, open_session
 
@@ -64,24 +64,6 @@ def loopback_service(*, engine: Engine | None = None, store=":memory:", namespac
         srv.close()
 
 
-def _wait_accepted(rig: Rig, stats: dict, timeout: float) -> None:
-    """Until the service holds everything replay sent, or rejected something, or ``timeout``."""
-    import time
-
-    from evlcal.service.errors import ServiceError
-
-    deadline = time.monotonic() + timeout
-    while True:
-        st = rig.status()
-        acc = st["buffer"]["accepted"]
-        if acc["events"] >= stats["events"] and acc["scans"] >= stats["scans"]:
-            return
-        if st["rejected"] or time.monotonic() > deadline:
-            raise ServiceError(f"rig {rig.rig_id!r}: the service accepted {acc['events']} of {stats['events']} events "
-                               f"and {acc['scans']} of {stats['scans']} scans (rejected: {st['rejected']})")
-        time.sleep(0.01)
-
-
 def calibrate_via_service(recording: Recording, params: dict | None = None, *, rig_id: str = "demo",
                           engine: Engine | None = None, progress: bool = True,
                           timeout: float | None = None) -> tuple[Result, dict]:
@@ -92,7 +74,7 @@ def calibrate_via_service(recording: Recording, params: dict | None = None, *, r
         try:
             rig.wait_for_service()
             stats = replay(recording, rig, rate=None, progress=progress)
-            _wait_accepted(rig, stats, timeout=60)
+            wait_accepted(rig, stats, timeout=60)
             res = rig.calibrate(timeout=timeout, progress=progress, **(params or {}))
         finally:
             rig.close()

@@ -20,7 +20,24 @@ from evlcal.service.recording import Recording
 
 from .sdk import Rig
 
-__all__ = ["replay", "parse_rate"]
+__all__ = ["replay", "parse_rate", "wait_accepted"]
+
+
+def wait_accepted(rig: Rig, stats: dict, timeout: float = 60.0) -> None:
+    """Until the service reports that it holds everything :func:`replay` sent (``stats``), or
+    raise :class:`ServiceError` when it rejected something or ``timeout`` (s) passed.  Call it
+    before closing the session: a put() returns before zenoh has transmitted the message, and
+    what is still queued when the session closes is lost."""
+    deadline = time.monotonic() + timeout
+    while True:
+        st = rig.status()
+        acc = st["buffer"]["accepted"]
+        if acc["events"] >= stats["events"] and acc["scans"] >= stats["scans"]:
+            return
+        if st["rejected"] or time.monotonic() > deadline:
+            raise ServiceError(f"rig {rig.rig_id!r}: the service accepted {acc['events']} of {stats['events']} events "
+                               f"and {acc['scans']} of {stats['scans']} scans (rejected: {st['rejected']})")
+        time.sleep(0.01)
 
 
 def parse_rate(text: str | float | None) -> float | None:

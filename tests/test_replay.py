@@ -151,7 +151,7 @@ def test_service_and_clients_in_separate_processes_through_a_router(tmp_path):
                             capture_output=True, text=True, timeout=60, env=_env())
         assert rp.returncode == 0, rp.stderr
         sent = json.loads(rp.stdout.strip().splitlines()[-1])
-        assert sent["events"] == rec.event_count and sent["scans"] == rec.scan_count
+        assert sent["events"] == rec.event_count and sent["scans"] == rec.scan_count and sent["accepted"] is True
         wait_until(lambda: rig.status()["buffer"]["accepted"]["events"] >= rec.event_count, 20)
         res = rig.calibrate(progress=False, timeout=30)
         from evlcal.service.io import open_recording
