@@ -619,10 +619,10 @@ class OnlineEstimator:
         doubtful = (len(self._predictive) >= 3 and float(np.median(self._predictive)) > self.p.doubt_predictive_ppre_px
                     and self.integrated >= self._last_sweep + len(self.p.sweep_gates_px) + 3)
         if not self._sweep and self.p.sweep_first and (self.integrated >= self._next_sweep or doubtful):
-            # the batch outer loop's gates again over every window, one round per step: with only
-            # the recent windows re-associated at 3 px the estimate can sit in the x-rotation /
-            # y-translation valley (measured 5 cm off after 12 windows; one 6 px round over all
-            # of them pulled it to 1.6 cm, three 3 px rounds to 0.5 cm)
+            # every window again: with only the recent windows re-associated at 3 px the estimate
+            # can sit in the x-rotation / y-translation valley (measured 5 cm off after 12
+            # windows); a rebuild (or, with rebuild False, the sweep: the batch outer loop's
+            # gates over every window, one round per step) gets it out
             self._last_sweep = self.integrated
             self.diag["sweeps"] = self.diag.get("sweeps", 0) + 1
             self._next_sweep = max(self._next_sweep + 1, int(np.ceil(self.integrated * float(self.p.sweep_factor))))
@@ -726,9 +726,10 @@ class OnlineEstimator:
         ``a Z`` along camera y does, so the two trade along ``[1/d, 0, 0, 0, 1, 0]`` (tangent
         [rad, m]; d the edge cloud's median range) and rotation about y with translation along
         x along ``[0, -1/d, 0, 1, 0, 0]``; only the spread of depths tells them apart.  ``X`` is
-        moved along each by each of ``valley_probe_m`` (both signs) and scored by
-        :meth:`_fit_costs`; the best probe when it fits better than ``cost`` by
-        ``valley_probe_gain_px``, as ``(X, direction, step_m, cost_px)``.  Measured: on the 22
+        moved along each by each of ``valley_probe_m`` (both signs) and scored with it by
+        :meth:`_fit_costs` (the scores in ``diag["last_probe_px"]``, X's first); the best probe
+        when it fits better than X by ``valley_probe_gain_px``, as ``(X, direction, step_m,
+        cost_px)``.  Measured: on the 22
         windows of a replay whose graph sat 5.3 cm off along the first (0.51 deg about x with
         5.0 cm along y: d = 5.7 m), a minimum of the re-associating iteration from there
         whatever the gates, the truth scored 0.53 px against 0.71; the graph's weakest
