@@ -174,6 +174,63 @@ def test_service_and_clients_in_separate_processes_through_a_router(tmp_path):
         procs.close()
 
 
+@pytest.mark.e2e
+def test_simulator_recording_through_a_router_process_served_equals_offline(tmp_path, sim_office):
+    """The simulator recording streamed by an ``evlcal replay`` process through a router process
+    to an ``evlcal serve`` process (default engine, online refinement on): the online estimates
+    reach a client of the router and move from the nominal towards the truth, and ``evlcal
+    calibrate --remote`` (a third process) gets the result ``evlcal calibrate`` computes offline
+    on the same file."""
+    from evlcal.service.calibrator import nominal_extrinsic
+
+    rec, X_true = sim_office.recording, np.asarray(sim_office.truth.T_lidar_camera)
+    write_native(tmp_path / "sim.h5", rec)
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    svc_cfg = _config(tmp_path / "service.json5", "client", endpoint)
+    cli_cfg = _config(tmp_path / "client.json5", "client", endpoint)
+    procs = Procs(tmp_path)
+    session = None
+    try:
+        procs.start("router", EVLCAL + ["router", "--listen", endpoint, "--config",
+                                        str(_router_config(tmp_path, endpoint))], ready="ready")
+        procs.start("serve", EVLCAL + ["serve", "--config", str(svc_cfg), "--store", str(tmp_path / "svc.sqlite")],
+                    ready="ready")
+        session = zenoh.open(loopback_config(mode="client", connect=[endpoint]))
+        rig = Rig(session, "sim", timeout=5.0)
+        rig.wait_for_service(20)
+        watch = rig.watch(timeout=5.0)
+        rp = subprocess.run(EVLCAL + ["replay", str(tmp_path / "sim.h5"), "--rig", "sim", "--rate", "0.5", "--quiet",
+                                      "--config", str(cli_cfg)], capture_output=True, text=True, timeout=120, env=_env())
+        assert rp.returncode == 0, rp.stderr
+        assert json.loads(rp.stdout.strip().splitlines()[-1])["accepted"] is True
+        watch.count = rig.wait_online_idle(timeout=80.0)["published"]
+        docs = list(watch)
+        assert len(docs) >= 2 and all(d["rig"] == "sim" and d["schema"] == "evlcal.estimate/1" for d in docs)
+
+        def err(T):
+            D = np.linalg.inv(X_true) @ np.asarray(T, np.float64)
+            return np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))), np.linalg.norm(D[:3, 3])
+
+        (r0, t0), (r1, t1) = err(nominal_extrinsic()), err(docs[-1]["T_lidar_camera"])
+        assert r1 < 1.0 < r0 and t1 < t0, ((r0, t0), (r1, t1))
+        served = subprocess.run(EVLCAL + ["calibrate", "--remote", "sim", "--out", str(tmp_path / "served.json"),
+                                          "--quiet", "--timeout", "300", "--config", str(cli_cfg)],
+                                capture_output=True, text=True, timeout=400, env=_env())
+        offline = subprocess.run(EVLCAL + ["calibrate", str(tmp_path / "sim.h5"), "--out", str(tmp_path / "off.json"),
+                                           "--quiet"], capture_output=True, text=True, timeout=400, env=_env())
+        assert served.returncode == offline.returncode, (served.stderr, offline.stderr)
+        a = json.loads((tmp_path / "served.json").read_text())
+        b = json.loads((tmp_path / "off.json").read_text())
+        assert a["status"] == b["status"] and a["windows_used"] == b["windows_used"]
+        np.testing.assert_allclose(a["T_lidar_camera"], b["T_lidar_camera"], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a["covariance"], b["covariance"], rtol=1e-6, atol=1e-15)
+    finally:
+        if session is not None:
+            session.close()
+        procs.close()
+
+
 def test_calibrate_via_an_in_process_service_equals_the_offline_engine():
     from evlcal.clients.remote import calibrate_via_service
     from zenoh_helpers import digest_engine
