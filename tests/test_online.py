@@ -233,7 +233,7 @@ def test_replay_publishes_converging_estimates(sim_office_long):
     trail = [(d["windows_integrated"], *np.round(_err(d["T_lidar_camera"], X_true), 4), d["status"], round(e, 1))
              for d, e in zip(docs, nees)]
     # converged from the nominal (2.56 deg / 5.1 cm off), out of the x-rotation / y-translation
-    # valley that held 2 of 14 replays under load at 3.8-4.7 cm before the rebuilds; an estimate
+    # valley that held 2 of 14 replays under load at 3.8-4.3 cm before the rebuilds; an estimate
     # called ok is covered by its covariance (chi-square 6 DoF, 99.9 %), one that is not says why
     assert r1 < 0.7 < r0 and t1 < 0.03 < t0, (r1, r0, t1, trail)
     assert all(e <= 22.5 for d, e in zip(docs, nees) if d["status"] == "ok"), trail
