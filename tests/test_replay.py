@@ -112,18 +112,27 @@ def test_parse_rate():
             parse_rate(bad)
 
 
+def _client_configs(tmp: Path) -> tuple[str, Path, Path]:
+    """A free loopback endpoint for the test router, and the service's and the clients' zenoh
+    configuration files (client mode, connecting to it)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    return (endpoint, _config(tmp / "service.json5", "client", endpoint),
+            _config(tmp / "client.json5", "client", endpoint))
+
+
+def _start_router(procs: "Procs", tmp: Path, endpoint: str):
+    return procs.start("router", EVLCAL + ["router", "--listen", endpoint, "--config",
+                                           str(_router_config(tmp, endpoint))], ready="ready")
+
+
 def test_service_and_clients_in_separate_processes_through_a_router(tmp_path):
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
     rec = make_recording(seed=21, seconds=1.0, rate=300_000)
     write_native(tmp_path / "rec.h5", rec)
-    svc_cfg = _config(tmp_path / "service.json5", "client", endpoint)
-    cli_cfg = _config(tmp_path / "client.json5", "client", endpoint)
+    endpoint, svc_cfg, cli_cfg = _client_configs(tmp_path)
     procs = Procs(tmp_path)
     session = None
     try:
-        procs.start("router", EVLCAL + ["router", "--listen", endpoint, "--config",
-                                        str(_router_config(tmp_path, endpoint))], ready="ready")
+        _start_router(procs, tmp_path, endpoint)
         service = procs.start("serve", EVLCAL + ["serve", "--config", str(svc_cfg), "--store",
                                                  str(tmp_path / "svc.sqlite"), "--engine",
                                                  "zenoh_helpers:digest_engine"], ready="ready")
@@ -185,15 +194,11 @@ def test_simulator_recording_through_a_router_process_served_equals_offline(tmp_
 
     rec, X_true = sim_office.recording, np.asarray(sim_office.truth.T_lidar_camera)
     write_native(tmp_path / "sim.h5", rec)
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    svc_cfg = _config(tmp_path / "service.json5", "client", endpoint)
-    cli_cfg = _config(tmp_path / "client.json5", "client", endpoint)
+    endpoint, svc_cfg, cli_cfg = _client_configs(tmp_path)
     procs = Procs(tmp_path)
     session = None
     try:
-        procs.start("router", EVLCAL + ["router", "--listen", endpoint, "--config",
-                                        str(_router_config(tmp_path, endpoint))], ready="ready")
+        _start_router(procs, tmp_path, endpoint)
         procs.start("serve", EVLCAL + ["serve", "--config", str(svc_cfg), "--store", str(tmp_path / "svc.sqlite")],
                     ready="ready")
         session = zenoh.open(loopback_config(mode="client", connect=[endpoint]))
