@@ -184,6 +184,11 @@ class CalibrateParams:
     # a re-deskew after an earlier one starts each window's GICP from its last GICP pose, not from the
     # graph's pose (fewer iterations; see _localise)
     refine_from_gicp: bool = True
+    # a re-deskew after a refined one, X having moved at most this since the last, carries each GICP
+    # pose to the new deskew to first order (registration.shift_for_deskew, ~5 ms per window) instead
+    # of a new GICP (~75 ms per window; see RESULTS, fifth speed pass); 0 = always GICP
+    redeskew_linear_deg: float = 1.0
+    redeskew_linear_m: float = 0.05
     seed: int = 0
     workers: int = 2  # processes (this one + helpers, service/parallel.py) for CMax and deskew/GICP (same result as 1)
 
@@ -276,7 +281,7 @@ _CHAINS = 2  # the first pass chains the windows in two independent runs (one pe
 
 
 def _localise(rec, smap, states, track, X, half_ns, t_static_end, redo_all=True, passes="all",
-              passes_initial="refine", scan_voxel_m=None, workers=None, from_gicp=False):
+              passes_initial="refine", scan_voxel_m=None, workers=None, from_gicp=False, shift_from=None):
     """Deskew + GICP of every window (:func:`registration.localise_windows`): with
     ``redo_all`` chained, in two runs (each started from the rotation track) that a helper
     process can share; ``redo_all=False`` starts the windows that are already localised from
@@ -287,10 +292,21 @@ def _localise(rec, smap, states, track, X, half_ns, t_static_end, redo_all=True,
     which the other factors pulled away: office 3 s + 4 s, 2.1 instead of 5.3 GICP iterations per
     window, the poses within 0.002 deg / 0.13 mm (median) of those from the graph's pose).
     ``workers``: processes (this one and helpers; None: up to 2, the cores of the target
-    machine); the poses do not depend on it."""
+    machine); the poses do not depend on it.  ``shift_from``: the extrinsic the windows' current
+    GICP poses were deskewed with; each pose is then carried to the deskew with ``X`` to first
+    order (:func:`registration.shift_for_deskew`, here, ~5 ms per window) instead of being
+    registered again."""
     import os
 
-    from .registration import localise_windows
+    from .registration import localise_windows, shift_for_deskew
+
+    if shift_from is not None:
+        idx = [i for i, s in enumerate(states) if s.pose is not None and s.pose.ok]
+        shifted = shift_for_deskew(rec, smap, [states[i].pose for i in idx], half_ns, track, shift_from, X)
+        for i, pose in zip(idx, shifted):
+            states[i].pose = pose
+            states[i].L = pose.T_lidar0_lidark.copy()
+        return
 
     if workers is None:
         workers = min(2, os.cpu_count() or 1)
@@ -511,10 +527,13 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
                 # from the current poses: the narrow gate alone, unless the extrinsic rotation
                 # moved so far that the deskew changed more than it is sure to cover (at 3 rad/s
                 # a 5 deg change moves points 50 ms from t_k by ~1.3 cm per metre of range); once
-                # the poses are refined ones, from those (cfg.refine_from_gicp)
+                # the poses are refined ones, from those (cfg.refine_from_gicp); and when X moved
+                # little since, to first order (no GICP: cfg.redeskew_linear_deg / _m)
+                linear = not rough_left and dd <= cfg.redeskew_linear_deg and dm <= cfg.redeskew_linear_m
                 _localise(recording, smap, states, track, X, half_ns, t_ref, redo_all=False,
                           passes_initial="refine" if dd <= 5.0 else "all", workers=max(1, int(cfg.workers)),
-                          from_gicp=bool(cfg.refine_from_gicp) and not rough_left and dd <= 5.0)
+                          from_gicp=bool(cfg.refine_from_gicp) and not rough_left and dd <= 5.0,
+                          shift_from=X_deskew if linear else None)
                 rough_left = False
                 if timings is not None:
                     timings["relocalisation_s"] = timings.get("relocalisation_s", 0.0) + time.perf_counter() - t_l

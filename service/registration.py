@@ -90,6 +90,7 @@ __all__ = [
     "register_scan",
     "localise_window",
     "localise_windows",
+    "shift_for_deskew",
     "map_points",
     "share_map",
     "scan_covariance",
@@ -837,6 +838,69 @@ def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_windo
     for c, r in zip(pending, res):
         out_runs[c] = r
     return [pose for run in out_runs for pose in run]
+
+
+def shift_for_deskew(recording: Recording, map_: StaticMap, poses: list, half_window_ns: int, track: RotationTrack,
+                     X_old: np.ndarray, X_new: np.ndarray, max_points: int = 4000) -> list:
+    """Each registered pose carried, to first order, from a deskew with the extrinsic ``X_old``
+    to one with ``X_new`` (4x4 ``T_lidar_camera``), without registering again.
+
+    The deskew depends on the extrinsic only through the rotation of the camera's angular
+    velocity into the LiDAR and the lever arm (:func:`deskew`): a small change of it moves a
+    window's deskewed points by ``delta p_i`` (well under a millimetre for 0.2 deg / 2 cm at
+    ~1 rad/s).  At the pose's optimum the point-to-plane residuals ``r_i = n_i . (T p_i - q_i)``
+    (correspondences ``q_i``, ``n_i`` the nearest map points within the last gate) then change by
+    ``n_i . R delta p_i``, and the least-squares pose moves by ``d = -(J^T J)^-1 J^T (r_new -
+    r_old)`` (right perturbation, [rot, trans]): ``T_new = T Exp(d)``.  Computed on at most
+    ``max_points`` of the window's points (evenly spaced; the displacement field is smooth).
+    The information is kept (the deskew term depends on the extrinsic only through the same
+    small change).  Poses that are not ok are returned unchanged; ``poses[i]`` is the window
+    around ``poses[i].t_k`` (``half_window_ns``, widened as :func:`window_points` does).
+
+    Measured against a full re-deskew and GICP from the last pose (office 3 s + 4 s, 60
+    windows): see benchmarks/RESULTS.md, "evlcal calibrate speed, issue 7, fifth pass"."""
+    import gtsam
+    from dataclasses import replace as _replace
+
+    X_old = np.asarray(X_old, np.float64)
+    X_new = np.asarray(X_new, np.float64)
+    cfg = map_.config
+    gate = _final_gate(cfg)
+    map_xyz, map_n = _map_arrays(map_)
+    times = [int(p.t_k) for p in poses]
+    if times and track.times_ns.size > 1:  # the same grid as localise_windows grows
+        reach = int(max(half_window_ns, cfg.max_half_window_ns))
+        track._ensure_grid(min(times) - reach, max(times) + reach)
+    out = []
+    for pose in poses:
+        if not pose.ok:
+            out.append(pose)
+            continue
+        pts, _h = window_points(recording, int(pose.t_k), half_window_ns, cfg)
+        n = len(pts)
+        if n < 50:
+            out.append(pose)
+            continue
+        if n > max_points:
+            pts = pts[np.linspace(0, n - 1, max_points).astype(np.int64)]
+        T = pose.T_lidar0_lidark
+        p_old = deskew(pts, int(pose.t_k), track, X_old)
+        p_new = deskew(pts, int(pose.t_k), track, X_new)
+        idx, d = _nearest(map_, p_old @ T[:3, :3].T + T[:3, 3])
+        inl = d < gate
+        if inl.sum() < 12:
+            out.append(pose)
+            continue
+        r_old, J, _ = _plane_terms(p_old[inl], T, map_xyz, map_n, idx[inl])
+        nr = J[:, 3:]  # rows n_i^T R
+        dr = np.einsum("ij,ij->i", nr, p_new[inl] - p_old[inl])
+        B = J.T @ J
+        step = -np.linalg.solve(_sym(B) + 1e-12 * np.trace(B) * np.eye(6), J.T @ dr)
+        T_new = T @ gtsam.Pose3.Expmap(step).matrix()
+        diag = dict(pose.diagnostics)
+        diag["deskew_shift"] = step.tolist()
+        out.append(_replace(pose, T_lidar0_lidark=T_new, diagnostics=diag))
+    return out
 
 
 class _PassContext:

@@ -238,3 +238,43 @@ def test_rough_pass_then_narrow_gate_matches_the_full_registration_and_the_helpe
     assert e_one[0] <= e_full[0] + 0.01 and e_one[1] <= e_full[1] + 0.001, (e_one, e_full)
     with pytest.raises(RegistrationError, match="passes 'fast'"):
         localise_windows(rec, smap, times[:1], h, track, X, passes="fast")
+
+
+def test_first_order_redeskew_moves_the_poses_towards_a_full_re_registration(office_windows):
+    """Poses refined with the scans deskewed under an extrinsic 2 deg / 9.5 cm off the truth, then
+    carried to the true extrinsic's deskew to first order (shift_for_deskew, no GICP): nearer the
+    simulator's LiDAR poses than before, and nearer the poses of a full re-deskew + GICP at the
+    truth than the unshifted ones (a wrong sign or frame would move them away)."""
+    from evlcal.service.registration import localise_windows, shift_for_deskew
+
+    rec, smap, track, times, t_static_end, truth = office_windows
+    X = truth.T_lidar_camera
+    h = 50_000_000
+    dX = gtsam.Pose3(gtsam.Rot3.Expmap(np.radians(2.0) * np.array([0.6, 0.8, 0.0])),
+                     np.array([0.06, -0.05, 0.05])).matrix()
+    X_a = X @ dX
+    rough = localise_windows(rec, smap, times, h, track, X_a, t_static_end=t_static_end, passes="wide",
+                             scan_voxel_m=0.15)
+    init = [p.T_lidar0_lidark if p.ok else None for p in rough]
+    at_a = localise_windows(rec, smap, times, h, track, X_a, t_static_end=t_static_end, initial=init,
+                            passes_initial="refine")
+    full = localise_windows(rec, smap, times, h, track, X, t_static_end=t_static_end,
+                            initial=[p.T_lidar0_lidark if p.ok else None for p in at_a], passes_initial="refine")
+    shifted = shift_for_deskew(rec, smap, at_a, h, track, X_a, X)
+    assert [p.ok for p in shifted] == [p.ok for p in at_a]
+    for a, s in zip(at_a, shifted):
+        np.testing.assert_array_equal(a.information, s.information)
+
+    def mean_error(poses):  # the mean: 13 windows make the median jumpy
+        rows = [_error(p.T_lidar0_lidark, truth.T_world_lidar_at(int(p.t_k))) for p in poses if p.ok]
+        return float(np.mean([r[0] for r in rows])), float(np.mean([r[1] for r in rows]))
+
+    e_a, e_s = mean_error(at_a), mean_error(shifted)
+    assert e_s[0] < e_a[0] - 0.005 and e_s[1] < e_a[1], (e_s, e_a)  # measured 0.056 vs 0.070 deg, 3.4 vs 3.6 mm
+
+    def to_full(poses):
+        rows = [_error(p.T_lidar0_lidark, f.T_lidar0_lidark) for p, f in zip(poses, full) if p.ok and f.ok]
+        return float(np.median([r[0] for r in rows])), float(np.median([r[1] for r in rows]))
+
+    d_a, d_s = to_full(at_a), to_full(shifted)
+    assert d_s[0] < 0.7 * d_a[0] and d_s[1] < 0.9 * d_a[1], (d_s, d_a)  # measured 0.016 vs 0.031 deg, 1.0 vs 1.2 mm
