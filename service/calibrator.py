@@ -189,6 +189,16 @@ class CalibrateParams:
     # of a new GICP (~75 ms per window; see RESULTS, fifth speed pass); 0 = always GICP
     redeskew_linear_deg: float = 1.0
     redeskew_linear_m: float = 0.05
+    # the narrow-gate (refine) registration: "VGICP" against the map's 5 cm Gaussian voxels, or "GICP"
+    # against its points (registration.RegistrationConfig.refine_registration_type), on scans
+    # downsampled to refine_scan_voxel_m (the rough pass keeps GICP on 15 cm).  Office 3 s + 4 s, 60
+    # windows refined at the true extrinsic: GICP on 5 cm scans 0.034 deg / 2.7 mm off the truth (median),
+    # pose NEES 10.6, 88 ms CPU per window; VGICP on 5 cm 0.024 / 2.0, NEES 6.9, 80 ms; VGICP on 7 cm
+    # 0.026 / 2.2, NEES 7.4, 59 ms (GICP on 7 cm had moved the poses up to 0.069 deg / 6.3 mm, NEES 11.9).
+    # bench_accuracy office/lab 0-1: median 0.069 / 0.44 cm (GICP 5 cm), 0.070 / 0.48 (VGICP 5 cm),
+    # 0.072 / 0.49 (VGICP 7 cm); worst 0.090 / 0.76, 0.090 / 0.69, 0.086 / 0.71
+    registration_refine: str = "VGICP"
+    refine_scan_voxel_m: float = 0.07
     seed: int = 0
     workers: int = 2  # processes (this one + helpers, service/parallel.py) for CMax and deskew/GICP (same result as 1)
 
@@ -640,7 +650,8 @@ def calibrate(recording: Recording, params: CalibrateParams | dict | None = None
 
 
 _PREPARED_KEYS = ("static_interval_ns", "motion_interval_ns", "window_spacing_ns", "window_duration_ns",
-                  "max_windows", "cmax_max_events", "cmax_fit_events", "min_edge_linearity")
+                  "max_windows", "cmax_max_events", "cmax_fit_events", "min_edge_linearity", "registration_refine",
+                  "refine_scan_voxel_m")
 
 
 @dataclass
@@ -705,7 +716,10 @@ def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
     timings["static_stage_s"] = time.perf_counter() - t - t_job
     diag["static_stage"] = se.summary()
     diag["static_stage"].pop("params", None)
-    smap = StaticMap(se.cloud.xyz, RegistrationConfig())
+    if cfg.registration_refine not in ("GICP", "VGICP"):
+        raise CalibrationError(f"registration_refine {cfg.registration_refine!r} is not one of GICP, VGICP")
+    smap = StaticMap(se.cloud.xyz, RegistrationConfig(refine_registration_type=cfg.registration_refine,
+                                                      scan_voxel_m=float(cfg.refine_scan_voxel_m)))
     share_map(smap, cfg.workers)  # the helper builds its copy after its contrast maximisation
     occ = map_points(smap)  # z-buffer occluders: the voxel-downsampled static cloud
     prog(0.15, f"static stage: {len(se.cloud)} points, {len(edges)} edge points")

@@ -111,6 +111,12 @@ class RegistrationConfig:
     max_correspondence_m: float = 0.3
     max_iterations: int = 40
     refine_correspondence_m: tuple = (0.1,)  # then GICP again with these gates (outlier rejection)
+    # the registration of those narrow-gate passes: None = registration_type; "VGICP": small_gicp's
+    # voxelised GICP against the map's Gaussian voxels of vgicp_voxel_m (the map's points with their
+    # covariances, per voxel), the start being within the gate (small_gicp backend only; open3d keeps
+    # GICP).  The calibrator uses it: see benchmarks/RESULTS.md, "issue 7, fifth pass"
+    refine_registration_type: str | None = None
+    vgicp_voxel_m: float = 0.05
     # convergence: small_gicp's defaults (0.1 deg, 1 mm) stop far above the noise floor
     rotation_epsilon_rad: float = 2e-5
     translation_epsilon_m: float = 1e-4
@@ -397,6 +403,10 @@ class StaticMap:
                 xyz, downsampling_resolution=self.config.map_voxel_m, num_neighbors=self.config.num_neighbors,
                 num_threads=self.config.num_threads)
             self.size = self._cloud.size()
+            self._voxels = None
+            if self.config.refine_registration_type == "VGICP":
+                self._voxels = small_gicp.GaussianVoxelMap(float(self.config.vgicp_voxel_m))
+                self._voxels.insert(self._cloud)
         else:
             import open3d as o3d
 
@@ -623,7 +633,8 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
     this window (a re-deskew with a slightly changed extrinsic): the wide-gate pass is
     skipped, the same optimum when the start lies inside the last gate, half the GICP time;
     "wide" only the wide-gate pass (a rough pose, e.g. for a closed-form hand-eye start;
-    its covariance then comes from the wide gate's inliers).  ``scan_voxel_m`` overrides the
+    its covariance then comes from the wide gate's inliers).  The narrow gates register with
+    ``cfg.refine_registration_type`` when that is "VGICP" (small_gicp).  ``scan_voxel_m`` overrides the
     config's scan downsampling (coarser: faster and rougher, for such a first pass).
     The covariance is :func:`scan_covariance` of the inliers of the last gate (the same
     computation for both backends), times ``covariance_inflation``; ``information`` is its
@@ -636,8 +647,9 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
         return LidarPose(t_k, init.copy(), np.zeros((6, 6)), False, f"only {scan_xyz.shape[0]} points in the window",
                          num_points=int(scan_xyz.shape[0]))
     gates = (cfg.max_correspondence_m,) + tuple(float(g) for g in cfg.refine_correspondence_m)
+    n_wide = 1  # gates[:n_wide] are the wide one (GICP), the rest narrow (cfg.refine_registration_type)
     if passes == "refine" and len(gates) > 1:
-        gates = gates[1:]
+        gates, n_wide = gates[1:], 0
     elif passes == "wide":
         gates = gates[:1]
     elif passes not in ("all", "refine"):
@@ -652,11 +664,18 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
                                               num_neighbors=cfg.num_neighbors, num_threads=cfg.num_threads)
         T = init
         converged = True
-        for gate in gates:
-            res = small_gicp.align(map_._cloud, src, map_._tree, init_T_target_source=T,
-                                   registration_type=cfg.registration_type, max_correspondence_distance=gate,
-                                   num_threads=cfg.num_threads, max_iterations=cfg.max_iterations,
-                                   rotation_epsilon=cfg.rotation_epsilon_rad, translation_epsilon=cfg.translation_epsilon_m)
+        for i_gate, gate in enumerate(gates):
+            if i_gate >= n_wide and getattr(map_, "_voxels", None) is not None:  # a narrow gate: VGICP
+                res = small_gicp.align(map_._voxels, src, init_T_target_source=T, max_correspondence_distance=gate,
+                                       num_threads=cfg.num_threads, max_iterations=cfg.max_iterations,
+                                       rotation_epsilon=cfg.rotation_epsilon_rad,
+                                       translation_epsilon=cfg.translation_epsilon_m)
+            else:
+                res = small_gicp.align(map_._cloud, src, map_._tree, init_T_target_source=T,
+                                       registration_type=cfg.registration_type, max_correspondence_distance=gate,
+                                       num_threads=cfg.num_threads, max_iterations=cfg.max_iterations,
+                                       rotation_epsilon=cfg.rotation_epsilon_rad,
+                                       translation_epsilon=cfg.translation_epsilon_m)
             T = np.asarray(res.T_target_source, np.float64)
             converged = converged and bool(res.converged)
         src_pts = np.asarray(src.points())[:, :3]

@@ -278,3 +278,41 @@ def test_first_order_redeskew_moves_the_poses_towards_a_full_re_registration(off
 
     d_a, d_s = to_full(at_a), to_full(shifted)
     assert d_s[0] < 0.7 * d_a[0] and d_s[1] < 0.9 * d_a[1], (d_s, d_a)  # measured 0.016 vs 0.031 deg, 1.0 vs 1.2 mm
+
+
+def test_vgicp_refinement_is_as_close_to_the_truth_and_the_helper_changes_nothing(office_windows):
+    """The calibrator's refine registration (VGICP against the map's 5 cm Gaussian voxels, scans on
+    7 cm voxels) from the rough poses: as near the simulator's LiDAR poses as GICP on 5 cm scans,
+    its covariance not overconfident, and the same poses with the helper process (workers=2)."""
+    from evlcal.service.registration import localise_windows
+
+    rec, smap, track, times, t_static_end, truth = office_windows
+    X = truth.T_lidar_camera
+    h = 50_000_000
+    vmap = StaticMap(smap._xyz, RegistrationConfig(refine_registration_type="VGICP", scan_voxel_m=0.07))
+    assert vmap._voxels is not None
+    rough = localise_windows(rec, smap, times, h, track, X, t_static_end=t_static_end, passes="wide",
+                             scan_voxel_m=0.15)
+    init = [p.T_lidar0_lidark if p.ok else None for p in rough]
+    gicp = localise_windows(rec, smap, times, h, track, X, t_static_end=t_static_end, initial=init,
+                            passes_initial="refine")
+    one = localise_windows(rec, vmap, times, h, track, X, t_static_end=t_static_end, initial=init,
+                           passes_initial="refine", workers=1)
+    two = localise_windows(rec, vmap, times, h, track, X, t_static_end=t_static_end, initial=init,
+                           passes_initial="refine", workers=2)
+    for a, b in zip(one, two):
+        assert a.ok == b.ok
+        np.testing.assert_array_equal(a.T_lidar0_lidark, b.T_lidar0_lidark)
+        np.testing.assert_array_equal(a.information, b.information)
+    e_g, e_v = _median_error(gicp, truth), _median_error(one, truth)
+    assert e_v[2] >= e_g[2] - 1, (e_v, e_g)
+    # measured: VGICP 0.030 deg / 1.9 mm, GICP 0.033 / 3.2 (13 windows); the rough poses are ~0.05 / 6
+    assert e_v[0] <= e_g[0] + 0.005 and e_v[1] <= e_g[1] + 0.0005, (e_v, e_g)
+    nees = []
+    for p in one:
+        if p.ok:
+            Tt = truth.T_world_lidar_at(int(p.t_k))
+            E = gtsam.Pose3(np.linalg.inv(Tt) @ p.T_lidar0_lidark)
+            e = np.concatenate([gtsam.Rot3.Logmap(E.rotation()), E.translation()])
+            nees.append(float(e @ p.information @ e))
+    assert np.mean(nees) < 10.0, nees  # 6 for an exact covariance; measured 6.7 (GICP's 6.2)
