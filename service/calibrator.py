@@ -199,6 +199,12 @@ class CalibrateParams:
     # 0.072 / 0.49 (VGICP 7 cm); worst 0.090 / 0.76, 0.090 / 0.69, 0.086 / 0.71
     registration_refine: str = "VGICP"
     refine_scan_voxel_m: float = 0.07
+    # the wide-gate pass (the rough first localisation, and the chained windows of a full pass) of the
+    # joint graph: "VGICP" against 0.3 m Gaussian voxels of the map, or "GICP" (the paper's pipeline,
+    # joint=false, keeps GICP: its L_k are these poses).  Office 3 s + 4 s, 60 windows, 15 cm scan
+    # voxels, at the true extrinsic: GICP 0.056 deg / 6.0 mm off the truth (median), 59 of 60 ok, 14 ms
+    # CPU per window in the registration itself (35 ms in all); VGICP 0.035 / 3.8, 60 of 60, 2 ms (23)
+    registration_wide: str = "VGICP"
     seed: int = 0
     workers: int = 2  # processes (this one + helpers, service/parallel.py) for CMax and deskew/GICP (same result as 1)
 
@@ -651,7 +657,7 @@ def calibrate(recording: Recording, params: CalibrateParams | dict | None = None
 
 _PREPARED_KEYS = ("static_interval_ns", "motion_interval_ns", "window_spacing_ns", "window_duration_ns",
                   "max_windows", "cmax_max_events", "cmax_fit_events", "min_edge_linearity", "registration_refine",
-                  "refine_scan_voxel_m")
+                  "refine_scan_voxel_m", "registration_wide", "joint")
 
 
 @dataclass
@@ -716,10 +722,12 @@ def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
     timings["static_stage_s"] = time.perf_counter() - t - t_job
     diag["static_stage"] = se.summary()
     diag["static_stage"].pop("params", None)
-    if cfg.registration_refine not in ("GICP", "VGICP"):
-        raise CalibrationError(f"registration_refine {cfg.registration_refine!r} is not one of GICP, VGICP")
-    smap = StaticMap(se.cloud.xyz, RegistrationConfig(refine_registration_type=cfg.registration_refine,
-                                                      scan_voxel_m=float(cfg.refine_scan_voxel_m)))
+    for name in ("registration_refine", "registration_wide"):
+        if getattr(cfg, name) not in ("GICP", "VGICP"):
+            raise CalibrationError(f"{name} {getattr(cfg, name)!r} is not one of GICP, VGICP")
+    smap = StaticMap(se.cloud.xyz, RegistrationConfig(
+        refine_registration_type=cfg.registration_refine, scan_voxel_m=float(cfg.refine_scan_voxel_m),
+        wide_registration_type=cfg.registration_wide if cfg.joint else "GICP"))
     share_map(smap, cfg.workers)  # the helper builds its copy after its contrast maximisation
     occ = map_points(smap)  # z-buffer occluders: the voxel-downsampled static cloud
     prog(0.15, f"static stage: {len(se.cloud)} points, {len(edges)} edge points")

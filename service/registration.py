@@ -117,6 +117,9 @@ class RegistrationConfig:
     # GICP).  The calibrator uses it: see benchmarks/RESULTS.md, "issue 7, fifth pass"
     refine_registration_type: str | None = None
     vgicp_voxel_m: float = 0.05
+    # the same for the wide-gate pass (the basin): "VGICP" against Gaussian voxels of wide_vgicp_voxel_m
+    wide_registration_type: str | None = None
+    wide_vgicp_voxel_m: float = 0.3
     # convergence: small_gicp's defaults (0.1 deg, 1 mm) stop far above the noise floor
     rotation_epsilon_rad: float = 2e-5
     translation_epsilon_m: float = 1e-4
@@ -403,10 +406,13 @@ class StaticMap:
                 xyz, downsampling_resolution=self.config.map_voxel_m, num_neighbors=self.config.num_neighbors,
                 num_threads=self.config.num_threads)
             self.size = self._cloud.size()
-            self._voxels = None
+            self._voxels = self._wide_voxels = None
             if self.config.refine_registration_type == "VGICP":
                 self._voxels = small_gicp.GaussianVoxelMap(float(self.config.vgicp_voxel_m))
                 self._voxels.insert(self._cloud)
+            if self.config.wide_registration_type == "VGICP":
+                self._wide_voxels = small_gicp.GaussianVoxelMap(float(self.config.wide_vgicp_voxel_m))
+                self._wide_voxels.insert(self._cloud)
         else:
             import open3d as o3d
 
@@ -634,7 +640,8 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
     skipped, the same optimum when the start lies inside the last gate, half the GICP time;
     "wide" only the wide-gate pass (a rough pose, e.g. for a closed-form hand-eye start;
     its covariance then comes from the wide gate's inliers).  The narrow gates register with
-    ``cfg.refine_registration_type`` when that is "VGICP" (small_gicp).  ``scan_voxel_m`` overrides the
+    ``cfg.refine_registration_type``, the wide one with ``cfg.wide_registration_type``, when that is
+    "VGICP" (small_gicp; else ``cfg.registration_type``).  ``scan_voxel_m`` overrides the
     config's scan downsampling (coarser: faster and rougher, for such a first pass).
     The covariance is :func:`scan_covariance` of the inliers of the last gate (the same
     computation for both backends), times ``covariance_inflation``; ``information`` is its
@@ -665,8 +672,9 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
         T = init
         converged = True
         for i_gate, gate in enumerate(gates):
-            if i_gate >= n_wide and getattr(map_, "_voxels", None) is not None:  # a narrow gate: VGICP
-                res = small_gicp.align(map_._voxels, src, init_T_target_source=T, max_correspondence_distance=gate,
+            voxels = getattr(map_, "_voxels" if i_gate >= n_wide else "_wide_voxels", None)
+            if voxels is not None:  # VGICP (cfg.refine_registration_type / wide_registration_type)
+                res = small_gicp.align(voxels, src, init_T_target_source=T, max_correspondence_distance=gate,
                                        num_threads=cfg.num_threads, max_iterations=cfg.max_iterations,
                                        rotation_epsilon=cfg.rotation_epsilon_rad,
                                        translation_epsilon=cfg.translation_epsilon_m)

@@ -316,3 +316,21 @@ def test_vgicp_refinement_is_as_close_to_the_truth_and_the_helper_changes_nothin
             e = np.concatenate([gtsam.Rot3.Logmap(E.rotation()), E.translation()])
             nees.append(float(e @ p.information @ e))
     assert np.mean(nees) < 10.0, nees  # 6 for an exact covariance; measured 6.7 (GICP's 6.2)
+
+
+def test_vgicp_rough_pass_is_as_close_to_the_truth(office_windows):
+    """The joint calibrator's rough first pass (wide gate, 15 cm scan voxels, chained from the
+    rotation track) with VGICP against 0.3 m Gaussian voxels of the map: every window that GICP
+    localises, and as near the simulator's LiDAR poses."""
+    from evlcal.service.registration import localise_windows
+
+    rec, smap, track, times, t_static_end, truth = office_windows
+    X = truth.T_lidar_camera
+    wmap = StaticMap(smap._xyz, RegistrationConfig(wide_registration_type="VGICP"))
+    assert wmap._wide_voxels is not None and wmap._voxels is None
+    kw = dict(t_static_end=t_static_end, passes="wide", scan_voxel_m=0.15)
+    e_g = _median_error(localise_windows(rec, smap, times, 50_000_000, track, X, **kw), truth)
+    e_v = _median_error(localise_windows(rec, wmap, times, 50_000_000, track, X, **kw), truth)
+    # measured: VGICP 13 of 13, 0.024 deg / 2.5 mm; GICP 12 of 13, 0.075 / 5.6
+    assert e_v[2] >= e_g[2] and e_v[2] >= 0.9 * len(times), (e_v, e_g)
+    assert e_v[0] <= e_g[0] + 0.005 and e_v[1] <= e_g[1] + 0.0005, (e_v, e_g)
