@@ -1,0 +1,308 @@
+"""Ground-truth ablation of the calibration's inputs (issue 7: where does the error of X come from?).
+
+    python benchmarks/bench_ablation.py --static 1 --motion 1.5 --runs office:0 lab:0 \
+        --ablations base edges poses pixels omega lag start_lag all --json out.json
+
+Per recording the stages that do not depend on the start (static stage, edge cloud, contrast
+maximisation) run once (:func:`evlcal.service.calibrator.prepare`); then each ablation replaces ONE
+input of the calibration by the simulator's truth and calibrates from the nominal (unless it says
+otherwise), with the default parameters:
+
+* ``base``: nothing replaced;
+* ``edges``: the edge cloud P_e -> the true 3D edges the LiDAR sees (types depth and reflectivity,
+  visible from the static-stage LiDAR and camera centres, within 3 cm of a static-cloud point: the
+  LiDAR's field of view), sampled along each edge at the extracted cloud's thinning spacing, with the
+  true directions;
+* ``edges_cam``: the same, but only the edges the camera also sees (reflectivity edges without albedo
+  dropped);
+* ``poses``: the LiDAR poses L_k -> the true ones, wherever the calibrator localises (the GICP result is
+  replaced; its information times 1e4, so the joint graph holds L_k at the truth);
+* ``pixels``: each window's edge event pixels -> the true 3D edges the camera sees (depth, albedo and
+  reflectivity-with-albedo, visible) projected at the window centre t_k with the true camera pose,
+  ideal pinhole, undistorted pixels (the coordinates of the sharp image), sampled every 0.5 px, inside
+  the sensor; the event lag is then fixed at 0 (these edges have none);
+* ``omega``: each window's angular velocity -> the true one at t_k (angular acceleration from the
+  truth too), the sharp image and its edge pixels recomputed from the events with it (the motion stage's
+  own contrast-maximisation configuration);
+* ``lag``: the event lag fixed at its value measured from the truth (tests/lag_truth.py), not estimated;
+* ``start_lag``: start at the true X (no motion rotation, one start, no restarts) with the lag fixed at
+  its true value: the objective's own bias;
+* ``start``: start at the true X, lag estimated as usual;
+* ``all``: edges (camera-seen), poses, pixels and the start all from the truth (the machinery's own bias).
+
+Printed per calibration: rotation / translation error, the error over the window-clustered 1-sigma per
+axis (``diagnostics.covariance.clustered_std``, tangent [rot, trans] of X, right perturbation), the
+held-out PPRE, the event lag; per ablation the medians and the RMS of error / clustered std per axis.
+Frames: the truth's world frame is the static-stage LiDAR frame (lidar0), so the true
+``L_k = T_world_lidar(t_k)``.  Units: rad / m inside, deg / cm printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ABLATIONS = ("base", "edges", "edges_cam", "poses", "pixels", "omega", "lag", "start_lag", "start", "all")
+
+
+def _error(X: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Error of X in its tangent space [rot (rad), trans (m)], right perturbation (the covariance's)."""
+    import gtsam
+
+    E = np.linalg.inv(truth) @ np.asarray(X)
+    return np.concatenate([gtsam.Rot3.Logmap(gtsam.Rot3(E[:3, :3])), E[:3, 3]])
+
+
+# --------------------------------------------------------------------------- truth inputs
+
+def _sample_segments(segs: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points every ~``step`` (m or px) along segments (M,2,D): (points (N,D), unit directions (N,D), segment (N,))."""
+    a, b = segs[:, 0], segs[:, 1]
+    length = np.linalg.norm(b - a, axis=1)
+    n = np.maximum(np.round(length / step).astype(np.int64), 1)
+    seg = np.repeat(np.arange(len(segs)), n)
+    start = np.repeat(np.cumsum(n) - n, n)
+    frac = (np.arange(seg.size) - start + 0.5) / n[seg]
+    P = a[seg] + frac[:, None] * (b[seg] - a[seg])
+    d = (b - a) / np.maximum(length, 1e-12)[:, None]
+    return P, d[seg], seg
+
+
+def truth_edge_cloud(truth, static_xyz: np.ndarray, spacing_m: float, camera_seen_only: bool = False):
+    """The true LiDAR-visible 3D edges as an :class:`~evlcal.service.edges.EdgeCloud` (lidar0 frame, m).
+
+    Types depth and reflectivity (``camera_seen_only``: reflectivity only where the camera sees it too),
+    ``edge_visible``, sampled every ``spacing_m``, kept within 3 cm of a static-cloud point (the LiDAR's
+    field of view and range); direction = the segment's, linearity 1, localisation 1 cm."""
+    import small_gicp
+
+    from evlcal.service.edges import DEPTH_EDGE, REFLECTIVITY_EDGE, EdgeCloud
+
+    types = np.asarray(truth.edge_types)
+    vis = np.asarray(truth.edge_visible, bool)
+    also = np.asarray(truth.edge_also_albedo, bool)
+    sel = vis & ((types == "depth") | ((types == "reflectivity") & (also | (not camera_seen_only))))
+    segs = np.asarray(truth.edges)[sel]
+    P, d, seg = _sample_segments(segs, spacing_m)
+    etype = np.where(types[sel][seg] == "depth", DEPTH_EDGE, REFLECTIVITY_EDGE).astype(np.int8)
+    xyz = np.asarray(static_xyz, np.float64)
+    if xyz.shape[0] > 2_000_000:
+        xyz = xyz[:: int(math.ceil(xyz.shape[0] / 2_000_000))]
+    tree = small_gicp.KdTree(np.ascontiguousarray(np.c_[xyz, np.zeros(len(xyz))]))
+    _, sq = tree.batch_knn_search(np.ascontiguousarray(np.c_[P, np.zeros(len(P))]), 1)
+    near = np.sqrt(np.asarray(sq, np.float64).reshape(-1)) < 0.03
+    n = int(near.sum())
+    return EdgeCloud(P[near], etype[near], d[near], np.ones(n, np.float32), np.ones(n, np.float32),
+                     np.full(n, 0.01, np.float32))
+
+
+def truth_event_pixels(truth, cam, t_k: int, step_px: float = 0.5) -> np.ndarray:
+    """True edges the camera sees (depth, albedo, reflectivity with albedo; visible) projected at ``t_k``
+    with the true camera pose: undistorted pixels (M,2) of the ideal pinhole ``cam.K``, every
+    ``step_px``, only where the raw (distorted) pixel lies on the sensor."""
+    types = np.asarray(truth.edge_types)
+    sel = np.asarray(truth.edge_visible, bool) & ((types != "reflectivity") | np.asarray(truth.edge_also_albedo, bool))
+    segs = np.asarray(truth.edges)[sel]
+    T_cw = np.linalg.inv(truth.T_world_camera_at(int(t_k)))
+    a = segs[:, 0] @ T_cw[:3, :3].T + T_cw[:3, 3]
+    b = segs[:, 1] @ T_cw[:3, :3].T + T_cw[:3, 3]
+    front = (a[:, 2] > 0.3) & (b[:, 2] > 0.3)
+    a, b = a[front], b[front]
+    K = cam.K
+    proj = lambda P: (K[:2, :2] @ (P[:, :2] / P[:, 2:]).T).T + K[:2, 2]  # noqa: E731
+    # sample along the projected segment (a straight line in the undistorted image)
+    uv, _, _ = _sample_segments(np.stack([proj(a), proj(b)], axis=1), step_px)
+    xn = (uv - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])
+    raw = cam.normalized_to_pixels(xn)
+    on = (raw[:, 0] >= 0) & (raw[:, 0] <= cam.width - 1) & (raw[:, 1] >= 0) & (raw[:, 1] <= cam.height - 1)
+    return uv[on]
+
+
+def true_lidar_pose(truth, t_k: int) -> np.ndarray:
+    """``L_k = T_lidar0_lidark`` from the truth (world = lidar0)."""
+    return np.asarray(truth.T_world_lidar_at(int(t_k)), np.float64)
+
+
+def motions_at_true_omega(rec, motions, truth, cmax_cfg):
+    """Each window's :class:`WindowMotion` with the true omega (and acceleration) at t_k, its sharp
+    image's edge pixels recomputed from the events (the same configuration as the motion stage)."""
+    from evlcal.service.cmax import ContrastMaximizer
+
+    cm = ContrastMaximizer(rec.camera, cmax_cfg)
+    out = []
+    for mo in motions:
+        ev = rec.events(int(mo.t0), int(mo.t1))
+        w = np.asarray(truth.omega_at(int(mo.t_k)), np.float64)
+        acc = None
+        if mo.accel is not None:
+            acc = (np.asarray(truth.omega_at(int(mo.t_k) + 1_000_000)) - np.asarray(truth.omega_at(int(mo.t_k) - 1_000_000))) / 2e-3
+        n_in = len(cm._usable(ev))
+        stride = max(1, math.ceil(n_in / cmax_cfg.image_max_events)) if cmax_cfg.image_max_events else 1
+        sharp = cm.objective(ev, int(mo.t_k), stride=stride, accel=acc).image(w)
+        out.append(replace(mo, omega=w, accel=acc, edges=cm.edge_pixels(sharp)))
+    return out
+
+
+@contextlib.contextmanager
+def true_poses_patch(truth, pin: float = 1e4):
+    """While active, every localisation of the calibrator (``calibrator._localise``) ends with the true
+    L_k (its information times ``pin``, ok)."""
+    import evlcal.service.calibrator as C
+
+    orig = C._localise
+
+    def patched(rec, smap, states, *a, **kw):
+        orig(rec, smap, states, *a, **kw)
+        for s in states:
+            L = true_lidar_pose(truth, s.t_k)
+            s.pose = replace(s.pose, T_lidar0_lidark=L.copy(), information=np.asarray(s.pose.information) * pin, ok=True)
+            s.L = L.copy()
+
+    C._localise = patched
+    try:
+        yield
+    finally:
+        C._localise = orig
+
+
+# --------------------------------------------------------------------------- driver
+
+def _cmax_config(cfg):
+    from evlcal.service.cmax import CmaxConfig
+
+    fit = int(min(cfg.cmax_max_events, cfg.cmax_fit_events))
+    return CmaxConfig(max_events=fit, image_max_events=int(cfg.cmax_max_events), direct_newton=False, hessian_stride=2)
+
+
+def run_one(sim, prepared, ablation: str, base_params: dict, lag_true: float | None) -> dict:
+    from evlcal.service.calibrator import CalibrateParams, calibrate
+
+    truth = sim.truth
+    rec = sim.recording
+    X_true = np.asarray(truth.T_lidar_camera, np.float64)
+    params = dict(base_params)
+    prep = prepared
+    patch = contextlib.nullcontext()
+    spacing = float(prepared.static.result.params.get("spacing_m", 0.02))
+    true_start = dict(init=X_true.tolist(), motion_rotation=False, motion_translation=False, starts=1, doubt_restarts=0)
+    if ablation in ("edges", "edges_cam", "all"):
+        prep = replace(prep, edges=truth_edge_cloud(truth, prepared.static.cloud.xyz, spacing,
+                                                    camera_seen_only=ablation != "edges"))
+    if ablation in ("poses", "all"):
+        patch = true_poses_patch(truth)
+    if ablation in ("pixels", "all"):
+        from evlcal.service.cmax import EdgePixels
+
+        mos = []
+        for mo in prep.motions:
+            uv = truth_event_pixels(truth, rec.camera, int(mo.t_k))
+            mos.append(replace(mo, edges=EdgePixels(uv, np.ones(len(uv), np.float32))))
+        prep = replace(prep, motions=mos)
+        params.update(event_lag_px=0.0, estimate_event_lag=False)
+    if ablation == "omega":
+        prep = replace(prep, motions=motions_at_true_omega(rec, prep.motions, truth,
+                                                           _cmax_config(CalibrateParams.from_dict(params))))
+    if ablation in ("lag", "start_lag"):
+        params.update(event_lag_px=float(lag_true), estimate_event_lag=False)
+    if ablation in ("start_lag", "start", "all"):
+        params.update(true_start)
+    c0 = time.process_time()
+    with patch:
+        doc = calibrate(rec, params, prepared=prep).document
+    cpu = time.process_time() - c0
+    # the refinement's own end, even when the held-out check returned the start instead (from the true X
+    # the start cannot be beaten: the question is where the refinement goes)
+    best = min(doc["diagnostics"]["starts"], key=lambda c: np.inf if c["holdout_cost"] is None else c["holdout_cost"])
+    e = _error(best["T_lidar_camera"], X_true)
+    cl = np.asarray(doc["diagnostics"]["covariance"]["clustered_std"], np.float64)
+    return {"ablation": ablation, "rot_deg": float(np.degrees(np.linalg.norm(e[:3]))), "trans_m": float(np.linalg.norm(e[3:])),
+            "error_tangent": e.tolist(), "clustered_std": cl.tolist(),
+            "marginal_std": doc["diagnostics"]["covariance"]["marginal_std"], "z_clustered": (e / cl).tolist(),
+            "nees": float(e @ np.linalg.solve(np.asarray(doc["covariance"]), e)), "status": doc["status"], "holdout_ppre_px": doc["ppre_holdout_px"], "ppre_px": doc["ppre_px"],
+            "event_lag_px": doc["diagnostics"].get("event_lag_px"), "edge_points": doc["edge_points"],
+            "windows_used": doc["windows_used"], "cpu_s": cpu,
+            "rounds": len(doc["diagnostics"].get("rounds", []))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", nargs="+", default=["office:0", "office:1", "office:2", "office:3",
+                                                  "lab:0", "lab:1", "lab:2", "lab:3"], help="scene:seed ...")
+    ap.add_argument("--static", type=float, default=1.0, help="static stage, s")
+    ap.add_argument("--motion", type=float, default=1.5, help="motion stage, s")
+    ap.add_argument("--ablations", nargs="+", default=list(ABLATIONS), choices=ABLATIONS)
+    ap.add_argument("--params", default="{}", help="CalibrateParams as JSON (every ablation)")
+    ap.add_argument("--cache", default=None, help="simulation cache directory (default: the tests' for 1 s + 1.5 s, "
+                                                  "else the benchmarks' /tmp/evlcal-bench-sim)")
+    ap.add_argument("--json", help="append the rows here (JSON lines)")
+    args = ap.parse_args()
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+    from lag_truth import measured_event_lag
+
+    from evlcal.clients.simulate.cache import cached_simulation
+    from evlcal.service.calibrator import prepare
+
+    cache = args.cache
+    if cache is None:
+        short = (args.static, args.motion) == (1.0, 1.5)
+        cache = str(Path(__file__).resolve().parent.parent / ".pytest_cache/d/evlcal-sim") if short \
+            else "/tmp/evlcal-bench-sim"
+    base_params = json.loads(args.params)
+    print(f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {os.cpu_count()} cores; load "
+          f"{os.getloadavg()[0]:.1f}; {args.static:g} s static + {args.motion:g} s motion, Avia; params {args.params}")
+    print("| run | ablation | rot deg | trans cm | err/clustered rot x y z | trans x y z | status | held-out PPRE | lag px | CPU s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    rows = []
+    for run in args.runs:
+        scene, seed = run.split(":")
+        sim = cached_simulation(cache, scene=scene, seed=int(seed), static_s=args.static, motion_s=args.motion,
+                                lidar="avia")
+        prepared = prepare(sim.recording, base_params)
+        lag_true = measured_event_lag(sim) if {"lag", "start_lag"} & set(args.ablations) else None
+        for ab in args.ablations:
+            try:
+                row = run_one(sim, prepared, ab, base_params, lag_true)
+            except Exception as exc:  # noqa: BLE001 - report the ablation that failed and go on
+                print(f"| {run} | {ab} | failed: {type(exc).__name__}: {exc} |", flush=True)
+                continue
+            row.update(run=run, lag_true_px=lag_true)
+            rows.append(row)
+            z = np.abs(row["z_clustered"])
+            hp, lag = row["holdout_ppre_px"], row["event_lag_px"]
+            print(f"| {run} | {ab} | {row['rot_deg']:.3f} | {100 * row['trans_m']:.2f} | "
+                  f"{z[0]:.1f} {z[1]:.1f} {z[2]:.1f} | {z[3]:.1f} {z[4]:.1f} {z[5]:.1f} | {row['status']} | "
+                  f"{'-' if hp is None else f'{hp:.3f}'} | {'-' if lag is None else f'{lag:.2f}'} | {row['cpu_s']:.1f} |",
+                  flush=True)
+            if args.json:
+                with open(args.json, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+    summarise(rows)
+
+
+def summarise(rows: list[dict]) -> None:
+    """Per ablation: median rotation / translation error and the RMS of error / clustered std per axis."""
+    print("| ablation | runs | median rot deg | median trans cm | RMS err/clustered rot x y z | trans x y z | all |")
+    print("|---|---|---|---|---|---|---|")
+    for ab in ABLATIONS:
+        sel = [r for r in rows if r["ablation"] == ab]
+        if not sel:
+            continue
+        z = np.array([r["z_clustered"] for r in sel])
+        rms = np.sqrt(np.mean(z ** 2, axis=0))
+        print(f"| {ab} | {len(sel)} | {np.median([r['rot_deg'] for r in sel]):.3f} | "
+              f"{100 * np.median([r['trans_m'] for r in sel]):.2f} | {rms[0]:.1f} {rms[1]:.1f} {rms[2]:.1f} | "
+              f"{rms[3]:.1f} {rms[4]:.1f} {rms[5]:.1f} | {np.sqrt(np.mean(z ** 2)):.1f} |")
+
+
+if __name__ == "__main__":
+    main()
