@@ -451,9 +451,17 @@ class LidarPose:
 
 
 def _map_arrays(map_: StaticMap) -> tuple[np.ndarray, np.ndarray]:
-    """Downsampled map points (M,3) and unit normals (M,3), whatever the backend."""
+    """Downsampled map points (M,3) and unit normals (M,3), whatever the backend (small_gicp: copied
+    out of the cloud once per map and kept, read-only: 2 copies of (M,4) per window otherwise)."""
     if map_.backend == "small_gicp":
-        return np.asarray(map_._cloud.points())[:, :3], np.asarray(map_._cloud.normals())[:, :3]
+        arrays = getattr(map_, "_arrays", None)
+        if arrays is None:
+            arrays = tuple(np.ascontiguousarray(np.asarray(a)[:, :3]) for a in (map_._cloud.points(),
+                                                                            map_._cloud.normals()))
+            for a in arrays:
+                a.setflags(write=False)
+            map_._arrays = arrays
+        return arrays
     pc = map_._cloud
     if not pc.has_normals():
         import open3d as o3d
@@ -464,7 +472,7 @@ def _map_arrays(map_: StaticMap) -> tuple[np.ndarray, np.ndarray]:
 
 def map_points(map_: StaticMap) -> np.ndarray:
     """The map's voxel-downsampled points (M,3) float64, ``lidar0`` frame."""
-    return np.ascontiguousarray(_map_arrays(map_)[0], np.float64)
+    return np.array(_map_arrays(map_)[0], np.float64)  # a copy: the kept one is read-only
 
 
 def _nearest(map_: StaticMap, xyz_in_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
