@@ -132,9 +132,12 @@ def start_motion_stage(rec: Recording, cfg, t_static_end: int) -> MotionJob:
     fit = int(min(cfg.cmax_max_events, getattr(cfg, "cmax_fit_events", cfg.cmax_max_events)))
     # the curvature (3 of ~7 evaluations on all events per window) from every 2nd event: CMax of the 81
     # windows of the office 3 s + 4 s 5.3-6.1 -> 4.7-4.9 s CPU, the same 78 windows converged, median
-    # omega error against the truth 1.34 % either way (CmaxConfig.hessian_stride)
+    # omega error against the truth 1.34 % either way (CmaxConfig.hessian_stride); every 4th: 5.1-6.0 ->
+    # 4.8-5.6 s CPU (load 3-5), the same 78 converged, omegas within 0.004 rad/s of stride 2's, median
+    # error 1.34 %, curvature shape 1.5 % (median; max 4.5 %) off stride 2's; only its shape is used
+    # (estimation.omega_information) and it seeds the Newton steps
     cmax_cfg = CmaxConfig(max_events=fit, image_max_events=int(cfg.cmax_max_events), direct_newton=False,
-                          hessian_stride=2)
+                          hessian_stride=4)
     # the windows in _CHAINS contiguous runs, each warm-started along itself (its first window
     # from the coarse initialisation): independent, so a helper process solves the later runs
     # while this one solves the first; the split does not depend on the number of workers
