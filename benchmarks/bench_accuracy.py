@@ -1,6 +1,7 @@
 """Accuracy of `calibrate` over simulator seeds and presets (issue 7's accuracy and NEES criteria).
 
     python benchmarks/bench_accuracy.py --static 3 --motion 4 --runs office:0 office:1 lab:0 lab:1 [--baseline]
+        [--lidar spinning32] [--params '{"edge_localisation_sigma": false}']
 
 For every run: the simulator's recording (cached), one calibration from the nominal, and its error
 against the simulator's truth (rotation in deg, translation in cm, in X's tangent space [rot, trans],
@@ -36,6 +37,7 @@ def main() -> None:
     ap.add_argument("--static", type=float, default=3.0, help="static stage, s")
     ap.add_argument("--motion", type=float, default=4.0, help="motion stage, s")
     ap.add_argument("--params", default="{}", help="CalibrateParams as JSON")
+    ap.add_argument("--lidar", default="avia", choices=["avia", "spinning32"], help="the simulator's LiDAR profile")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "evlcal-bench-sim"),
                     help="simulation cache directory")
     ap.add_argument("--baseline", action="store_true", help="also run joint=false (the paper's pipeline), paired")
@@ -47,14 +49,14 @@ def main() -> None:
 
     rows = []
     print(f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {os.cpu_count()} cores; load {os.getloadavg()[0]:.1f}; "
-          f"{args.static:g} s static + {args.motion:g} s motion, Avia; params {args.params}")
+          f"{args.static:g} s static + {args.motion:g} s motion, {args.lidar}; params {args.params}")
     print("| run | pipeline | rot deg | trans cm | status | held-out PPRE px | event lag px | NEES | CPU s |")
     print("|---|---|---|---|---|---|---|---|---|")
     pipelines = [("joint", {})] + ([("baseline", {"joint": False})] if args.baseline else [])
     for run in args.runs:
         scene, seed = run.split(":")
         sim = cached_simulation(args.cache, scene=scene, seed=int(seed), static_s=args.static, motion_s=args.motion,
-                                lidar="avia")
+                                lidar=args.lidar)
         for name, extra in pipelines:
             c0 = time.process_time()
             doc = calibrate(sim.recording, {**json.loads(args.params), **extra}).document
