@@ -1,7 +1,7 @@
 """Accuracy of `calibrate` over simulator seeds and presets (issue 7's accuracy and NEES criteria).
 
     python benchmarks/bench_accuracy.py --static 3 --motion 4 --runs office:0 office:1 lab:0 lab:1 [--baseline]
-        [--lidar spinning32] [--params '{"edge_localisation_sigma": false}']
+        [--lidar spinning32] [--params '{"starts": 1}']
 
 For every run: the simulator's recording (cached), one calibration from the nominal, and its error
 against the simulator's truth (rotation in deg, translation in cm, in X's tangent space [rot, trans],
