@@ -21,6 +21,10 @@ otherwise), with the default parameters:
   reflectivity-with-albedo, visible) projected at the window centre t_k with the true camera pose,
   ideal pinhole, undistorted pixels (the coordinates of the sharp image), sampled every 0.5 px, inside
   the sensor; the event lag is then fixed at 0 (these edges have none);
+* ``pixels_band``: the same true edges, but as the sharp image gives them: every integer pixel cell within
+  1 px of a projected true edge (a band ~3 cells wide on the cell grid, like the thresholded ridge);
+* ``pixels_lag``: the true edge pixels moved back along the image flow across them by the event lag
+  measured from the truth (what a constant lag does), the lag estimated as usual;
 * ``omega``: each window's angular velocity -> the true one at t_k (angular acceleration from the
   truth too), the sharp image and its edge pixels recomputed from the events with it (the motion stage's
   own contrast-maximisation configuration);
@@ -28,7 +32,10 @@ otherwise), with the default parameters:
 * ``start_lag``: start at the true X (no motion rotation, one start, no restarts) with the lag fixed at
   its true value: the objective's own bias;
 * ``start``: start at the true X, lag estimated as usual;
-* ``all``: edges (camera-seen), poses, pixels and the start all from the truth (the machinery's own bias).
+* ``all``: edges (camera-seen), poses, pixels and the start all from the truth (the machinery's own bias);
+* ``anchored``: not a truth replacement - every round's GICP prior on L_k centred at the window's GICP pose
+  (in the calibrator it is centred at the previous round's solution, ``s.L``); ``anchored_pixels_lag``:
+  that with the ``pixels_lag`` pixels.
 
 Printed per calibration: rotation / translation error, the error over the window-clustered 1-sigma per
 axis (``diagnostics.covariance.clustered_std``, tangent [rot, trans] of X, right perturbation), the
@@ -51,7 +58,8 @@ from pathlib import Path
 
 import numpy as np
 
-ABLATIONS = ("base", "edges", "edges_cam", "poses", "pixels", "omega", "lag", "start_lag", "start", "all")
+ABLATIONS = ("base", "edges", "edges_cam", "poses", "pixels", "pixels_band", "pixels_lag", "omega", "lag", "start_lag",
+             "start", "all", "anchored", "anchored_pixels_lag")
 
 
 def _error(X: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -127,6 +135,37 @@ def truth_event_pixels(truth, cam, t_k: int, step_px: float = 0.5) -> np.ndarray
     return uv[on]
 
 
+def truth_event_pixels_lagged(truth, cam, t_k: int, lag_px: float, step_px: float = 0.5) -> np.ndarray:
+    """:func:`truth_event_pixels`, each sample moved by ``lag_px`` against the image flow across its
+    edge (the true camera motion over +-1 ms): a constant event lag."""
+    types = np.asarray(truth.edge_types)
+    sel = np.asarray(truth.edge_visible, bool) & ((types != "reflectivity") | np.asarray(truth.edge_also_albedo, bool))
+    segs = np.asarray(truth.edges)[sel]
+    K = cam.K
+
+    def project(t, P):
+        T = np.linalg.inv(truth.T_world_camera_at(int(t)))
+        q = P @ T[:3, :3].T + T[:3, 3]
+        return (K[:2, :2] @ (q[:, :2] / q[:, 2:]).T).T + K[:2, 2], q[:, 2]
+
+    W, d3, _ = _sample_segments(segs, 0.01)  # world points every 1 cm, then thinned to ~step_px
+    uv, z = project(t_k, W)
+    front = z > 0.3
+    W, d3, uv = W[front], d3[front], uv[front]
+    tang = project(t_k, W + 0.01 * d3)[0] - uv
+    tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-12)
+    normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+    flow = (project(t_k + 1_000_000, W)[0] - project(t_k - 1_000_000, W)[0]) / 2e-3
+    uv = uv - lag_px * np.sign(np.einsum("ij,ij->i", normal, flow))[:, None] * normal
+    xn = (uv - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])
+    raw = cam.normalized_to_pixels(xn)
+    on = (raw[:, 0] >= 0) & (raw[:, 0] <= cam.width - 1) & (raw[:, 1] >= 0) & (raw[:, 1] <= cam.height - 1)
+    uv = uv[on]
+    # thin to about one sample per step_px (a grid of half steps)
+    _, keep = np.unique(np.floor(uv / (0.5 * step_px)).astype(np.int64), axis=0, return_index=True)
+    return uv[np.sort(keep)]
+
+
 def true_lidar_pose(truth, t_k: int) -> np.ndarray:
     """``L_k = T_lidar0_lidark`` from the truth (world = lidar0)."""
     return np.asarray(truth.T_world_lidar_at(int(t_k)), np.float64)
@@ -174,6 +213,33 @@ def true_poses_patch(truth, pin: float = 1e4):
         C._localise = orig
 
 
+@contextlib.contextmanager
+def anchored_prior_patch():
+    """While active, ``calibrator._solve_round`` builds each window's GICP prior (and initial value) at
+    the window's GICP pose ``s.pose.T_lidar0_lidark`` instead of ``s.L`` (the previous round's solution);
+    ``s.L`` is restored afterwards (the outer loop then overwrites it with the new solution)."""
+    import evlcal.service.calibrator as C
+
+    orig = C._solve_round
+
+    def patched(states, assoc, K, X, cfg, staged):
+        saved = [s.L for s in states]
+        for s in states:
+            if s.pose is not None and s.pose.ok and s.L is not None:
+                s.L = np.asarray(s.pose.T_lidar0_lidark, np.float64).copy()
+        try:
+            return orig(states, assoc, K, X, cfg, staged)
+        finally:
+            for s, L in zip(states, saved):
+                s.L = L
+
+    C._solve_round = patched
+    try:
+        yield
+    finally:
+        C._solve_round = orig
+
+
 # --------------------------------------------------------------------------- driver
 
 def _cmax_config(cfg):
@@ -199,15 +265,29 @@ def run_one(sim, prepared, ablation: str, base_params: dict, lag_true: float | N
                                                     camera_seen_only=ablation != "edges"))
     if ablation in ("poses", "all"):
         patch = true_poses_patch(truth)
-    if ablation in ("pixels", "all"):
+    if ablation in ("anchored", "anchored_pixels_lag"):
+        patch = anchored_prior_patch()
+    if ablation in ("pixels", "pixels_band", "pixels_lag", "anchored_pixels_lag", "all"):
         from evlcal.service.cmax import EdgePixels
 
         mos = []
         for mo in prep.motions:
-            uv = truth_event_pixels(truth, rec.camera, int(mo.t_k))
+            if ablation in ("pixels_lag", "anchored_pixels_lag"):
+                uv = truth_event_pixels_lagged(truth, rec.camera, int(mo.t_k), float(lag_true))
+            else:
+                uv = truth_event_pixels(truth, rec.camera, int(mo.t_k))
+            if ablation == "pixels_band":
+                cells = np.unique(np.rint(uv[:, None, :] + np.array([[dx, dy] for dx in (-1, 0, 1) for dy in (-1, 0, 1)])[None])
+                                  .reshape(-1, 2), axis=0)
+                # keep the cells within 1 px of a sample (the 3x3 neighbourhood is a square)
+                from evlcal.service.association import EventIndex
+
+                _, dist = EventIndex(uv).knn(cells, 1)
+                uv = cells[dist[:, 0] <= 1.0]
             mos.append(replace(mo, edges=EdgePixels(uv, np.ones(len(uv), np.float32))))
         prep = replace(prep, motions=mos)
-        params.update(event_lag_px=0.0, estimate_event_lag=False)
+        if ablation not in ("pixels_lag", "anchored_pixels_lag"):
+            params.update(event_lag_px=0.0, estimate_event_lag=False)
     if ablation == "omega":
         prep = replace(prep, motions=motions_at_true_omega(rec, prep.motions, truth,
                                                            _cmax_config(CalibrateParams.from_dict(params))))
@@ -268,7 +348,8 @@ def main() -> None:
         sim = cached_simulation(cache, scene=scene, seed=int(seed), static_s=args.static, motion_s=args.motion,
                                 lidar="avia")
         prepared = prepare(sim.recording, base_params)
-        lag_true = measured_event_lag(sim) if {"lag", "start_lag"} & set(args.ablations) else None
+        lag_true = measured_event_lag(sim) if {"lag", "start_lag", "pixels_lag", "anchored_pixels_lag"} & set(args.ablations) \
+            else None
         for ab in args.ablations:
             try:
                 row = run_one(sim, prepared, ab, base_params, lag_true)
