@@ -35,7 +35,12 @@ otherwise), with the default parameters:
 * ``all``: edges (camera-seen), poses, pixels and the start all from the truth (the machinery's own bias);
 * ``anchored``: not a truth replacement - every round's GICP prior on L_k centred at the window's GICP pose
   (in the calibrator it is centred at the previous round's solution, ``s.L``); ``anchored_pixels_lag``:
-  that with the ``pixels_lag`` pixels.
+  that with the ``pixels_lag`` pixels;
+* ``dark_side``: not a truth replacement - every correspondence's centroid moved along its normal by
+  ``DARK_SIDE_PX`` x sign(mean polarity of the events at the centroid) x sign(n . flow), removing the
+  shift of event edges towards the dark side of the intensity edge (fitted at the truth: -0.09 to
+  -0.19 px); the polarity image of a window from its events warped with the TRUE rotation (a stand-in
+  for one the contrast maximisation would vote); workers 1 (the association runs in this process).
 
 Printed per calibration: rotation / translation error, the error over the window-clustered 1-sigma per
 axis (``diagnostics.covariance.clustered_std``, tangent [rot, trans] of X, right perturbation), the
@@ -59,7 +64,7 @@ from pathlib import Path
 import numpy as np
 
 ABLATIONS = ("base", "edges", "edges_cam", "poses", "pixels", "pixels_band", "pixels_lag", "omega", "lag", "start_lag",
-             "start", "all", "anchored", "anchored_pixels_lag")
+             "start", "all", "anchored", "anchored_pixels_lag", "dark_side")
 
 
 def _error(X: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -213,6 +218,75 @@ def true_poses_patch(truth, pin: float = 1e4):
         C._localise = orig
 
 
+DARK_SIDE_PX = -0.12
+"""The ``dark_side`` ablation's offset (px): ``n.(u - c)`` at the truth fitted -0.08 to -0.19 px times p s."""
+
+
+def polarity_images(rec, truth, motions, margin: int = 20):
+    """Per window index: (count image, polarity-sum image), blurred (sigma 1 px), canvas of undistorted
+    pixels offset by ``margin``; the events warped to t_k with the true camera rotation (per 0.2 ms)."""
+    import cv2
+
+    cam = rec.camera
+    K = cam.K
+    Wc, Hc = cam.width + 2 * margin, cam.height + 2 * margin
+    out = {}
+    for i, mo in enumerate(motions):
+        ev = rec.events(int(mo.t0), int(mo.t1))
+        b = np.concatenate([cam.event_normalized(ev.x, ev.y), np.ones((len(ev), 1))], axis=1)
+        T_wc = truth.T_world_camera_at(int(mo.t_k))
+        bins, inv = np.unique(ev.t // 200_000, return_inverse=True)
+        R = np.stack([truth.T_world_camera_at(int(q) * 200_000 + 100_000)[:3, :3] for q in bins])
+        Xk = np.einsum("nij,nj->ni", np.einsum("ji,njk->nik", T_wc[:3, :3], R)[inv], b)
+        uk = (K[:2, :2] @ (Xk[:, :2] / Xk[:, 2:]).T).T + K[:2, 2] + margin
+        x0, y0 = np.floor(uk[:, 0]).astype(int), np.floor(uk[:, 1]).astype(int)
+        ax, ay = uk[:, 0] - x0, uk[:, 1] - y0
+        ok = (x0 >= 0) & (x0 < Wc - 1) & (y0 >= 0) & (y0 < Hc - 1)
+        img, imp = np.zeros(Hc * Wc), np.zeros(Hc * Wc)
+        pw = ev.p.astype(np.float64)
+        for dx, dy, w in ((0, 0, (1 - ax) * (1 - ay)), (1, 0, ax * (1 - ay)), (0, 1, (1 - ax) * ay), (1, 1, ax * ay)):
+            idx = ((y0 + dy) * Wc + x0 + dx)[ok]
+            img += np.bincount(idx, weights=w[ok], minlength=Hc * Wc)
+            imp += np.bincount(idx, weights=(w * pw)[ok], minlength=Hc * Wc)
+        out[i] = tuple(cv2.GaussianBlur(a.reshape(Hc, Wc).astype(np.float32), (7, 7), 1.0) for a in (img, imp))
+    return out, margin
+
+
+@contextlib.contextmanager
+def dark_side_patch(pol, margin: int, delta_px: float):
+    """While active, the calibrator's associations have their centroids moved by ``delta_px`` x
+    sign(polarity at c) x sign(n . flow) along n (and their residuals recomputed)."""
+    import cv2
+
+    import evlcal.service.calibrator as C
+    from evlcal.service.association import camera_points, image_flow
+
+    orig = C.associate_windows
+
+    def patched(states, edges, occluders, K, cam, X, gate, m, use_holdout, lag_px=0.0):
+        out = orig(states, edges, occluders, K, cam, X, gate, m, use_holdout, lag_px=lag_px)
+        by_k = {s.k: s for s in states}
+        for k, a in out.items():
+            if len(a) == 0 or k not in pol:
+                continue
+            s_ = by_k[k]
+            img, imp = pol[k]
+            q = (a.c + margin).astype(np.float32)
+            cnt = cv2.remap(img, q[:, 0:1].copy(), q[:, 1:2].copy(), cv2.INTER_LINEAR).ravel()
+            p = cv2.remap(imp, q[:, 0:1].copy(), q[:, 1:2].copy(), cv2.INTER_LINEAR).ravel() / np.maximum(cnt, 1e-6)
+            pc = camera_points(edges.positions[a.index], s_.L, X)
+            sg = np.sign(np.einsum("ij,ij->i", a.n, image_flow(pc, s_.motion.omega, K)))
+            a.c = a.c + (delta_px * np.sign(p) * sg)[:, None] * a.n
+            a.residual = np.einsum("ij,ij->i", a.n, a.u - a.c)
+        return out
+
+    C.associate_windows = patched
+    try:
+        yield
+    finally:
+        C.associate_windows = orig
+
+
 @contextlib.contextmanager
 def anchored_prior_patch():
     """While active, ``calibrator._solve_round`` builds each window's GICP prior (and initial value) at
@@ -267,6 +341,10 @@ def run_one(sim, prepared, ablation: str, base_params: dict, lag_true: float | N
         patch = true_poses_patch(truth)
     if ablation in ("anchored", "anchored_pixels_lag"):
         patch = anchored_prior_patch()
+    if ablation == "dark_side":
+        pol, margin = polarity_images(rec, truth, prep.motions)
+        patch = dark_side_patch(pol, margin, DARK_SIDE_PX)
+        params.update(workers=1)
     if ablation in ("pixels", "pixels_band", "pixels_lag", "anchored_pixels_lag", "all"):
         from evlcal.service.cmax import EdgePixels
 
