@@ -723,43 +723,6 @@ def _place_in_gaps(pos: np.ndarray, b_e: np.ndarray, b_p: np.ndarray, uv_e: np.n
     return bs * t[:, None], crease
 
 
-def _reflectivity_step(refl: np.ndarray, ys: np.ndarray, xs: np.ndarray, sy: np.ndarray, sx: np.ndarray,
-                       min_contrast: float = 4.0, max_mixed: float = 0.2) -> np.ndarray:
-    """Sub-pixel position of a reflectivity step along the pixel steps ``(sy, sx)`` (towards the
-    partner pixel) from the edge pixels ``(ys, xs)`` of the float reflectivity image ``refl``
-    (0 = no data): (N,) offset in steps from the edge pixel's centre, in [-0.5, 0.5].
-
-    A pixel's reflectivity is the mean of its points, so a pixel the step crosses mixes the two
-    sides' levels in proportion to its area on each side.  With the levels ``a`` (the pixel
-    behind, own side) and ``b`` (two steps ahead, the partner's side) and the fractions
-    ``f_i = (R_i - b) / (a - b)`` (clipped to [0, 1]) of the edge pixel (i = 0) and its partner
-    (i = 1), the step lies at ``-0.5 + f_0 + f_1``: exact for a straight step across an
-    axis-aligned profile, wherever it falls in the two pixels (pixels without points must be 0 in
-    ``refl``: a filled hole mixes nothing).  A profile where both pixels are mixed (``f_1`` above
-    ``max_mixed`` and ``f_0`` below ``1 - max_mixed``: no single step) keeps the pixel centre,
-    and the offset is clipped to the Canny pixel ([-0.5, 0.5]: Canny keeps the pixel nearer the
-    step).  Canny's pixel alone is off by up to half a pixel, the same along a straight edge:
-    measured on the simulator (Avia, office seeds 0-1) the mean offset of the extracted points of
-    one 10 cm true-edge piece from it was 0.28 px RMS (0.18-0.23 with this step).  0 where the
-    profile leaves the image, has no data or less than ``min_contrast`` levels."""
-    H, W = refl.shape
-
-    def at(k):
-        yy, xx = ys + k * sy, xs + k * sx
-        inside = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
-        return np.where(inside, refl[np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)], 0.0), inside
-
-    (a, ia), (r0, i0), (r1, i1), (b, ib) = at(-1), at(0), at(1), at(2)
-    den = a - b
-    ok = ia & i0 & i1 & ib & (a > 0) & (r0 > 0) & (r1 > 0) & (b > 0) & (np.abs(den) >= min_contrast)
-    den = np.where(ok, den, 1.0)
-    f0, f1 = np.clip((r0 - b) / den, 0.0, 1.0), np.clip((r1 - b) / den, 0.0, 1.0)
-    # one step mixes one pixel at most; and Canny's pixel is the one nearer the step
-    ok &= (f1 <= max_mixed) | (f0 >= 1.0 - max_mixed)
-    x0 = np.clip(-0.5 + f0 + f1, -0.5, 0.5)
-    return np.where(ok, x0, 0.0)
-
-
 def _shift3(a: np.ndarray, dy: int, dx: int) -> np.ndarray:
     """``_shift`` for (H,W,3) arrays, zero outside."""
     return np.stack([_shift(a[..., k], dy, dx, 0.0) for k in range(a.shape[2])], -1)
@@ -890,7 +853,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   plane_max_rms_m: float | None = None, plane_same_side: bool = True,
                   plane_depth_edges: bool = True,
                   bridge_rows: bool = True, bridge_max_gaps: float = 1.5,
-                  crease_check: bool = True, subpixel_reflectivity: bool = False,
+                  crease_check: bool = True,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
 
@@ -903,15 +866,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     ``gap_rel_tol`` the relative depth window of the side planes; ``crease_check`` tries
     the side planes' intersection on every edge point (``False``: in sampling gaps only);
     ``bridge_rows`` / ``bridge_max_gaps`` fill edges that cross the rows of a ring image
-    (see the module doc).  ``subpixel_reflectivity`` places a reflectivity edge inside its
-    pixel from the mixing of the two sides' reflectivity (:func:`_reflectivity_step`; not on
-    ring images).  Off by default: on the simulator (Avia) it halved the median offset of the
-    reflectivity edge points from the true edges (0.18-0.24 -> 0.08-0.09 virtual px) and cut the
-    extracted cloud's first-order bias of X at the truth on office seeds 0 and 3 by a third, but
-    not on lab seeds 0-1, and calibrations were not reliably better: 1 s + 1.5 s seeds 0-3 median
-    0.106 deg / 0.91 cm -> 0.099 / 0.63 with office seed 3 lost (1.47 deg off, ill_conditioned),
-    3 s + 4 s seeds 0-1 median 0.069 / 0.44 -> 0.066 / 0.49, worse in 3 of 4 (benchmarks/RESULTS.md,
-    "Where the error of X comes from").
+    (see the module doc).
     """
     import time
 
@@ -1114,17 +1069,6 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     uv = np.stack([xs_e, ys_e], 1).astype(np.int64)
     flat = ys_e * W + xs_e
     pos = cen[flat].copy()
-    rings = model.resolution_rad[1] > gap_factor * model.resolution_rad[0]
-    if subpixel_reflectivity and ys_r.size and not rings:
-        # the step inside (or next to) the Canny pixel, along the gradient towards the partner; the
-        # point takes the bearing there at its cluster's range (the plane step below moves it along
-        # that ray onto its surface).  Not on ring images (spinning LiDARs): across the rings the
-        # pixels do not touch, and along them it moved points off the creases the crease check
-        # places (tests/test_edges.py, spinning office: 0.30 of the points off the corners)
-        x0 = _reflectivity_step(np.where(observed, refl_img, 0.0), ys_r, xs_r, sgn * qy, sgn * qx)
-        nd = ys_d.size + ys_c.size
-        b_sub = model.pixel_bearings(xs_r + x0 * sgn * qx, ys_r + x0 * sgn * qy)
-        pos[nd:] = b_sub * np.linalg.norm(pos[nd:], axis=1, keepdims=True)
     if ys_d.size:
         # depth edges: the foreground points of the near pixel's half towards the jump
         # (the surface right at the occluding boundary, also when seen at a grazing angle)
@@ -1263,7 +1207,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   crease_smooth=crease_smooth, crease_offset=crease_offset, line_iterations=line_iterations,
                   line_min_linearity=line_min_linearity, line_max_move_rel=line_max_move_rel,
                   spacing_m=float(spacing_m), bridge_rows=bridge_rows, bridge_max_gaps=bridge_max_gaps,
-                  gap_rel_tol=gap_rel_tol, crease_check=crease_check, subpixel_reflectivity=subpixel_reflectivity,
+                  gap_rel_tol=gap_rel_tol, crease_check=crease_check,
                   bridged_points=n_bridged, creases_placed=int(on_crease.sum()), n_points=int(xyz.shape[0]))
     return EdgeResult(edges=edges, model=model, depth=depth_img, reflectivity=refl_img, observed=observed,
                       depth_edges=d_edges | c_edges, reflectivity_edges=r_edges, reflectivity_edges_raw=r_raw,
