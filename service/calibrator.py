@@ -10,8 +10,8 @@ Stages (paper III-B..E, plus the joint graph):
    image, edge event pixels), a rotation track from the omegas;
 3. LiDAR localisation: every window's scan deskewed along the rotation track with the
    current extrinsic and registered to P_s by GICP (pose L_k + information); with the
-   motion rotation (default) this first pass is rough (one wide-gate GICP pass, 15 cm
-   scan voxels; 10 cm for the paper's pipeline, which keeps these poses): it only feeds
+   motion rotation (default) this first pass is rough (one wide-gate VGICP pass, 15 cm
+   scan voxels; GICP on 10 cm for the paper's pipeline, which keeps these poses): it only feeds
    step 4, the pivot and the first outer rounds;
 4. rotation first, from the motion: hand-eye rotation between the GICP and the CMax
    rotations (closed form);
@@ -191,7 +191,7 @@ class CalibrateParams:
     redeskew_linear_m: float = 0.05
     # the narrow-gate (refine) registration: "VGICP" against the map's 5 cm Gaussian voxels, or "GICP"
     # against its points (registration.RegistrationConfig.refine_registration_type), on scans
-    # downsampled to refine_scan_voxel_m (the rough pass keeps GICP on 15 cm).  Office 3 s + 4 s, 60
+    # downsampled to refine_scan_voxel_m (the rough pass: registration_wide).  Office 3 s + 4 s, 60
     # windows refined at the true extrinsic: GICP on 5 cm scans 0.034 deg / 2.7 mm off the truth (median),
     # pose NEES 10.6, 88 ms CPU per window; VGICP on 5 cm 0.024 / 2.0, NEES 6.9, 80 ms; VGICP on 7 cm
     # 0.026 / 2.2, NEES 7.4, 59 ms (GICP on 7 cm had moved the poses up to 0.069 deg / 6.3 mm, NEES 11.9).
@@ -771,8 +771,8 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
 
     # 3. LiDAR localisation ---------------------------------------------------------
     # With the motion rotation this first pass feeds the closed-form hand-eye rotation, the
-    # pivot and the first rough_rounds outer rounds only: one wide-gate GICP pass per window on
-    # 15 cm voxels (10 cm for the paper's pipeline, which keeps them); after those rounds every
+    # pivot and the first rough_rounds outer rounds only: one wide-gate pass per window on 15 cm
+    # voxels (registration_wide; GICP on 10 cm for the paper's pipeline, which keeps them); after those rounds every
     # window is deskewed again and refined (narrow gate, full resolution) from these poses.
     half_ns = 50_000_000
     t = time.perf_counter()

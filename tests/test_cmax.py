@@ -142,7 +142,7 @@ def test_warm_start_converges_to_the_same_answer(cam):
 @pytest.mark.parametrize("hessian_stride", [1, 2])
 def test_curvature_matches_second_differences_of_the_objective(cam, hessian_stride):
     """The reported curvature against second differences of the objective on ALL events - also
-    when it is taken on every 2nd event and scaled (CmaxConfig.hessian_stride, the calibrator's)."""
+    when it is taken on every 2nd event and scaled (CmaxConfig.hessian_stride; the calibrator uses 4)."""
     omega = np.array([1.0, 0.7, -0.5])
     sim, ev = _window(cam, omega, seed=9)
     solver = ContrastMaximizer(cam, CmaxConfig(hessian_stride=hessian_stride, hessian_min_events=10_000))
