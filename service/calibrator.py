@@ -446,10 +446,8 @@ def _holdout_cost(states, edges, occluders, K, cam, X, gate, m, lag_px=0.0, shar
     """Held-out score at X: mean of min(|d|, gate) over in-view edge points, unmatched
     points counting as the gate (so losing matches cannot look like a better fit);
     and the plain PPRE of the matched ones."""
-    if share is not None:
-        assoc = share(states, X, gate, m, use_holdout=True, lag_px=lag_px)
-    else:
-        assoc = associate_windows(states, edges, occluders, K, cam, X, gate, m, use_holdout=True, lag_px=lag_px)
+    share = share or _AssociationShare(states, edges, occluders, K, cam, workers=1)
+    assoc = share(states, X, gate, m, use_holdout=True, lag_px=lag_px)
     tot, n, res = 0.0, 0, []
     for a in assoc.values():
         in_view = a.counts.get("in_view", 0) - a.counts.get("hidden", 0)
@@ -500,6 +498,7 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
     than ``cfg.rough_keep_deg`` / ``cfg.rough_keep_m``).  ``timings`` accumulates
     ``relocalisation_s``; ``share``: an :class:`_AssociationShare` for the association of the rounds."""
     X_deskew = X.copy() if X_deskew is None else np.asarray(X_deskew, np.float64).copy()
+    share = share or _AssociationShare(states, edges, occ, K, cam, workers=1)
     rounds = []
     sol = None
     lag = float(cfg.event_lag_px)
@@ -508,11 +507,7 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
     for r in range(cfg.max_rounds):
         gate = float(cfg.gates_px[min(r, len(cfg.gates_px) - 1)])
         while True:
-            if share is not None:
-                assoc = share(states, X, gate, cfg.association_m, use_holdout=False, lag_px=lag)
-            else:
-                assoc = associate_windows(states, edges, occ, K, cam, X, gate, cfg.association_m, use_holdout=False,
-                                          lag_px=lag)
+            assoc = share(states, X, gate, cfg.association_m, use_holdout=False, lag_px=lag)
             try:
                 sol, n_rows = _solve_round(states, assoc, K, X, cfg, staged=(r == 0))
                 break
