@@ -324,6 +324,10 @@ def test_motion_command_bad_input_exits_2(cam, tmp_path, capsys):
 
 # ---- acceptance on the simulator ---------------------------------------------------------------
 
+LAB1 = dict(scene="lab", seed=1, static_s=0.3, motion_s=1.5, lidar="avia")
+SIMULATIONS = {"simulated": [LAB1]}  # pre-simulated (conftest); office-seed0 is conftest's sim_office
+
+
 @pytest.fixture(scope="module", params=["office-seed0", "lab-seed1"])
 def simulated(request):
     """The shared office recording (conftest ``sim_office``: seed 0, 1.0 s static + 1.5 s
@@ -332,8 +336,7 @@ def simulated(request):
         return request.getfixturevalue("sim_office")
     from evlcal.clients.simulate.cache import cached_simulation
 
-    return cached_simulation(request.config.cache.mkdir("evlcal-sim"), scene="lab", seed=1, static_s=0.3,
-                             motion_s=1.5, lidar="avia")
+    return cached_simulation(request.config.cache.mkdir("evlcal-sim"), **LAB1)
 
 
 @pytest.mark.e2e

@@ -380,6 +380,15 @@ def sim_dir(request):
     return cache.mkdir("evlcal-sim") if cache is not None else tempfile.mkdtemp(prefix="evlcal-sim-")
 
 
+def _static_kwargs(scene: str, lidar: str, static_s: float = 1.0) -> dict:
+    return dict(scene=scene, seed=0, static_s=static_s, motion_s=0.0, lidar=lidar)
+
+
+# pre-simulated (conftest): what the simulator tests below load through ``sim_dir``
+SIMULATIONS = {"sim_dir": [_static_kwargs(sc, li) for sc in ("office", "lab") for li in ("avia", "spinning32")]
+               + [_static_kwargs(sc, "avia", 3.0) for sc in ("office", "lab")]}
+
+
 def _sim_static(scene: str, lidar: str, sim_dir, static_s: float = 1.0):
     """Static stage only of a simulated rig (seed 0); cached on disk and for the module."""
     key = (scene, lidar, static_s)
@@ -388,7 +397,7 @@ def _sim_static(scene: str, lidar: str, sim_dir, static_s: float = 1.0):
         from evlcal.clients.simulate.cache import cached_simulation
         from evlcal.service.static_stage import accumulate_static_cloud
 
-        sim = cached_simulation(sim_dir, scene=scene, seed=0, static_s=static_s, motion_s=0.0, lidar=lidar)
+        sim = cached_simulation(sim_dir, **_static_kwargs(scene, lidar, static_s))
         cloud = accumulate_static_cloud(sim.recording, sim.truth.static_interval_ns)
         div = np.deg2rad(LIDAR_PROFILES[lidar].divergence_deg)
         _SIM_CACHE[key] = (sim, cloud, div)

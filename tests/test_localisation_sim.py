@@ -72,12 +72,15 @@ def office0(sim_office):
     return Stage(sim_office)
 
 
+OFFICE1 = dict(scene="office", seed=1, static_s=1.0, motion_s=1.5, lidar="avia")
+SIMULATIONS = {"office1": [OFFICE1]}  # pre-simulated (conftest)
+
+
 @pytest.fixture(scope="module")
 def office1(request):
     from evlcal.clients.simulate.cache import cached_simulation
 
-    sim = cached_simulation(request.config.cache.mkdir("evlcal-sim"), scene="office", seed=1, static_s=1.0,
-                            motion_s=1.5, lidar="avia")
+    sim = cached_simulation(request.config.cache.mkdir("evlcal-sim"), **OFFICE1)
     return Stage(sim)
 
 

@@ -88,6 +88,8 @@ def test_unknown_online_parameter_is_a_service_error():
 
 
 LONG = dict(scene="office", seed=0, static_s=1.0, motion_s=3.0, lidar="avia")
+LONG_5S = {**LONG, "motion_s": 5.0}
+SIMULATIONS = {"sim_office_long": [LONG], "sim_office_5s": [LONG_5S]}  # pre-simulated (conftest)
 
 
 @pytest.fixture(scope="module")
@@ -322,7 +324,7 @@ def sim_office_5s(request):
     """The office recording with 5 s of motion: room for a second warm-up."""
     from evlcal.clients.simulate.cache import cached_simulation
 
-    return cached_simulation(request.config.cache.mkdir("evlcal-sim"), **{**LONG, "motion_s": 5.0})
+    return cached_simulation(request.config.cache.mkdir("evlcal-sim"), **LONG_5S)
 
 
 def test_a_wrong_warm_up_is_detected_and_done_again(sim_office_5s, monkeypatch):
