@@ -7,7 +7,12 @@ process, :mod:`evlcal.service.parallel`), the stage timings of the result, and t
 against the simulator's truth.  The goal is a factor <= 1.0 on
 2 cores.  The 1-minute load average is printed: on a shared machine it dominates.
 
-    .venv/bin/python benchmarks/bench_calibrate.py [--static 3 --motion 4] [--append]
+    .venv/bin/python benchmarks/bench_calibrate.py [--static 3 --motion 4] [--append] [--timeline]
+
+``--timeline`` also prints wall-clock spans of the calibrator's stages (this process) with the
+CPU that this process and the helper used inside each, and a strip chart of both processes' CPU
+use per 0.25 s (sampled from /proc every 20 ms): which one is busy when.  The wrappers and the
+sampler cost a few ms.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ def main() -> None:
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "evlcal-bench-sim"),
                     help="simulation cache directory")
     ap.add_argument("--append", action="store_true", help="append the result to benchmarks/RESULTS.md")
+    ap.add_argument("--timeline", action="store_true", help="print per-stage spans and both processes' CPU over time")
     args = ap.parse_args()
 
     from evlcal.clients.cli import main as cli
@@ -48,11 +54,16 @@ def main() -> None:
         path = Path(d) / "office.h5"
         write_native(path, sim.recording)
         out = Path(d) / "result.json"
+        tl = _Timeline() if args.timeline else None
         load = os.getloadavg()[0]
         c0, w0, h0 = time.process_time(), time.perf_counter(), helper_cpu_s()
+        if tl is not None:
+            tl.start(w0)
         with contextlib.redirect_stdout(io.StringIO()):
             rc = cli(["calibrate", str(path), "--out", str(out), "--quiet"])
         wall, cpu, cpu_h = time.perf_counter() - w0, time.process_time() - c0, helper_cpu_s() - h0
+        if tl is not None:
+            tl.stop()
         load_end = os.getloadavg()[0]
         doc = json.loads(out.read_text())
     e = extrinsic_error(doc["T_lidar_camera"], sim.truth.T_lidar_camera)
@@ -73,12 +84,116 @@ def main() -> None:
     ]
     text = "\n".join(lines)
     print(text)
+    if tl is not None:
+        print(tl.report())
     if args.append:
         stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
         res = Path(__file__).with_name("RESULTS.md")
         with res.open("a") as f:
             f.write(f"\n## evlcal calibrate, whole (benchmarks/bench_calibrate.py) — {stamp}; 2 cores, 24 GiB, "
                     f"Debian 12, Python {platform.python_version()}\n\n```\n{text}\n```\n")
+
+
+class _Timeline:
+    """Wall-clock spans of the calibrator's stage functions (wrapped in this process) and both
+    processes' CPU time sampled from /proc every ``dt`` s (Linux)."""
+
+    # (module, attribute) of the functions whose calls become spans; "Class.method" for methods
+    TARGETS = [("static_stage", "find_static_interval"), ("edges", "static_edges"),
+               ("calibrator", "start_motion_stage"), ("calibrator", "finish_motion_stage"),
+               ("registration", "StaticMap.__init__"), ("calibrator", "_localise"),
+               ("calibrator", "_solve_round"), ("calibrator", "_AssociationShare.__call__"),
+               ("calibrator", "_holdout_cost"), ("calibrator", "_update_event_lag"),
+               ("calibrator", "extrinsic_covariance"), ("calibrator", "_refine"),
+               ("calibrator", "_restarts_while_doubtful")]
+
+    def __init__(self, dt: float = 0.02):
+        import importlib
+        import threading
+
+        self.dt, self.spans, self.samples, self._stop = dt, [], [], threading.Event()
+        self._depth = 0
+        for mod_name, attr in self.TARGETS:
+            mod = importlib.import_module(f"evlcal.service.{mod_name}")
+            owner, name = mod, attr
+            if "." in attr:
+                cls, name = attr.split(".")
+                owner = getattr(mod, cls)
+            setattr(owner, name, self._wrap(getattr(owner, name), attr))
+
+    def _wrap(self, f, label):
+        import functools
+
+        @functools.wraps(f)
+        def w(*a, **k):
+            t0, d = time.perf_counter(), self._depth
+            self._depth += 1
+            try:
+                return f(*a, **k)
+            finally:
+                self._depth -= 1
+                self.spans.append((label, t0, time.perf_counter(), d))
+        return w
+
+    @staticmethod
+    def _cpu(pid) -> float:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
+            return float("nan")
+
+    def _sample(self):
+        from evlcal.service import parallel
+
+        while not self._stop.is_set():
+            pids = [pid for ex in list(parallel._helpers) for pid in list(getattr(ex, "_processes", None) or {})]
+            h = sum(self._cpu(p) for p in pids) if pids else 0.0
+            self.samples.append((time.perf_counter(), self._cpu("self"), h))
+            self._stop.wait(self.dt)
+
+    def start(self, t0: float) -> None:
+        import threading
+
+        self.t0 = t0
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _cpu_at(self, t):
+        import numpy as np
+
+        s = np.array(self.samples)
+        ok = np.isfinite(s[:, 2])
+        return float(np.interp(t, s[:, 0], s[:, 1])), float(np.interp(t, s[ok, 0], s[ok, 2]))
+
+    def report(self) -> str:
+        import numpy as np
+
+        out = ["timeline (s from the call; CPU s of this process / the helper inside each span):"]
+        for label, a, b, d in sorted(self.spans, key=lambda x: x[1]):
+            (m0, h0), (m1, h1) = self._cpu_at(a), self._cpu_at(b)
+            out.append(f"  {'  ' * d}{label:<28s} {a - self.t0:6.2f} - {b - self.t0:6.2f}  wall {b - a:5.2f}  "
+                       f"main {m1 - m0:5.2f}  helper {h1 - h0:5.2f}")
+        s = np.array(self.samples)
+        edges_t = np.arange(self.t0, s[-1, 0] + 0.25, 0.25)
+        m = np.interp(edges_t, s[:, 0], s[:, 1])
+        ok = np.isfinite(s[:, 2])
+        h = np.interp(edges_t, s[ok, 0], s[ok, 2])
+        bar = " .:-=+*#%@"
+        um = np.clip(np.diff(m) / 0.25, 0, 1)
+        uh = np.clip(np.diff(h) / 0.25, 0, 1)
+        out.append("CPU use per 0.25 s (' '=idle ... '@'=one full core):")
+        for i in range(0, len(um), 40):
+            out.append(f"  t={i * 0.25:5.1f}  main   |" + "".join(bar[int(round(u * 9))] for u in um[i:i + 40]) + "|")
+            out.append("           helper |" + "".join(bar[int(round(u * 9))] for u in uh[i:i + 40]) + "|")
+        tot = edges_t[-1] - edges_t[0]
+        out.append(f"  mean use over {tot:.1f} s: main {um.mean():.2f}, helper {uh.mean():.2f} of a core")
+        return "\n".join(out)
 
 
 if __name__ == "__main__":
