@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from cmax_synth import SyntheticRotation, davis_camera
+from conftest import OFFICE
 from evlcal.clients.cli import main
 from evlcal.service.cmax import (CmaxConfig, ContrastMaximizer, WindowObjective, estimate_motion,
                                  rotation_coefficients, warp_normalized)
@@ -325,7 +326,7 @@ def test_motion_command_bad_input_exits_2(cam, tmp_path, capsys):
 # ---- acceptance on the simulator ---------------------------------------------------------------
 
 LAB1 = dict(scene="lab", seed=1, static_s=0.3, motion_s=1.5, lidar="avia")
-SIMULATIONS = {"simulated": [LAB1]}  # pre-simulated (conftest); office-seed0 is conftest's sim_office
+SIMULATIONS = {"simulated": [OFFICE, LAB1]}  # pre-simulated (conftest); office-seed0 is conftest's sim_office
 
 
 @pytest.fixture(scope="module", params=["office-seed0", "lab-seed1"])
