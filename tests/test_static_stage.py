@@ -220,10 +220,8 @@ def test_ten_million_points_accumulate_within_bounded_memory():
 
 
 @pytest.mark.e2e
-def test_simulator_static_interval_is_found():
-    from evlcal.clients.simulate import simulate
-
-    sim = simulate(scene="office", seed=0, static_s=1.0, motion_s=0.5, lidar="avia")
+def test_simulator_static_interval_is_found(sim_office):
+    sim = sim_office  # the shared office recording (conftest): 1 s static, then 1.5 s of motion
     iv = find_static_interval(sim.recording)
     _assert_inside_truth(iv, sim.truth.static_interval_ns, 0.75)
     assert iv.moving_event_rate_hz > 10 * iv.event_rate_hz
