@@ -9,6 +9,13 @@ Fixtures (each a :class:`evlcal.clients.simulate.Simulation` with ``.recording``
 The disk cache lives in pytest's cache directory (``.pytest_cache/d/evlcal-sim``) and is keyed
 by the arguments and the simulator's source, so a changed simulator simulates anew.  Do not
 mutate the recordings: every test of the session shares them.
+
+Pre-simulation: a test module maps each of its fixtures that loads cached simulations to them in
+a module-level ``SIMULATIONS = {"fixture": [simulate kwargs, ...]}`` (the dictionaries exactly as
+the fixture passes them); this file's fixtures are in ``FIXTURE_SIMULATIONS``.  After collection,
+the simulations the selected tests' fixtures need and the cache lacks are simulated two at a
+time (the simulator is single-threaded), not one by one as the tests reach them.  A map that
+drifts from its fixture only costs time: the fixture then simulates its own.
 """
 
 from __future__ import annotations
@@ -19,6 +26,32 @@ import pytest
 
 OFFICE = dict(scene="office", seed=0, static_s=1.0, motion_s=1.5, lidar="avia")
 SPINNING = dict(scene="office", seed=0, static_s=0.5, motion_s=0.5, lidar="spinning32")
+
+
+FIXTURE_SIMULATIONS = {"sim_office": [OFFICE], "sim_office_file": [OFFICE], "sim_spinning": [SPINNING]}
+
+
+def pytest_collection_finish(session):
+    if session.config.option.collectonly or getattr(session.config, "cache", None) is None:
+        return
+    runs = []
+    for item in session.items:
+        maps = (FIXTURE_SIMULATIONS, getattr(getattr(item, "module", None), "SIMULATIONS", {}))
+        for name in getattr(item, "fixturenames", ()):
+            for m in maps:
+                runs += m.get(name, [])
+    if not runs:
+        return
+    from evlcal.clients.simulate.cache import entry_path, warm_cache
+
+    cache_dir = session.config.cache.mkdir("evlcal-sim")
+    missing = {entry_path(cache_dir, **kw) for kw in runs if not entry_path(cache_dir, **kw).exists()}
+    if missing:
+        tr = session.config.pluginmanager.get_plugin("terminalreporter")
+        if tr is not None:
+            n = len(missing)
+            tr.write_line(f"pre-simulating {n} recording{'s' if n != 1 else ''}, two at a time (cached in {cache_dir})")
+        warm_cache(cache_dir, runs, workers=2)
 
 
 def _cache_dir(request):

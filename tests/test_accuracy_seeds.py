@@ -1,9 +1,9 @@
 """Issue 7 on several simulated recordings: accuracy over seeds and presets, the honesty of the
 covariance (NEES over seeds), and the textureless preset coming out ``ill_conditioned``.
 
-Ground truth: each simulation's ``T_lidar_camera``.  The recordings are the test suite's short
-ones (1 s static + 1.5 s motion, Livox Avia); the issue's targets are stated next to what these
-short recordings reach (benchmarks/RESULTS.md has the 3 s + 4 s figures).  Slow: e2e."""
+Ground truth: each simulation's ``T_lidar_camera``.  The issue's accuracy target is checked on
+3 s static + 4 s motion recordings (Livox Avia, office and lab, seeds 0-1); the test suite's short
+ones (1 s + 1.5 s) are checked against what they reach, and carry the covariance test.  Slow: e2e."""
 
 from __future__ import annotations
 
@@ -17,14 +17,25 @@ RUNS = [("office", 0), ("office", 1), ("lab", 0), ("lab", 1)]
 # seeds the covariance's constants (service/covariance.py) were not fitted on: they were fitted on
 # seeds 0-1 of office and lab, at these lengths and at 3 s + 4 s
 HELD_OUT = [("office", 2), ("office", 3), ("lab", 2), ("lab", 3)]
+LONG_RUNS = [("office", 0), ("office", 1), ("lab", 0), ("lab", 1)]
+SHORT, LONG = (1.0, 1.5), (3.0, 4.0)  # static, motion (s)
 
 
-def _simulation(request, scene, seed):
+def _kwargs(scene, seed, length=SHORT):
+    return dict(scene=scene, seed=seed, static_s=length[0], motion_s=length[1], lidar="avia")
+
+
+# pre-simulated (conftest), two at a time
+SIMULATIONS = {"seed_results": [_kwargs(*r) for r in RUNS], "held_out_results": [_kwargs(*r) for r in HELD_OUT],
+               "long_results": [_kwargs(*r, LONG) for r in LONG_RUNS], "textureless": [_kwargs("textureless", 0)]}
+
+
+def _simulation(request, scene, seed, length=SHORT):
     from conftest import _cache_dir
 
     from evlcal.clients.simulate.cache import cached_simulation
 
-    return cached_simulation(_cache_dir(request), scene=scene, seed=seed, static_s=1.0, motion_s=1.5, lidar="avia")
+    return cached_simulation(_cache_dir(request), **_kwargs(scene, seed, length))
 
 
 def _error(doc, truth):
@@ -33,10 +44,10 @@ def _error(doc, truth):
     return np.concatenate([gtsam.Rot3.Logmap(gtsam.Rot3(E[:3, :3])), E[:3, 3]])
 
 
-def _results(request, runs):
+def _results(request, runs, length=SHORT):
     out = []
     for scene, seed in runs:
-        sim = _simulation(request, scene, seed)
+        sim = _simulation(request, scene, seed, length)
         doc = calibrate(sim.recording).document
         out.append((scene, seed, doc, _error(doc, np.asarray(sim.truth.T_lidar_camera))))
     return out
@@ -52,14 +63,39 @@ def held_out_results(request):
     return _results(request, HELD_OUT)
 
 
+@pytest.fixture(scope="module")
+def long_results(request):
+    return _results(request, LONG_RUNS, LONG)
+
+
+@pytest.fixture(scope="module")
+def textureless(request):
+    return _simulation(request, "textureless", 0)
+
+
+def _errors(results):
+    rot = np.array([np.degrees(np.linalg.norm(e[:3])) for *_, e in results])
+    trans = np.array([np.linalg.norm(e[3:]) for *_, e in results])
+    return rot, trans
+
+
 @pytest.mark.e2e
-def test_accuracy_over_seeds_and_presets(seed_results):
-    rot = np.array([np.degrees(np.linalg.norm(e[:3])) for *_, e in seed_results])
-    trans = np.array([np.linalg.norm(e[3:]) for *_, e in seed_results])
-    assert all(doc["status"] == "ok" for _, _, doc, _ in seed_results), [d["status"] for _, _, d, _ in seed_results]
-    # issue 7's target is a median of 0.1 deg / 1 cm: met on 3 s + 4 s recordings (benchmarks/
-    # bench_accuracy.py: median 0.075 deg / 0.42 cm over these four); on these 1.5 s motion stages
-    # we measure a median of 0.11 deg / 0.64 cm (worst: office seed 0, 0.23 deg / 0.9 cm)
+def test_accuracy_over_seeds_and_presets_meets_the_issue_target(long_results):
+    """Issue 7's target, median over seeds and presets <= 0.1 deg / 1 cm, on 3 s + 4 s recordings.
+    Measured (bench_accuracy.py, 4e3cd9a): median 0.070 deg / 0.49 cm, worst 0.081 / 0.57."""
+    rot, trans = _errors(long_results)
+    assert all(doc["status"] == "ok" for _, _, doc, _ in long_results), [d["status"] for *_, d, _ in long_results]
+    assert np.median(rot) <= 0.1 and np.median(trans) <= 0.01, (rot, trans)
+    assert rot.max() < 0.15 and trans.max() < 0.01, (rot, trans)
+
+
+@pytest.mark.e2e
+def test_accuracy_on_the_short_recordings(seed_results):
+    """The 1 s + 1.5 s recordings (fewer windows, a sparser edge cloud) fall short of the target:
+    measured median 0.115 deg / 0.86 cm over seeds 0-3 (222fee8); over these four (seeds 0-1)
+    0.116 deg / 0.72 cm, worst 0.231 deg (office seed 0) and 1.09 cm (office seed 1)."""
+    rot, trans = _errors(seed_results)
+    assert all(doc["status"] == "ok" for _, _, doc, _ in seed_results), [d["status"] for *_, d, _ in seed_results]
     assert np.median(rot) < 0.15 and np.median(trans) < 0.01, (rot, trans)
     assert rot.max() < 0.35 and trans.max() < 0.015, (rot, trans)
 
@@ -72,9 +108,8 @@ def _nees(results):
 def test_covariance_is_honest_over_seeds(seed_results, held_out_results):
     """Mean NEES of X over the seeds within the band the issue asks for ([3, 12]; chi2(6): 6),
     over 8 recordings of which 4 (seeds 2-3) were held out of fitting the covariance's constants.
-    Measured: fitted seeds 6.7 (1.6-12.3), held out 10.5 (lab seed 2: 31.7, its 1.98 cm error 2.8-3.5 sigma
-    along three of the covariance's six eigen-directions; 2.5-5.4 for the other three); all 8: 8.6,
-    median 4.1."""
+    Measured on 4e3cd9a-era code (RESULTS, "Final wall time and robustness"): all 8 mean 5.5, median 3.9
+    (when the constants were fitted: 8.6, median 4.1, lab seed 2 the largest at 31.7)."""
     fitted, held = _nees(seed_results), _nees(held_out_results)
     nees = np.concatenate([fitted, held])
     assert 3.0 <= np.mean(nees) <= 12.0, (fitted, held)
@@ -89,10 +124,10 @@ def test_covariance_is_honest_over_seeds(seed_results, held_out_results):
 
 
 @pytest.mark.e2e
-def test_textureless_scene_is_ill_conditioned_along_its_error(request):
+def test_textureless_scene_is_ill_conditioned_along_its_error(textureless):
     """Plain walls and one box: the calibration says ill_conditioned, names the weak
     directions, and the true error lies mostly along them."""
-    sim = _simulation(request, "textureless", 0)
+    sim = textureless
     doc = calibrate(sim.recording).document
     assert doc["status"] == "ill_conditioned", doc["status_reason"]
     weak = doc["observability"]["weak_directions"]

@@ -289,6 +289,26 @@ def test_deterministic_for_a_seed():
     np.testing.assert_array_equal(a.truth.T_world_camera, b.truth.T_world_camera)
 
 
+def test_cache_warmed_in_parallel_holds_what_a_serial_simulation_gives(tmp_path):
+    """warm_cache simulates the missing entries in two spawned processes; loading them gives the
+    recordings simulate() gives in this process, and a second warm-up simulates nothing."""
+    from evlcal.clients.simulate.cache import cached_simulation, entry_path, warm_cache
+
+    runs = [dict(scene="lab", seed=7, static_s=0.05, motion_s=0.08), dict(scene="office", seed=3, static_s=0.05,
+                                                                            motion_s=0.06)]
+    made = warm_cache(tmp_path, runs + runs[:1], workers=2)
+    assert sorted(made) == sorted(entry_path(tmp_path, **kw) for kw in runs)
+    for kw in runs:
+        cached, fresh = cached_simulation(tmp_path, **kw), simulate(**kw)
+        ea, eb = cached.recording.all_events, fresh.recording.all_events
+        assert len(ea) > 500
+        for col in ("x", "y", "t", "p"):
+            np.testing.assert_array_equal(getattr(ea, col), getattr(eb, col))
+        np.testing.assert_array_equal(cached.recording.all_points.xyz, fresh.recording.all_points.xyz)
+        np.testing.assert_array_equal(cached.truth.T_lidar_camera, fresh.truth.T_lidar_camera)
+    assert warm_cache(tmp_path, runs, workers=2) == []
+
+
 def test_bad_parameters_are_clear_errors():
     with pytest.raises(SimulationError, match="'nowhere'"):
         simulate("nowhere")
