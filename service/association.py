@@ -48,7 +48,9 @@ class AssociationConfig:
 @dataclass
 class Association:
     """Correspondences of one window.  ``index`` into the edge cloud; ``c``/``n`` (N,2)
-    undistorted pixels / unit normals; ``u`` the projections used; ``residual`` d_i (px)."""
+    undistorted pixels / unit normals; ``u`` the projections used; ``residual`` d_i (px);
+    ``polarity`` (N,) the mean event polarity of the m matched edge pixels when the
+    :class:`EventIndex` holds one (None otherwise; :mod:`.event_polarity`)."""
 
     index: np.ndarray
     c: np.ndarray
@@ -56,6 +58,7 @@ class Association:
     u: np.ndarray
     residual: np.ndarray
     counts: dict = field(default_factory=dict)
+    polarity: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.index.shape[0])
@@ -110,12 +113,19 @@ def _pad3(a: np.ndarray) -> np.ndarray:
 class EventIndex:
     """kNN index over one window's edge event pixels ``px`` (M,2, undistorted pixels), built
     once and queried every outer round (the pixels do not change; only the projections do).
-    :func:`associate` takes it in place of the pixel array."""
+    :func:`associate` takes it in place of the pixel array.  ``polarity`` (M,) optional mean
+    event polarity per pixel (:func:`evlcal.service.event_polarity.edge_polarity`), for the
+    dark-side offset."""
 
-    def __init__(self, px: np.ndarray):
+    def __init__(self, px: np.ndarray, polarity: np.ndarray | None = None):
         import small_gicp
 
         self.px = np.asarray(px, np.float64).reshape(-1, 2)
+        self.polarity = None
+        if polarity is not None:
+            self.polarity = np.asarray(polarity, np.float64).ravel()
+            if self.polarity.shape[0] != self.px.shape[0]:
+                raise CalibrationError(f"{self.polarity.shape[0]} polarities for {self.px.shape[0]} edge event pixels")
         self._pts = _pad3(self.px)  # the tree's points (z = 0), kept alive with it
         self._tree = small_gicp.KdTree(self._pts) if self.px.shape[0] else None
 
@@ -145,7 +155,7 @@ def image_flow(p_c: np.ndarray, omega: np.ndarray, K: np.ndarray, dt: float = 1e
 def associate(edge_xyz: np.ndarray, edge_dir: np.ndarray | None, event_px, K: np.ndarray,
               width: int, height: int, T_lidar0_lidark: np.ndarray, T_lidar_camera: np.ndarray,
               cfg: AssociationConfig | None = None, occluders_lidar0: np.ndarray | None = None, *,
-              omega: np.ndarray | None = None, lag_px: float = 0.0) -> Association:
+              omega: np.ndarray | None = None, lag_px: float = 0.0, dark_px: float = 0.0) -> Association:
     """Associate edge points (``edge_xyz`` (N,3) in lidar0, unit ``edge_dir`` (N,3) or None)
     with edge event pixels ``event_px`` (M,2, undistorted pixels of I_k), or an
     :class:`EventIndex` of them (built once per window, reused over rounds).
@@ -154,7 +164,13 @@ def associate(edge_xyz: np.ndarray, edge_dir: np.ndarray | None, event_px, K: np
     threshold, so the edge of the sharp event image trails the intensity edge along the
     image motion.  With the window's ``omega`` and ``lag_px`` > 0 each centroid is moved
     forward along its normal, in the direction of the flow across the edge, by ``lag_px``.
-    (Measured on the simulator at the true extrinsic: +0.36 px median, per window 0.2-0.7.)"""
+    (Measured on the simulator at the true extrinsic: +0.36 px median, per window 0.2-0.7.)
+
+    Dark side (:mod:`.event_polarity`): when the :class:`EventIndex` holds the pixels'
+    polarity, each match carries the mean polarity ``p`` of its m pixels, and with ``omega``
+    and ``dark_px`` != 0 its centroid is moved by ``dark_px * sign(p) * s`` along n as well
+    (``s`` the sign of the flow across the edge; ``sign(p) s n`` points to the dark side, so
+    ``dark_px`` < 0 moves centroids that sit on the dark side back onto the edge)."""
     cfg = cfg or AssociationConfig()
     edge_xyz = np.asarray(edge_xyz, np.float64)
     if edge_xyz.ndim != 2 or edge_xyz.shape[1] != 3:
@@ -210,11 +226,15 @@ def associate(edge_xyz: np.ndarray, edge_dir: np.ndarray | None, event_px, K: np
         agree = (vn < 1e-6) | (cosang >= np.cos(np.radians(cfg.max_angle_deg)))
         counts["direction_disagrees"] = int((ok & ~agree).sum())
         ok &= agree
+    pol = None
+    if index is not None and index.polarity is not None:
+        pol = index.polarity[nb[ok]].mean(axis=1)
     idx, c, normal, uq = idx[ok], c[ok], normal[ok], uq[ok]
-    if omega is not None and lag_px != 0.0 and idx.size:
+    shift = lag_px + (dark_px * np.sign(pol) if pol is not None and dark_px != 0.0 else 0.0)
+    if omega is not None and np.any(shift != 0.0) and idx.size:
         flow_n = np.einsum("ij,ij->i", normal, image_flow(p_c[idx], omega, K))
-        c = c + (lag_px * np.sign(flow_n))[:, None] * normal
+        c = c + (shift * np.sign(flow_n))[:, None] * normal
     res = np.einsum("ij,ij->i", normal, uq - c)
     counts["matched"] = int(idx.size)
-    return Association(idx, c, normal, uq, res, counts)
+    return Association(idx, c, normal, uq, res, counts, pol)
 

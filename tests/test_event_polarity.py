@@ -1,0 +1,224 @@
+"""Event polarity and the dark-side offset: the joint estimate recovers known offsets; the
+association moves centroids towards the bright side; on a simulator recording the polarity
+finds the dark side the render shows, and the estimated offset agrees with the one measured
+from the ground truth alone (true-rotation event image against the rendered intensity)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evlcal.service.association import AssociationConfig, EventIndex, associate
+from evlcal.service.event_polarity import dark_signs, update_lag_dark
+
+
+def _rows(n, lag_true, dark_true, lag_now, dark_now, rng, balance=0.0, dark_balance=0.0, outliers=0.1):
+    s = np.where(rng.uniform(size=n) < 0.5 * (1 + balance), 1.0, -1.0)
+    d = np.where(rng.uniform(size=n) < 0.5 * (1 + dark_balance), 1.0, -1.0)
+    r = (lag_true - lag_now) * s + (dark_true - dark_now) * d + 0.05 + rng.normal(0, 0.3, n)
+    bad = rng.uniform(size=n) < outliers
+    r[bad] = rng.uniform(-3, 3, bad.sum())
+    return r, s, d
+
+
+@pytest.mark.parametrize("lag_true,dark_true", [(0.3, -0.15), (0.0, 0.0), (0.5, -0.3)])
+def test_update_lag_dark_recovers_known_offsets(lag_true, dark_true):
+    rng = np.random.default_rng(7)
+    r, s, d = _rows(5000, lag_true, dark_true, 0.1, 0.0, rng)
+    est = update_lag_dark(0.1, 0.0, r, s, d)
+    assert est.applied and est.dark_applied
+    assert est.lag_px == pytest.approx(lag_true, abs=0.03)
+    assert est.dark_px == pytest.approx(dark_true, abs=0.03)
+    assert est.step_dark_px == pytest.approx(est.dark_px)
+    # the outer loop's convergence step is the larger change of the two
+    assert abs(est.step_px) == pytest.approx(max(abs(est.step_lag_px), abs(est.step_dark_px)))
+    r2, s2, d2 = _rows(5000, lag_true, dark_true, est.lag_px, est.dark_px, rng)
+    assert abs(update_lag_dark(est.lag_px, est.dark_px, r2, s2, d2).step_px) < 0.03
+
+
+def test_update_lag_dark_keeps_an_unbalanced_dark_offset():
+    """Where nearly every edge has its dark side on the same side along n the offset is a shift of
+    the edges, not separable from the extrinsic: the dark step is refused, the lag's is not."""
+    rng = np.random.default_rng(8)
+    r, s, d = _rows(5000, 0.4, -0.2, 0.0, 0.0, rng, dark_balance=0.9)
+    est = update_lag_dark(0.0, 0.0, r, s, d)
+    assert est.applied and not est.dark_applied
+    assert est.dark_px == 0.0 and abs(est.dark_balance) > 0.6
+    with pytest.raises(ValueError, match="shape"):
+        update_lag_dark(0.0, 0.0, np.zeros(3), np.zeros(3), np.zeros(4))
+    np.testing.assert_array_equal(dark_signs(np.array([0.8, -0.5, 0.0, 0.3]), np.array([1.0, 1.0, -1.0, 0.0])),
+                                  [1.0, -1.0, 0.0, 0.0])
+
+
+def test_associate_moves_centroids_by_the_dark_offset_towards_the_bright_side():
+    """A vertical edge of event pixels at u = 160.0 (normal +-x), camera turning about +y (static points
+    flow towards -x: s = sign(n . flow)), positive events: the edge moves with its bright side leading,
+    so its dark side lies ahead, at -x.  dark_px = -0.2 must move the centroid 0.2 px to +x (away from
+    the dark side); negative events put the dark side behind, at +x, and move it to -x."""
+    K = np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]])
+    v = np.arange(100.0, 140.0, 0.5)
+    px = np.stack([np.full_like(v, 160.0), v], axis=1)
+    P = np.array([[0.0, 0.0, 3.0], [0.0, 0.05, 3.0]])  # camera = LiDAR frame; project at u = 160
+    cfg = AssociationConfig(m=10, gate_px=3.0)
+    omega = np.array([0.0, 1.0, 0.0])
+    for pol, expect_u in ((1.0, 160.2), (-1.0, 159.8)):
+        idx = EventIndex(px, np.full(len(px), pol))
+        a = associate(P, None, idx, K, 320, 240, np.eye(4), np.eye(4), cfg, omega=omega, dark_px=-0.2)
+        assert len(a) == 2
+        np.testing.assert_allclose(a.polarity, pol)
+        np.testing.assert_allclose(a.c[:, 0], expect_u, atol=1e-9)
+        np.testing.assert_allclose(np.abs(a.residual), 0.2, atol=1e-9)
+    # without polarity in the index (or dark_px 0) nothing moves
+    a0 = associate(P, None, EventIndex(px), K, 320, 240, np.eye(4), np.eye(4), cfg, omega=omega, dark_px=-0.2)
+    assert a0.polarity is None
+    np.testing.assert_allclose(a0.c[:, 0], 160.0, atol=1e-9)
+
+
+# ------------------------------------------------------------------ simulator truth
+
+def _render_log_intensity(sim):
+    """``f(T_world_camera, uv (N,2) undistorted px) -> log(I + dark)`` of the simulator's own render."""
+    import cv2
+
+    from evlcal.clients.simulate.render import CameraRenderer
+    from evlcal.clients.simulate.simulator import simulate
+
+    tr = sim.truth
+    cam = sim.recording.camera
+    world = simulate(tr.scene, int(tr.seed), static_s=0.01, motion_s=0.0, lidar=tr.lidar)  # the same scene
+    rend = CameraRenderer(cam, world.scene, world.textures)
+    dark = float(tr.noise["events"]["dark"])
+    K = cam.K
+
+    def log_i(T_wc, uv):
+        img, _ = rend.render(T_wc)
+        logI = np.log(img.astype(np.float64) + dark).astype(np.float32)
+        raw = cam.normalized_to_pixels((uv - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])).astype(np.float32)
+        return cv2.remap(logI, raw[:, 0:1].copy(), raw[:, 1:2].copy(), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE).ravel()
+
+    return log_i
+
+
+def _measured_dark_side(sim, log_i, n_windows=10, half_window_ns=10_000_000) -> float:
+    """The dark-side offset (px) from the ground truth alone: every event of a window carried to its
+    centre by the TRUE rotation (tests/lag_truth.py's image), the ridge located along the normal of
+    each projected TRUE edge, and its offset fitted as ``-lag s - dark d`` with ``s`` the true flow
+    sign and ``d`` = +1 where the RENDER is darker along +n."""
+    import cv2
+    from lag_truth import _OFFS, _edge_samples
+
+    rec, tr = sim.recording, sim.truth
+    cam = rec.camera
+    K = cam.K
+    segs = np.asarray(tr.edges)[np.asarray(tr.edge_visible, bool)]
+    m0, m1 = tr.motion_interval_ns
+    margin = 20
+    Wc, Hc = cam.width + 2 * margin, cam.height + 2 * margin
+    cols, peaks = [], []
+    for t_k in np.linspace(m0 + 0.1 * (m1 - m0), m1 - 0.1 * (m1 - m0), n_windows).astype(np.int64):
+        ev = rec.events(int(t_k - half_window_ns), int(t_k + half_window_ns))
+        b = np.concatenate([cam.event_normalized(ev.x, ev.y), np.ones((len(ev), 1))], axis=1)
+        T_wc = tr.T_world_camera_at(int(t_k))
+        bins, inv = np.unique(ev.t // 200_000, return_inverse=True)
+        R = np.stack([tr.T_world_camera_at(int(q) * 200_000 + 100_000)[:3, :3] for q in bins])
+        Xk = np.einsum("nij,nj->ni", np.einsum("ji,njk->nik", T_wc[:3, :3], R)[inv], b)
+        uk = (K[:2, :2] @ (Xk[:, :2] / Xk[:, 2:]).T).T + K[:2, 2] + margin
+        x0, y0 = np.floor(uk[:, 0]).astype(int), np.floor(uk[:, 1]).astype(int)
+        ax, ay = uk[:, 0] - x0, uk[:, 1] - y0
+        ok = (x0 >= 0) & (x0 < Wc - 1) & (y0 >= 0) & (y0 < Hc - 1)
+        img = np.zeros(Hc * Wc)
+        for dx, dy, w in ((0, 0, (1 - ax) * (1 - ay)), (1, 0, ax * (1 - ay)), (0, 1, (1 - ax) * ay), (1, 1, ax * ay)):
+            img += np.bincount(((y0 + dy) * Wc + x0 + dx)[ok], weights=w[ok], minlength=Hc * Wc)
+        img = cv2.GaussianBlur(img.reshape(Hc, Wc).astype(np.float32), (7, 7), 1.0)
+        u, n, _z, Pw = _edge_samples(segs, T_wc, K, cam.width, cam.height)
+        q = u[:, None, :] + _OFFS[None, :, None] * n[:, None, :] + margin
+        prof = cv2.remap(img, q[..., 0].astype(np.float32), q[..., 1].astype(np.float32), cv2.INTER_CUBIC)
+        j = np.clip(np.argmax(prof, axis=1), 1, _OFFS.size - 2)
+        r = np.arange(len(prof))
+        y_0, y_1, y_2 = prof[r, j - 1], prof[r, j], prof[r, j + 1]
+        den = y_0 - 2 * y_1 + y_2
+        peak = _OFFS[j] + 0.1 * np.clip(np.where(den < 0, 0.5 * (y_0 - y_2) / np.where(den < 0, den, -1), 0), -1, 1)
+        strong = (den < 0) & (y_1 > 2.0 * np.median(img[img > 0]))
+
+        def project(t):
+            T = np.linalg.inv(tr.T_world_camera_at(int(t)))
+            P = Pw @ T[:3, :3].T + T[:3, 3]
+            return (K[:2, :2] @ (P[:, :2] / P[:, 2:]).T).T + K[:2, 2]
+
+        flow_n = np.einsum("ij,ij->i", project(t_k + 1_000_000) - project(t_k - 1_000_000), n) / 2e-3
+        dL = log_i(T_wc, u + 2.0 * n) - log_i(T_wc, u - 2.0 * n)
+        use = strong & (np.abs(flow_n) > 50.0) & (np.abs(peak) < 1.8) & (np.abs(dL) > 0.2)
+        cols.append(np.c_[np.sign(flow_n[use]), -np.sign(dL[use]), np.ones(int(use.sum()))])
+        peaks.append(peak[use])
+    A, p = np.concatenate(cols), np.concatenate(peaks)
+    coef = np.zeros(3)
+    for _ in range(5):
+        w = 1.0 / (1.0 + ((p - A @ coef) / 0.5) ** 2)
+        coef = np.linalg.solve(A.T @ (A * w[:, None]), (A * w[:, None]).T @ p)
+    return float(-coef[1])
+
+
+@pytest.mark.e2e
+def test_the_dark_side_estimate_agrees_with_the_simulator_truth(sim_office):
+    """At the true extrinsic and LiDAR poses, with the true (camera-seen) edges as the edge cloud: the
+    edge pixels' polarity (from the events at the CMax omega) finds the dark side the render shows, and
+    the alternating estimate of lag and dark offset ends near the offset measured from the truth alone."""
+    from evlcal.service.calibrator import CalibrateParams, prepare
+    from evlcal.service.cmax import CmaxConfig
+    from evlcal.service.event_lag import flow_signs
+    from evlcal.service.event_polarity import edge_polarity
+
+    sim = sim_office
+    rec, tr = sim.recording, sim.truth
+    cam, K = rec.camera, rec.camera.K
+    log_i = _render_log_intensity(sim)
+    dark_truth = _measured_dark_side(sim, log_i)
+    assert -0.4 < dark_truth < -0.05  # the simulator's event edges really sit on the dark side
+
+    prep = prepare(rec)
+    p = CalibrateParams()
+    cmax_cfg = CmaxConfig(max_events=int(min(p.cmax_max_events, p.cmax_fit_events)),
+                          image_max_events=int(p.cmax_max_events))
+    X = np.asarray(tr.T_lidar_camera, np.float64)
+    types = np.asarray(tr.edge_types)
+    sel = np.asarray(tr.edge_visible, bool) & ((types != "reflectivity") | np.asarray(tr.edge_also_albedo, bool))
+    segs = np.asarray(tr.edges)[sel]
+    t = np.linspace(0.0, 1.0, 6)[None, :, None]
+    pts = (segs[:, :1] * (1 - t) + segs[:, 1:] * t).reshape(-1, 3)  # 6 points per 10 cm piece
+    dirs = np.repeat((segs[:, 1] - segs[:, 0]) / np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1, keepdims=True), 6, 0)
+    windows = []
+    for mo in prep.motions[::2]:
+        if mo.edges is None or len(mo.edges) < 50:
+            continue
+        pol = edge_polarity(cam, cmax_cfg, rec.events(int(mo.t0), int(mo.t1)), int(mo.t_k), mo.omega, mo.edges.uv,
+                            accel=mo.accel)
+        windows.append((mo, EventIndex(mo.edges.uv, pol), np.asarray(tr.T_world_lidar_at(int(mo.t_k)), np.float64)))
+    assert len(windows) >= 8
+    cfg = AssociationConfig(gate_px=3.0)
+    lag = dark = 0.0
+    for _ in range(4):
+        res, sgn, drk = [], [], []
+        agree, total = 0, 0
+        for mo, idx, L in windows:
+            a = associate(pts, dirs, idx, K, cam.width, cam.height, L, X, cfg, occluders_lidar0=prep.occluders,
+                          omega=mo.omega, lag_px=lag, dark_px=dark)
+            if len(a) < 10:
+                continue
+            s = flow_signs(a, pts, L, X, mo.omega, K)
+            d = dark_signs(a.polarity, s)
+            # the render's dark side at the projected true edge: darker along +n -> +1
+            dL = log_i(tr.T_world_camera_at(int(mo.t_k)), a.u + 2.0 * a.n) - log_i(tr.T_world_camera_at(int(mo.t_k)),
+                                                                               a.u - 2.0 * a.n)
+            strong = (np.abs(dL) > 0.2) & (d != 0)
+            agree += int(np.sum(d[strong] == -np.sign(dL[strong])))
+            total += int(strong.sum())
+            res.append(a.residual)
+            sgn.append(s)
+            drk.append(d)
+        est = update_lag_dark(lag, dark, np.concatenate(res), np.concatenate(sgn), np.concatenate(drk))
+        assert est.applied and est.dark_applied
+        lag, dark = est.lag_px, est.dark_px
+    assert total > 1000 and agree / total > 0.95, (agree, total)
+    assert abs(dark - dark_truth) < 0.06, (dark, dark_truth)
+    assert abs(est.step_px) < 0.02
