@@ -558,10 +558,13 @@ class WindowObjective:
 @dataclass
 class EdgePixels:
     """Edge event pixels of a sharp image: ``uv`` (M,2) undistorted pixel coordinates
-    (float64, pixel centres) and ``strength`` (M,) smoothed image values there."""
+    (float64, pixel centres) and ``strength`` (M,) smoothed image values there; ``polarity``
+    (M,) the mean polarity of the events voted there, in [-1, 1], when computed
+    (:func:`evlcal.service.event_polarity.edge_polarity`; None otherwise)."""
 
     uv: np.ndarray
     strength: np.ndarray
+    polarity: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.uv.shape[0])
