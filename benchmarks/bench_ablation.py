@@ -40,7 +40,14 @@ otherwise), with the default parameters:
   ``DARK_SIDE_PX`` x sign(mean polarity of the events at the centroid) x sign(n . flow), removing the
   shift of event edges towards the dark side of the intensity edge (fitted at the truth: -0.09 to
   -0.19 px); the polarity image of a window from its events warped with the TRUE rotation (a stand-in
-  for one the contrast maximisation would vote); workers 1 (the association runs in this process).
+  for one the contrast maximisation would vote); workers 1 (the association runs in this process);
+* ``dark_side_truth``: the same with the recording's own dark-side offset, fitted at the truth
+  (:func:`truth_dark_side`): the ceiling of a per-recording dark-side estimate;
+* ``dark_side_est``: not a truth replacement - the dark-side offset estimated from the data as the
+  joint graph would: each window's edge-pixel polarity from its events at the CMax omega
+  (:func:`evlcal.service.event_polarity.edge_polarity`), the offset estimated with the lag in the outer
+  loop (:func:`evlcal.service.event_polarity.update_lag_dark`), applied in the association
+  (``associate(dark_px=)``); monkeypatched into the calibrator (:func:`dark_side_estimate_patch`), workers 1.
 
 Printed per calibration: rotation / translation error, the error over the window-clustered 1-sigma per
 axis (``diagnostics.covariance.clustered_std``, tangent [rot, trans] of X, right perturbation), the
@@ -64,7 +71,7 @@ from pathlib import Path
 import numpy as np
 
 ABLATIONS = ("base", "edges", "edges_cam", "poses", "pixels", "pixels_band", "pixels_lag", "omega", "lag", "start_lag",
-             "start", "all", "anchored", "anchored_pixels_lag", "dark_side")
+             "start", "all", "anchored", "anchored_pixels_lag", "dark_side", "dark_side_truth", "dark_side_est")
 
 
 def _error(X: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -252,6 +259,48 @@ def polarity_images(rec, truth, motions, margin: int = 20):
     return out, margin
 
 
+def truth_dark_side(sim, prepared, lag_px: float, pol=None, margin: int = 20) -> dict:
+    """The recording's dark-side offset (px) fitted at the truth: true X, true L_k, the camera-seen true
+    edge cloud, the CMax edge pixels (centroids moved by the true ``lag_px``), association gate 3 px;
+    ``r = n.(u - c)`` fitted (Cauchy 1 px, IRLS) as ``a s + shift . n + dark (sign(p) s)``, ``s`` the flow
+    sign, ``p`` the mean polarity at ``c`` (:func:`polarity_images`).  ``dark`` < 0: the event edges sit
+    towards the dark side (``sign(p) s n`` points to the dark side).  Returns the coefficients and rows."""
+    import cv2
+
+    from evlcal.service.association import AssociationConfig, EventIndex, associate, camera_points, image_flow
+
+    truth, rec = sim.truth, sim.recording
+    cam, K = rec.camera, rec.camera.K
+    X = np.asarray(truth.T_lidar_camera, np.float64)
+    spacing = float(prepared.static.result.params.get("spacing_m", 0.02))
+    cloud = truth_edge_cloud(truth, prepared.static.cloud.xyz, spacing, camera_seen_only=True)
+    if pol is None:
+        pol, margin = polarity_images(rec, truth, prepared.motions)
+    cols, rr = [], []
+    for i, mo in enumerate(prepared.motions):
+        if mo.edges is None or len(mo.edges) < 10 or i not in pol:
+            continue
+        L = true_lidar_pose(truth, mo.t_k)
+        a = associate(cloud.positions, cloud.direction, EventIndex(mo.edges.uv), K, cam.width, cam.height, L, X,
+                      AssociationConfig(gate_px=3.0), occluders_lidar0=prepared.occluders, omega=mo.omega, lag_px=lag_px)
+        if len(a) < 10:
+            continue
+        s = np.sign(np.einsum("ij,ij->i", a.n, image_flow(camera_points(cloud.positions[a.index], L, X),
+                                                          truth.omega_at(int(mo.t_k)), K)))
+        img, imp = pol[i]
+        q = (a.c + margin).astype(np.float32)
+        cnt = cv2.remap(img, q[:, 0:1].copy(), q[:, 1:2].copy(), cv2.INTER_LINEAR).ravel()
+        p = cv2.remap(imp, q[:, 0:1].copy(), q[:, 1:2].copy(), cv2.INTER_LINEAR).ravel() / np.maximum(cnt, 1e-6)
+        cols.append(np.c_[s, a.n, np.sign(p) * s])
+        rr.append(a.residual)
+    A, r = np.concatenate(cols), np.concatenate(rr)
+    coef = np.zeros(A.shape[1])
+    for _ in range(5):
+        w = 1.0 / (1.0 + (r - A @ coef) ** 2)
+        coef = np.linalg.solve(A.T @ (A * w[:, None]), (A * w[:, None]).T @ r)
+    return {"dark_px": float(coef[3]), "lag_misfit_px": float(coef[0]), "shift_px": coef[1:3].tolist(), "rows": int(r.size)}
+
+
 @contextlib.contextmanager
 def dark_side_patch(pol, margin: int, delta_px: float):
     """While active, the calibrator's associations have their centroids moved by ``delta_px`` x
@@ -285,6 +334,85 @@ def dark_side_patch(pol, margin: int, delta_px: float):
         yield
     finally:
         C.associate_windows = orig
+
+
+def window_polarities(rec, motions, cmax_cfg) -> list:
+    """Per window: the mean event polarity (M,) at its edge pixels, from its events warped at the
+    window's CMax omega and acceleration (:func:`evlcal.service.event_polarity.edge_polarity`)."""
+    from evlcal.service.event_polarity import edge_polarity
+
+    out = []
+    for mo in motions:
+        if mo.edges is None or not len(mo.edges):
+            out.append(np.empty(0))
+            continue
+        out.append(edge_polarity(rec.camera, cmax_cfg, rec.events(int(mo.t0), int(mo.t1)), int(mo.t_k), mo.omega,
+                                 mo.edges.uv, accel=mo.accel))
+    return out
+
+
+@contextlib.contextmanager
+def dark_side_estimate_patch(polarities: list, record: dict):
+    """While active: every association of the calibrator uses an :class:`EventIndex` holding the window's
+    edge-pixel polarity and moves its centroids by the current dark-side offset (``associate(dark_px=)``);
+    the outer loop's lag step (``calibrator._update_event_lag``) estimates the lag and the dark offset
+    together (:func:`evlcal.service.event_polarity.update_lag_dark`); each start (``_refine``) begins at a
+    dark offset of 0.  ``record["dark_px"]`` holds the estimates of every start."""
+    import evlcal.service.calibrator as C
+    import evlcal.service.estimation as E
+    from evlcal.service.association import AssociationConfig, EventIndex, associate
+    from evlcal.service.event_lag import flow_signs
+    from evlcal.service.event_polarity import dark_signs, update_lag_dark
+
+    state = {"dark": 0.0}
+    record.setdefault("dark_px", [])
+    indices = {}
+    orig_assoc, orig_update, orig_refine = C.associate_windows, C._update_event_lag, C._refine
+
+    def assoc_windows(states, edges, occluders, K, cam, X, gate, m, use_holdout, lag_px=0.0):
+        out = {}
+        cfg = AssociationConfig(m=m, gate_px=gate)
+        for s_ in states:
+            if s_.holdout != use_holdout or s_.L is None or (s_.pose is not None and not s_.pose.ok):
+                continue
+            if s_.k not in indices:
+                pol = polarities[s_.k] if len(polarities[s_.k]) == len(s_.edge_px) else None
+                indices[s_.k] = EventIndex(s_.edge_px, pol)
+            out[s_.k] = associate(edges.positions, edges.direction, indices[s_.k], K, cam.width, cam.height, s_.L, X,
+                                  cfg, occluders_lidar0=occluders, omega=s_.motion.omega, lag_px=lag_px,
+                                  dark_px=state["dark"])
+        return out
+
+    def update(states, assoc, sol, edges, X, K, lag):
+        res, sgn, drk = [], [], []
+        for s_ in states:
+            a = assoc.get(s_.k)
+            if a is None or s_.k not in sol.residuals:
+                continue
+            d, valid = sol.residuals[s_.k]
+            if len(d) != len(a) or a.polarity is None:
+                continue
+            sg = flow_signs(a, edges.positions, s_.L, X, s_.motion.omega, K)
+            res.append(np.asarray(d)[valid])
+            sgn.append(sg[valid])
+            drk.append(dark_signs(a.polarity, sg)[valid])
+        if not res:
+            return None
+        est = update_lag_dark(lag, state["dark"], np.concatenate(res), np.concatenate(sgn), np.concatenate(drk))
+        state["dark"] = est.dark_px
+        return est
+
+    def refine(*a, **kw):
+        state["dark"] = 0.0
+        out = orig_refine(*a, **kw)
+        record["dark_px"].append(state["dark"])
+        return out
+
+    C.associate_windows, C._update_event_lag, C._refine = assoc_windows, update, refine
+    try:
+        yield
+    finally:
+        C.associate_windows, C._update_event_lag, C._refine = orig_assoc, orig_update, orig_refine
 
 
 @contextlib.contextmanager
@@ -341,9 +469,19 @@ def run_one(sim, prepared, ablation: str, base_params: dict, lag_true: float | N
         patch = true_poses_patch(truth)
     if ablation in ("anchored", "anchored_pixels_lag"):
         patch = anchored_prior_patch()
-    if ablation == "dark_side":
+    dark_fit = None
+    if ablation in ("dark_side", "dark_side_truth"):
         pol, margin = polarity_images(rec, truth, prep.motions)
-        patch = dark_side_patch(pol, margin, DARK_SIDE_PX)
+        delta = DARK_SIDE_PX
+        if ablation == "dark_side_truth":
+            dark_fit = truth_dark_side(sim, prep, float(lag_true), pol, margin)
+            delta = dark_fit["dark_px"]
+        patch = dark_side_patch(pol, margin, delta)
+        params.update(workers=1)
+    dark_record: dict = {}
+    if ablation == "dark_side_est":
+        pols = window_polarities(rec, prep.motions, _cmax_config(CalibrateParams.from_dict(params)))
+        patch = dark_side_estimate_patch(pols, dark_record)
         params.update(workers=1)
     if ablation in ("pixels", "pixels_band", "pixels_lag", "anchored_pixels_lag", "all"):
         from evlcal.service.cmax import EdgePixels
@@ -387,7 +525,8 @@ def run_one(sim, prepared, ablation: str, base_params: dict, lag_true: float | N
             "marginal_std": doc["diagnostics"]["covariance"]["marginal_std"], "z_clustered": (e / cl).tolist(),
             "nees": float(e @ np.linalg.solve(np.asarray(doc["covariance"]), e)), "status": doc["status"], "holdout_ppre_px": doc["ppre_holdout_px"], "ppre_px": doc["ppre_px"],
             "event_lag_px": doc["diagnostics"].get("event_lag_px"), "edge_points": doc["edge_points"],
-            "windows_used": doc["windows_used"], "cpu_s": cpu,
+            "windows_used": doc["windows_used"], "cpu_s": cpu, "dark_fit": dark_fit,
+            "dark_est_px": dark_record.get("dark_px"),
             "rounds": len(doc["diagnostics"].get("rounds", []))}
 
 
@@ -426,7 +565,8 @@ def main() -> None:
         sim = cached_simulation(cache, scene=scene, seed=int(seed), static_s=args.static, motion_s=args.motion,
                                 lidar="avia")
         prepared = prepare(sim.recording, base_params)
-        lag_true = measured_event_lag(sim) if {"lag", "start_lag", "pixels_lag", "anchored_pixels_lag"} & set(args.ablations) \
+        lag_true = measured_event_lag(sim) if {"lag", "start_lag", "pixels_lag", "anchored_pixels_lag", "dark_side_truth"} \
+            & set(args.ablations) \
             else None
         for ab in args.ablations:
             try:
@@ -442,6 +582,12 @@ def main() -> None:
                   f"{z[0]:.1f} {z[1]:.1f} {z[2]:.1f} | {z[3]:.1f} {z[4]:.1f} {z[5]:.1f} | {row['status']} | "
                   f"{'-' if hp is None else f'{hp:.3f}'} | {'-' if lag is None else f'{lag:.2f}'} | {row['cpu_s']:.1f} |",
                   flush=True)
+            if row.get("dark_fit"):
+                print(f"|   | (dark-side offset fitted at the truth: {row['dark_fit']['dark_px']:+.3f} px, "
+                      f"{row['dark_fit']['rows']} rows) |", flush=True)
+            if row.get("dark_est_px"):
+                print(f"|   | (dark-side offset estimated per start: {', '.join(f'{v:+.3f}' for v in row['dark_est_px'])} px) |",
+                      flush=True)
             if args.json:
                 with open(args.json, "a") as f:
                     f.write(json.dumps(row) + "\n")
