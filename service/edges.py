@@ -50,8 +50,23 @@ Pipeline of :func:`extract_edges`:
    an edge on a crease (found by its reflectivity change or a depth step at a grazing
    surface) is then the intersection of its two surfaces, not the pixel beside it (the
    spinning LiDAR's view of the analytic room's vertical corners: within 2 cm 11 % ->
-   84 %; simulator, Avia 1 s, precision 0.856 -> 0.885 office, 0.883 -> 0.905 lab).  ``localisation_m`` says how well each point is placed (half
-   the gap, or half a pixel).  Pixels without points (filled holes) are not lifted.
+   84 %; simulator, Avia 1 s, precision 0.856 -> 0.885 office, 0.883 -> 0.905 lab).
+   **Ring crossings** (``ring_crossings``, ring images only): an edge that crosses a ring
+   steps between two columns of that ring (0.35 deg apart on a 32-ring, 1024-column LiDAR)
+   rather than between two rings (1.3-1.45 deg); the pixel's Sobel direction, in pixel units
+   on such a grid, points across the rings for any edge flatter than ~75 deg.  So a depth
+   edge pixel whose log depth also jumps along its ring (beyond the slope, as above) takes
+   that neighbour as its partner, and a reflectivity edge pixel takes its neighbour along the
+   ring when the reflectivity steps there by at least ``ring_refl_step`` and
+   ``ring_refl_share`` of the step to its other partner; the point is placed half a column
+   towards the partner (on the pixel itself when its reflectivity lies between its two
+   neighbours' - the beam straddled the edge, ``ring_mixed_share``), or on the side planes'
+   crease.  The pixels of the same edge whose partner is in the next ring and that have
+   crossings within ``ring_run_cols`` columns in both rings are dropped (their place in the
+   gap is a guess to half a ring gap; the crossings and the bridging below sample that edge);
+   near-horizontal runs keep their in-gap points.  ``localisation_m`` says how well each point
+   is placed (half the gap, half a column, or half a pixel).  Pixels without points (filled
+   holes) are not lifted.
 6. **Direction, line projection and thinning**: each 3D edge point gets the principal
    direction (PCA) of the same-type edge points of a 7x7 image window within a 3D radius
    (range relative, ``neighbour_rel``); points with fewer than ``min_neighbours`` such
@@ -61,12 +76,19 @@ Pipeline of :func:`extract_edges`:
    times its range: this averages the range noise of the neighbours along the edge (on
    the simulator's Avia scenes precision 0.81 -> 0.86-0.88 with the other lifting changes).  ``line_drop_outliers``
    drops line-like points farther than the cap from their line instead (more precise,
-   less coverage; off by default).  When the image rows are rings (a spherical image
+   less coverage; off by default).  On a ring image the PCA window spans about
+   ``ring_window_aspect`` times as many degrees along the rings as across them, and the line
+   projection uses the neighbours of the same column only (``ring_line_cols``: the other
+   rings' crossings of a steep edge; near a corner a wider window tilts the line).  When the
+   image rows are rings (a spherical image
    whose rows are more than ``gap_factor`` columns apart, ``bridge_rows``), an edge that
    crosses the rings is sampled once per ring: each point is linked to the same-type
    point of the next row that continues its edge line (within ``bridge_max_gaps`` ring
-   gaps, both directions agreeing to 25 deg) and the segment between them is filled at
-   the thinning spacing.  The cloud is thinned on a voxel grid of
+   gaps, both directions agreeing to 25 deg; two ring crossings within ``bridge_cross_gaps``
+   ring gaps, agreeing to acos ``bridge_cross_cos``: a slanted edge) and the segment between
+   them is filled at the thinning spacing.  (Simulator, spinning32 1 s, seed 0, precision /
+   coverage under the issue's tolerance: office 0.649 / 0.315 -> 0.727 / 0.384, lab 0.594 /
+   0.269 -> 0.676 / 0.338 with ring crossings.)  The cloud is thinned on a voxel grid of
    ``spacing_m`` (one kept point per voxel, the one nearest the voxel's centroid) to an
    even density.
 
@@ -683,7 +705,7 @@ def _side_planes(ref: np.ndarray, uv: np.ndarray, toward: np.ndarray, cen: np.nd
 def _place_in_gaps(pos: np.ndarray, b_e: np.ndarray, b_p: np.ndarray, uv_e: np.ndarray, uv_p: np.ndarray,
                    cen: np.ndarray, weight: np.ndarray, depth: np.ndarray, half: tuple[int, int],
                    rel_tol: float, min_tol: float, pixel_rad: tuple[float, float] = (1.0, 1.0),
-                   min_angle_deg: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
+                   min_angle_deg: float = 30.0, s_mid: np.ndarray | float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """Place edge points whose partner across the edge is a sampling gap away (e.g. the next
     ring of a spinning LiDAR): the edge lies on one of the rays ``b(s) = b_e + s (b_p - b_e)``,
     0 <= s <= 1, between the edge pixel's bearing ``b_e`` and its partner's ``b_p``.
@@ -712,7 +734,7 @@ def _place_in_gaps(pos: np.ndarray, b_e: np.ndarray, b_p: np.ndarray, uv_e: np.n
         s = -np.einsum("ij,ij->i", wv, b_e) / np.einsum("ij,ij->i", wv, db)
     cos_ab = np.abs(np.einsum("ij,ij->i", nA, nB))
     crease = okA & okB & (cos_ab < np.cos(np.deg2rad(min_angle_deg))) & np.isfinite(s) & (s >= 0) & (s <= 1)
-    s = np.where(crease, s, 0.5)
+    s = np.where(crease, s, s_mid)
     bs = b_e + s[:, None] * db
     bs /= np.linalg.norm(bs, axis=1, keepdims=True)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -729,23 +751,25 @@ def _shift3(a: np.ndarray, dy: int, dx: int) -> np.ndarray:
 
 
 def _edge_directions(uv: np.ndarray, pos: np.ndarray, etype: np.ndarray, shape: tuple[int, int],
-                     radius: np.ndarray, half: int = 3, return_centre: bool = False):
-    """Local PCA of same-type edge points in a (2 half + 1)^2 image window within ``radius``.
+                     radius: np.ndarray, half: int = 3, return_centre: bool = False, half_cols: int | None = None):
+    """Local PCA of same-type edge points in a (2 half + 1) x (2 half_cols + 1) image window
+    (rows x columns; ``half_cols`` defaults to ``half``) within ``radius``.
 
     Returns (direction (N,3), linearity (N,), neighbour count (N,)) and, with
     ``return_centre``, the neighbourhood centroid (N,3) as a fourth item.
     """
     H, W = shape
     n = pos.shape[0]
-    idx_img = np.full((H + 2 * half, W + 2 * half), -1, np.int64)
-    idx_img[uv[:, 1] + half, uv[:, 0] + half] = np.arange(n)
+    hc = half if half_cols is None else int(half_cols)
+    idx_img = np.full((H + 2 * half, W + 2 * hc), -1, np.int64)
+    idx_img[uv[:, 1] + half, uv[:, 0] + hc] = np.arange(n)
     cnt = np.zeros(n)
     s1 = np.zeros((n, 3))
     s2 = np.zeros((n, 6))
     r2 = radius ** 2
     for dy in range(-half, half + 1):
-        for dx in range(-half, half + 1):
-            j = idx_img[uv[:, 1] + half + dy, uv[:, 0] + half + dx]
+        for dx in range(-hc, hc + 1):
+            j = idx_img[uv[:, 1] + half + dy, uv[:, 0] + hc + dx]
             ok = j >= 0
             jj = np.where(ok, j, 0)
             q = pos[jj] - pos                      # centred on the point itself (numerically safe)
@@ -774,16 +798,18 @@ def _edge_directions(uv: np.ndarray, pos: np.ndarray, etype: np.ndarray, shape: 
 
 
 def _bridge_rows(uv: np.ndarray, pos: np.ndarray, etype: np.ndarray, direction: np.ndarray, shape: tuple[int, int],
-                 max_len: np.ndarray, spacing: float, half_cols: int, min_cos: float = 0.9
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                 max_len: np.ndarray, spacing: float, half_cols: int, min_cos: float = 0.9,
+                 long_ok: np.ndarray | None = None, long_len: np.ndarray | None = None,
+                 long_min_cos: float = 0.97) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Links between edge points of consecutive image rows that lie on one 3D edge line.
 
     For a LiDAR whose rows are its rings, an edge that crosses the rings is sampled once
     per ring; the points in between are interpolated along the straight 3D segment
     joining the crossings of consecutive rings.  A point in row v is linked to the
     same-type point in row v + 1 (within ``half_cols`` columns) nearest to it in 3D,
-    provided the segment is shorter than ``max_len`` (per point, m) and agrees with
-    both points' edge directions (``|cos| >= min_cos``).  Returns ``(i, j, fraction,
+    provided the segment is shorter than ``max_len`` (per point, m) - or, when both points
+    are marked in ``long_ok``, than ``long_len`` - and agrees with both points' edge
+    directions (``|cos| >= min_cos``).  Returns ``(i, j, fraction,
     positions)`` of the inserted points: every ``spacing`` m strictly between ``pos[i]``
     and ``pos[j]``.
     """
@@ -800,9 +826,15 @@ def _bridge_rows(uv: np.ndarray, pos: np.ndarray, etype: np.ndarray, direction: 
         q = pos[jj] - pos
         d = np.linalg.norm(q, axis=1)
         qn = q / np.maximum(d, 1e-12)[:, None]
-        ok &= (etype[jj] == etype) & (d <= max_len) & (d < best_d)
-        ok &= (np.abs(np.einsum("ij,ij->i", qn, direction)) >= min_cos)
-        ok &= (np.abs(np.einsum("ij,ij->i", qn, direction[jj])) >= min_cos)
+        short = d <= max_len
+        c1 = np.abs(np.einsum("ij,ij->i", qn, direction))
+        c2 = np.abs(np.einsum("ij,ij->i", qn, direction[jj]))
+        agree = (c1 >= min_cos) & (c2 >= min_cos)
+        if long_ok is not None:
+            far = ~short & long_ok & long_ok[jj] & (d <= long_len)
+            agree &= short | ((c1 >= long_min_cos) & (c2 >= long_min_cos))
+            short |= far
+        ok &= (etype[jj] == etype) & short & (d < best_d) & agree
         best = np.where(ok, jj, best)
         best_d = np.where(ok, d, best_d)
     i = np.flatnonzero(best >= 0)
@@ -853,7 +885,11 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   plane_max_rms_m: float | None = None, plane_same_side: bool = True,
                   plane_depth_edges: bool = True,
                   bridge_rows: bool = True, bridge_max_gaps: float = 1.5,
-                  crease_check: bool = True,
+                  crease_check: bool = True, ring_crossings: bool = True, ring_refl_step: float = 5.0,
+                  ring_refl_share: float = 0.5, ring_mixed_share: float = 0.25,
+                  ring_drop_runs: bool = True, ring_run_cols: int = 2, ring_window_aspect: float = 0.4,
+                  ring_line_cols: int | None = 0,
+                  bridge_cross_gaps: float = 5.0, bridge_cross_cos: float = 0.97,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
 
@@ -865,8 +901,10 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     thinning voxel (default: the finer pixel side at the median edge range).
     ``gap_rel_tol`` the relative depth window of the side planes; ``crease_check`` tries
     the side planes' intersection on every edge point (``False``: in sampling gaps only);
-    ``bridge_rows`` / ``bridge_max_gaps`` fill edges that cross the rows of a ring image
-    (see the module doc).
+    ``bridge_rows`` / ``bridge_max_gaps`` fill edges that cross the rows of a ring image;
+    ``ring_crossings`` and the other ``ring_*`` / ``bridge_cross_*`` parameters place the
+    edges that cross the rings of a ring image from the step along the ring (see the module
+    doc; no effect on a pinhole image).
     """
     import time
 
@@ -966,6 +1004,22 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     d_canny = cv2.Canny(d8, float(depth_canny[0]), float(depth_canny[1]), L2gradient=True) > 0
     r_canny = cv2.Canny(r8, float(reflectivity_canny[0]), float(reflectivity_canny[1]), L2gradient=True) > 0
     jump, jdy, jdx = _depth_jumps(logd, valid)
+    ra, re = model.resolution_rad
+    ring_img = model.kind == "spherical" and re > gap_factor * ra
+    if ring_img and ring_crossings:
+        # rows are rings: where the log depth also jumps along the ring, take that neighbour as
+        # the jump's far end (a ring crossing, placed to a column, not to a ring gap)
+        jhs = []
+        for sx in (1, -1):
+            jh = np.abs(_shift(logd, 0, sx, np.nan) - logd) - np.fmax(
+                np.nan_to_num(np.abs(logd - _shift(logd, 0, -sx, np.nan)), nan=0.0),
+                np.nan_to_num(np.abs(_shift(logd, 0, 2 * sx, np.nan) - _shift(logd, 0, sx, np.nan)), nan=0.0))
+            jhs.append(np.nan_to_num(np.where(valid & _shift(valid, 0, sx, False), jh, np.nan), nan=-1.0))
+        right = jhs[0] >= jhs[1]
+        jh = np.where(right, jhs[0], jhs[1])
+        take = jh > step
+        jdy = np.where(take, 0, jdy).astype(np.int8)
+        jdx = np.where(take, np.where(right, 1, -1), jdx).astype(np.int8)
     # a Canny depth pixel is real when it, or a neighbour, sits on a jump
     is_jump = jump > step
     near_jump = cv2.dilate(is_jump.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
@@ -1061,6 +1115,25 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     fwd = np.abs(r8[np.clip(ys_r + qy, 0, H - 1), np.clip(xs_r + qx, 0, W - 1)].astype(np.int32) - r_here)
     bwd = np.abs(r8[np.clip(ys_r - qy, 0, H - 1), np.clip(xs_r - qx, 0, W - 1)].astype(np.int32) - r_here)
     sgn = np.where(fwd >= bwd, 1, -1)
+    if ring_img and ring_crossings and ys_r.size:
+        # a ring image: the neighbour along the ring when the reflectivity steps there too (the
+        # Sobel direction in pixel units makes a 45 deg edge look nearly horizontal on its
+        # 0.35 x 1.3 deg pixels); sgn * (qx, qy) is the partner offset
+        diff_p = np.maximum(fwd, bwd)
+        rl = np.abs(r8[ys_r, np.clip(xs_r - 1, 0, W - 1)].astype(np.int32) - r_here)
+        rr = np.abs(r8[ys_r, np.clip(xs_r + 1, 0, W - 1)].astype(np.int32) - r_here)
+        hmax = np.maximum(rl, rr)
+        along = (hmax >= np.maximum(ring_refl_step, ring_refl_share * diff_p))
+        qx = np.where(along, np.where(rr >= rl, 1, -1), qx)
+        qy = np.where(along, 0, qy)
+        sgn = np.where(along, 1, sgn)
+        # the pixel's own reflectivity between its two neighbours': the beam straddled the edge,
+        # which lies inside this pixel's footprint (mixed) - placed on the pixel, not between two
+        r_mixed = along & (np.minimum(rl, rr) >= ring_mixed_share * (rl + rr)) & \
+            ((r8[ys_r, np.clip(xs_r - 1, 0, W - 1)].astype(np.int32) - r_here) *
+             (r8[ys_r, np.clip(xs_r + 1, 0, W - 1)].astype(np.int32) - r_here) < 0)
+    else:
+        r_mixed = np.zeros(ys_r.size, bool)
     cpy = c_map_y[ys_c, xs_c] if ys_c.size else np.empty(0, np.int64)
     cpx = c_map_x[ys_c, xs_c] if ys_c.size else np.empty(0, np.int64)
     py = np.concatenate([ys_d + jdy[ys_d, xs_d], cpy, ys_r + sgn * qy])
@@ -1121,6 +1194,12 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     # the edge pixel's plane; with crease_check every point is tested for a crease
     fine = float(min(model.resolution_rad))
     mid = p_ok & (gap > gap_factor * fine)
+    s_mid = np.full(pos.shape[0], 0.5)
+    if ring_img and ring_crossings:
+        # a ring crossing: the edge lies between the two columns - half a column towards the partner
+        cross = p_ok & (py == ys_e) & (px != xs_e)
+        mid |= cross
+        s_mid[ys_d.size + ys_c.size:][r_mixed] = 0.0
     on_crease = np.zeros(pos.shape[0], bool)
     ra, re = model.resolution_rad
     test = (p_ok if crease_check else mid).copy()
@@ -1129,7 +1208,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         uv_p = np.stack([np.clip(px, 0, W - 1), np.clip(py, 0, H - 1)], 1).astype(np.int64)
         new_pos, crease_t = _place_in_gaps(pos[test], b_e[test], b_p[test], uv[test], uv_p[test], cen, cnt,
                                            depth_flat.reshape(H, W), gh, gap_rel_tol, depth_tol_m,
-                                           (ra, re))
+                                           (ra, re), s_mid=s_mid[test])
         use = mid[test] | crease_t
         ti = np.flatnonzero(test)
         pos[ti[use]] = new_pos[use]
@@ -1141,21 +1220,47 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     strength = np.concatenate([d_strength[ys_d, xs_d], c_strength[ys_c, xs_c] if ys_c.size else [],
                                r_contrast[ys_r, xs_r]]).astype(np.float32)
     pix_rad = float(max(model.resolution_rad))
+    n_runs_dropped = 0
+    cross_k = None
     tm["lift"] = time.perf_counter() - t
 
     # -- direction (local PCA), isolation filter, thinning
     t = time.perf_counter()
     half = 3
+    half_cols = half
+    if ring_img and ring_crossings:
+        # a window about square in angle (rows are rings, 4 columns apart)
+        half_cols = int(np.ceil(half * ring_window_aspect * re / ra))
+        km = np.ones(pos.shape[0], bool)
+        if ring_drop_runs and pos.shape[0]:
+            # a pixel whose partner is in the next ring but with crossings of the same type within
+            # ring_run_cols columns in both its ring and its partner's: the edge crosses the rings
+            # steeply there and is sampled by those crossings (placed to half a column, then bridged
+            # ring to ring); its place in the gap would be guessed to half a ring gap.  Dropped.
+            # (Near-horizontal runs, with a crossing at one end at most, are kept in the gap.)
+            cross_img = np.zeros((2, H, W), np.uint8)
+            cross_img[etype[cross].astype(np.int64), ys_e[cross], xs_e[cross]] = 1
+            kr = np.ones((1, 2 * ring_run_cols + 1), np.uint8)
+            near_c = np.stack([cv2.dilate(cross_img[k], kr) > 0 for k in range(2)])
+            ty = etype.astype(np.int64)
+            run = mid & (py != ys_e) & near_c[ty, ys_e, xs_e] & \
+                near_c[ty, np.clip(py, 0, H - 1), np.clip(px, 0, W - 1)]
+            km = ~run
+            pos, uv, etype, strength, localisation, rng_e = (pos[km], uv[km], etype[km], strength[km],
+                                                             localisation[km], rng_e[km])
+            n_runs_dropped = int(run.sum())
+        cross_k = cross[km]            # per remaining point: a ring crossing?
     # same-surface neighbours: near in the image and within a range-relative radius (edges that
     # recede from the sensor have 3D neighbours much farther apart than one pixel footprint)
     radius = np.maximum((half + 0.5) * pix_rad * rng_e * 1.5, neighbour_rel * rng_e)
+    line_cols = ring_line_cols if (ring_img and ring_crossings and ring_line_cols is not None) else half_cols
     if pos.shape[0]:
-        direction, linearity, nn = _edge_directions(uv, pos, etype, (H, W), radius, half)
+        direction, linearity, nn = _edge_directions(uv, pos, etype, (H, W), radius, half, half_cols=half_cols)
         keep = nn >= min_neighbours + 1            # the point itself counts
         for _ in range(line_iterations):
             # onto the local edge line: averages the range noise of the neighbours along the edge
             direction, linearity, nn, centre = _edge_directions(uv, pos, etype, (H, W), radius, half,
-                                                                return_centre=True)
+                                                                return_centre=True, half_cols=line_cols)
             on_line = keep & (nn >= min_neighbours + 1) & (linearity >= line_min_linearity)
             q = pos - centre
             proj = centre + np.einsum("ij,ij->i", q, direction)[:, None] * direction
@@ -1165,8 +1270,12 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
             on_line &= ~far
             pos = np.where(on_line[:, None], proj, pos)
             rng_e = np.linalg.norm(pos, axis=1)
+        if line_iterations and line_cols != half_cols:
+            direction, linearity, _ = _edge_directions(uv, pos, etype, (H, W), radius, half, half_cols=half_cols)
         pos, etype, direction, strength, linearity, rng_e, localisation = (
             pos[keep], etype[keep], direction[keep], strength[keep], linearity[keep], rng_e[keep], localisation[keep])
+        if cross_k is not None:
+            cross_k = cross_k[keep]
     else:
         direction, linearity = np.empty((0, 3)), np.empty(0)
     if spacing_m is None:
@@ -1179,8 +1288,15 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         # rows are rings (a sampling gap apart): fill the edges that cross them
         uv_k = uv[keep]
         max_len = bridge_max_gaps * re * rng_e
-        hc = int(np.ceil(bridge_max_gaps * re / ra))
-        ii, jj, frac, new = _bridge_rows(uv_k, pos, etype, direction, (H, W), max_len, spacing_m, hc)
+        long_ok = long_len = None
+        reach = bridge_max_gaps
+        if ring_crossings and cross_k is not None:
+            # two ring crossings (each placed to a column) may be linked farther: a slanted edge
+            long_ok, long_len = cross_k, bridge_cross_gaps * re * rng_e
+            reach = max(reach, bridge_cross_gaps)
+        hc = int(np.ceil(reach * re / ra))
+        ii, jj, frac, new = _bridge_rows(uv_k, pos, etype, direction, (H, W), max_len, spacing_m, hc,
+                                         long_ok=long_ok, long_len=long_len, long_min_cos=bridge_cross_cos)
         if ii.size:
             seg = pos[jj] - pos[ii]
             dnew = seg / np.maximum(np.linalg.norm(seg, axis=1), 1e-12)[:, None]
@@ -1207,7 +1323,13 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   crease_smooth=crease_smooth, crease_offset=crease_offset, line_iterations=line_iterations,
                   line_min_linearity=line_min_linearity, line_max_move_rel=line_max_move_rel,
                   spacing_m=float(spacing_m), bridge_rows=bridge_rows, bridge_max_gaps=bridge_max_gaps,
-                  gap_rel_tol=gap_rel_tol, crease_check=crease_check,
+                  gap_rel_tol=gap_rel_tol, crease_check=crease_check, ring_crossings=ring_crossings,
+                  ring_refl_step=ring_refl_step, ring_refl_share=ring_refl_share, ring_mixed_share=ring_mixed_share,
+                  ring_drop_runs=ring_drop_runs, ring_run_cols=ring_run_cols, ring_window_aspect=ring_window_aspect,
+                  ring_line_cols=ring_line_cols,
+                  bridge_cross_gaps=bridge_cross_gaps, bridge_cross_cos=bridge_cross_cos,
+                  ring_image=bool(ring_img), ring_crossing_points=int(cross.sum()) if ring_img and ring_crossings else 0,
+                  ring_runs_dropped=n_runs_dropped,
                   bridged_points=n_bridged, creases_placed=int(on_crease.sum()), n_points=int(xyz.shape[0]))
     return EdgeResult(edges=edges, model=model, depth=depth_img, reflectivity=refl_img, observed=observed,
                       depth_edges=d_edges | c_edges, reflectivity_edges=r_edges, reflectivity_edges_raw=r_raw,

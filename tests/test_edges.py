@@ -182,10 +182,11 @@ def _vertical(segs):
 
 def test_spinning_creases_crossed_along_a_ring_are_the_intersection_of_their_walls(spinning):
     """The room's vertical corners (creases) seen by the spinning LiDAR: with the side-plane
-    test on every edge point the points are where the two walls meet
-    (measured 0.84 within 2 cm), without it on the pixel beside the corner (0.11)."""
+    test on every edge point (or, with ``ring_crossings``, on every ring crossing) the points
+    are where the two walls meet (measured 0.92 within 2 cm; 0.84 with the test on every point
+    but no ring crossings), without either on the pixel beside the corner (0.11)."""
     xyz, refl, info, sc, res = spinning
-    off = extract_edges(xyz, refl, info, crease_check=False)
+    off = extract_edges(xyz, refl, info, crease_check=False, ring_crossings=False)
     share = {}
     for name, r in (("on", res), ("off", off)):
         d, near = min_segment_distance(r.edges.positions, sc.segments)
@@ -198,8 +199,8 @@ def test_spinning_creases_crossed_along_a_ring_are_the_intersection_of_their_wal
 
 def test_spinning_edges_that_cross_the_rings_are_filled_between_them(spinning):
     """A vertical edge is sampled once per ring (1.3 deg apart): linked ring to ring and filled,
-    the 2 cm coverage of the analytic room's vertical edges goes 0.20 -> 0.57 (measured)
-    without losing precision."""
+    the 2 cm coverage of the analytic room's vertical edges goes 0.27 -> 0.78 (measured; 0.20 ->
+    0.57 before ring crossings) without losing precision."""
     xyz, refl, info, sc, res = spinning
     off = extract_edges(xyz, refl, info, bridge_rows=False)
     samp, _ = sample_segments(sc.segments[_vertical(sc.segments)], 0.01)
@@ -213,6 +214,30 @@ def test_spinning_edges_that_cross_the_rings_are_filled_between_them(spinning):
             for name, r in (("on", res), ("off", off))}
     assert prec["on"] >= prec["off"] - 0.02, prec
     assert res.params["bridged_points"] > 100
+
+
+def test_spinning_ring_crossings_place_edges_that_cross_the_rings_to_a_column(spinning):
+    """Where an edge crosses a ring the depth / reflectivity steps between two columns of that
+    ring (0.35 deg apart), not between two rings (1.3 deg): with ``ring_crossings`` each crossing
+    is placed half a column towards its partner along the ring, the ring's other pixels of that
+    edge are dropped and the crossings bridged ring to ring.  Analytic room, measured with /
+    without: vertical edges within 2 cm 0.78 / 0.57 of their length, all points within 2 cm
+    0.79 / 0.75, within their stated localisation + 2 cm 0.997 / 0.984."""
+    xyz, refl, info, sc, res = spinning
+    off = extract_edges(xyz, refl, info, ring_crossings=False)
+    samp, _ = sample_segments(sc.segments[_vertical(sc.segments)], 0.01)
+    u, v, ok = res.model.project(samp)
+    samp = samp[ok & (v > 0) & (v < res.model.height - 1)]
+    score = {}
+    for name, r in (("on", res), ("off", off)):
+        d, _ = min_segment_distance(r.edges.positions, sc.segments)
+        score[name] = (float(np.mean(nearest_point_distance(samp, r.edges.positions) < 0.02)),
+                       float(np.mean(d < 0.02)), float(np.mean(d < r.edges.localisation_m + 0.02)))
+    assert score["on"][0] >= 0.7 and score["on"][0] >= score["off"][0] + 0.1, score
+    assert score["on"][1] >= score["off"][1] + 0.02, score
+    assert score["on"][2] >= 0.95, score
+    assert res.params["ring_image"] and res.params["ring_crossing_points"] > 100
+    assert res.params["ring_runs_dropped"] > 0 and not off.params["ring_crossing_points"]
 
 
 # ---------------------------------------------------------------- image model -------
@@ -493,10 +518,14 @@ def _sim_scores(sim, res, lidar, static_s=1.0, sampling=False):
 #   avia       office 0.885 / 0.598 | same,   lab 0.905 / 0.669 | same
 #   spinning32 office 0.649 / 0.315 | 0.850 / 0.504,   lab 0.594 / 0.269 | 0.788 / 0.426
 # (a 3 s static stage does not help the spinning32: it fires the same directions every turn).
-# The issue's targets (90 % / 70 %) are NOT met at 1 s (only the Avia lab precision is), under
-# either rule; the Avia meets them with a 3 s static stage (test below).
+# 2026-12-13, ring crossings (an edge crossing a ring placed from the step along the ring, to
+# half a column; the ring's in-gap pixels of that edge dropped; crossings bridged up to 5 ring
+# gaps; the line projection along the same column only), measured:
+#   spinning32 office 0.727 / 0.384 | 0.908 / 0.572,   lab 0.676 / 0.338 | 0.846 / 0.475
+# (Avia unchanged).  The issue's targets (90 % / 70 %) are NOT met at 1 s (only the Avia lab
+# precision is), under either rule; the Avia meets them with a 3 s static stage (test below).
 _FLOORS = {"avia": {"issue": (0.87, 0.58), "sampling": (0.87, 0.58)},
-           "spinning32": {"issue": (0.58, 0.26), "sampling": (0.77, 0.41)}}
+           "spinning32": {"issue": (0.66, 0.32), "sampling": (0.83, 0.46)}}
 
 
 @pytest.mark.e2e
