@@ -204,6 +204,10 @@ class GraphOptions:
     freeze_sigma: float = 1e-6
     max_iterations: int = 100
     relative_error_tol: float = 1e-10
+    # the rotation-only and translation-only stages of solve_staged stop at this relative cost change
+    # (None: relative_error_tol): they only bring the start into the basin of the last stage ("all"),
+    # which converges to the same X (see benchmarks/RESULTS.md, issue 7 sixth pass)
+    stage_relative_error_tol: float | None = None
     absolute_error_tol: float = 1e-12
     max_condition: float = 1e4
     max_std_rotation_deg: float = 1.0
@@ -655,34 +659,49 @@ class CalibrationGraph:
         self.factor_windows += [None] * (graph.size() - len(self.factor_windows))
         return graph, _values_from(init), edges
 
-    def solve(self, initial_X, freeze: str | None = None, x_prior=None) -> GraphSolution:
-        """Build and solve with Levenberg-Marquardt from ``initial_X`` (Pose3 or 4x4)."""
-        graph, values, edges = self.build(initial_X, freeze, x_prior)
-        o = self.options
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(int(o.max_iterations))
-        params.setRelativeErrorTol(float(o.relative_error_tol))
-        params.setAbsoluteErrorTol(float(o.absolute_error_tol))
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-        e0 = float(graph.error(values))
-        result = opt.optimize()
-        sol = _solution(graph, result, edges, self.windows, o, e0, int(opt.iterations()))
+    def solve(self, initial_X, freeze: str | None = None, x_prior=None, relative_error_tol: float | None = None
+              ) -> GraphSolution:
+        """Build and solve with Levenberg-Marquardt from ``initial_X`` (Pose3 or 4x4);
+        ``relative_error_tol`` overrides ``options.relative_error_tol``."""
+        graph, values, edges, result, e0, iterations = self._optimize(initial_X, freeze, x_prior, relative_error_tol)
+        sol = _solution(graph, result, edges, self.windows, self.options, e0, iterations)
         sol.factor_windows = list(self.factor_windows)
         sol.freeze = freeze
         return sol
 
+    def _optimize(self, initial_X, freeze, x_prior, relative_error_tol):
+        """Build and run Levenberg-Marquardt: (graph, initial values, edge factors, result, initial error,
+        iterations)."""
+        graph, values, edges = self.build(initial_X, freeze, x_prior)
+        o = self.options
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(int(o.max_iterations))
+        params.setRelativeErrorTol(float(o.relative_error_tol if relative_error_tol is None else relative_error_tol))
+        params.setAbsoluteErrorTol(float(o.absolute_error_tol))
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        e0 = float(graph.error(values))
+        result = opt.optimize()
+        return graph, values, edges, result, e0, int(opt.iterations())
+
     def solve_staged(self, initial_X, stages=("rotation", "translation", "all"), x_prior=None) -> GraphSolution:
         """Solve in stages: "rotation" (translation frozen), "translation" (rotation frozen),
-        "all"; each starts from the previous X.  The last stage's solution is returned, with
+        "all"; each starts from the previous X (the frozen stages stop at
+        ``options.stage_relative_error_tol`` when set).  The last stage's solution is returned, with
         ``stages`` listing (stage, T_lidar_camera, error_final) of every stage."""
         X = as_pose3("initial_X", initial_X)
         freeze_of = {"rotation": "translation", "translation": "rotation", "all": None}
         history = []
         sol = None
-        for s in stages:
+        for i, s in enumerate(stages):
             if s not in freeze_of:
                 raise FactorInputError(f"stages: expected 'rotation', 'translation' or 'all', got {s!r}")
-            sol = self.solve(X, freeze=freeze_of[s], x_prior=x_prior)
+            tol = self.options.stage_relative_error_tol if freeze_of[s] is not None else None
+            if i < len(stages) - 1:  # only its X goes on: no residuals, marginals, observability
+                graph, _v, _e, result, _e0, _it = self._optimize(X, freeze_of[s], x_prior, tol)
+                X = result.atPose3(X_KEY)
+                history.append((s, X.matrix().copy(), float(graph.error(result))))
+                continue
+            sol = self.solve(X, freeze=freeze_of[s], x_prior=x_prior, relative_error_tol=tol)
             X = sol.X
             history.append((s, sol.T_lidar_camera.copy(), sol.error_final))
         if sol is None:

@@ -464,10 +464,14 @@ def _holdout_cost(states, edges, occluders, K, cam, X, gate, m, lag_px=0.0, shar
 def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool):
     from evlcal.factors.graph import CalibrationGraph, GraphOptions, Window
 
-    # LM stops at a relative cost change of 1e-6 (the default 1e-10 spent half the iterations
-    # moving X by < 1e-4 deg; the outer loop re-associates anyway)
+    # LM stops at a relative cost change of 1e-5 (the default 1e-10 spent half the iterations
+    # moving X by < 1e-4 deg; the outer loop re-associates anyway).  The robust (Cauchy) rows make it
+    # converge linearly, X's distance to the optimum shrinking ~0.6x per iteration: 1e-5 instead of 1e-6
+    # stops 1-3 iterations earlier, at most 0.002 deg / 0.16 mm from the optimum (office 3 s + 4 s, all 8
+    # rounds; 1.24 -> 1.01 s CPU); the staged first round's rotation and translation stages at 1e-3
+    # (they only start the last, "all", stage: 0.45 -> 0.34 s, its X within 0.0001 deg / 0.003 mm)
     g = CalibrationGraph(K, GraphOptions(sigma_px=cfg.sigma_px, hand_eye_sigma_rad=cfg.hand_eye_sigma_rad,
-                                         relative_error_tol=1e-6))
+                                         relative_error_tol=1e-5, stage_relative_error_tol=1e-3))
     n_rows = 0
     for s in states:
         a = assoc.get(s.k)
