@@ -318,7 +318,8 @@ def _localise(rec, smap, states, track, X, half_ns, t_static_end, redo_all=True,
 
     if shift_from is not None:
         idx = [i for i, s in enumerate(states) if s.pose is not None and s.pose.ok]
-        shifted = shift_for_deskew(rec, smap, [states[i].pose for i in idx], half_ns, track, shift_from, X)
+        shifted = shift_for_deskew(rec, smap, [states[i].pose for i in idx], half_ns, track, shift_from, X,
+                                   workers=min(2, os.cpu_count() or 1) if workers is None else workers)
         for i, pose in zip(idx, shifted):
             states[i].pose = pose
             states[i].L = pose.T_lidar0_lidark.copy()

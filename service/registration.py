@@ -876,7 +876,7 @@ def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_windo
 
 
 def shift_for_deskew(recording: Recording, map_: StaticMap, poses: list, half_window_ns: int, track: RotationTrack,
-                     X_old: np.ndarray, X_new: np.ndarray, max_points: int = 4000) -> list:
+                     X_old: np.ndarray, X_new: np.ndarray, max_points: int = 4000, workers: int = 1) -> list:
     """Each registered pose carried, to first order, from a deskew with the extrinsic ``X_old``
     to one with ``X_new`` (4x4 ``T_lidar_camera``), without registering again.
 
@@ -891,51 +891,60 @@ def shift_for_deskew(recording: Recording, map_: StaticMap, poses: list, half_wi
     The information is kept (the deskew term depends on the extrinsic only through the same
     small change).  Poses that are not ok are returned unchanged; ``poses[i]`` is the window
     around ``poses[i].t_k`` (``half_window_ns``, widened as :func:`window_points` does).
+    ``workers`` > 1: the windows are shared with a helper process (:mod:`.parallel`, small_gicp
+    backend), the same poses.
 
     Measured against a full re-deskew and GICP from the last pose (office 3 s + 4 s, 60
     windows): see benchmarks/RESULTS.md, "evlcal calibrate speed, issue 7, fifth pass"."""
-    import gtsam
-    from dataclasses import replace as _replace
+    from . import parallel
 
     X_old = np.asarray(X_old, np.float64)
     X_new = np.asarray(X_new, np.float64)
     cfg = map_.config
-    gate = _final_gate(cfg)
-    map_xyz, map_n = _map_arrays(map_)
     times = [int(p.t_k) for p in poses]
     if times and track.times_ns.size > 1:  # the same grid as localise_windows grows
         reach = int(max(half_window_ns, cfg.max_half_window_ns))
         track._ensure_grid(min(times) - reach, max(times) + reach)
-    out = []
+    tasks = []
     for pose in poses:
-        if not pose.ok:
-            out.append(pose)
-            continue
-        pts, _h = window_points(recording, int(pose.t_k), half_window_ns, cfg)
-        n = len(pts)
-        if n < 50:
-            out.append(pose)
-            continue
-        if n > max_points:
-            pts = pts[np.linspace(0, n - 1, max_points).astype(np.int64)]
-        T = pose.T_lidar0_lidark
-        p_old = deskew(pts, int(pose.t_k), track, X_old)
-        p_new = deskew(pts, int(pose.t_k), track, X_new)
-        idx, d = _nearest(map_, p_old @ T[:3, :3].T + T[:3, 3])
-        inl = d < gate
-        if inl.sum() < 12:
-            out.append(pose)
-            continue
-        r_old, J, _ = _plane_terms(p_old[inl], T, map_xyz, map_n, idx[inl])
-        nr = J[:, 3:]  # rows n_i^T R
-        dr = np.einsum("ij,ij->i", nr, p_new[inl] - p_old[inl])
-        B = J.T @ J
-        step = -np.linalg.solve(_sym(B) + 1e-12 * np.trace(B) * np.eye(6), J.T @ dr)
-        T_new = T @ gtsam.Pose3.Expmap(step).matrix()
-        diag = dict(pose.diagnostics)
-        diag["deskew_shift"] = step.tolist()
-        out.append(_replace(pose, T_lidar0_lidark=T_new, diagnostics=diag))
-    return out
+        pts = None
+        if pose.ok:
+            pts, _h = window_points(recording, int(pose.t_k), half_window_ns, cfg)
+            n = len(pts)
+            if n > max_points:
+                pts = pts[np.linspace(0, n - 1, max_points).astype(np.int64)]
+        tasks.append((pose, pts, X_old))
+    ctx = _PassContext(map_, track, X_new, True, None, 0)
+    if int(workers) > 1 and map_.backend == "small_gicp" and len(tasks) > 1:
+        return parallel.run_split(tasks, ctx.shift, _RemoteShift(ctx.send()), workers)
+    return [ctx.shift(t) for t in tasks]
+
+
+def _shift_one(map_: StaticMap, pose: LidarPose, pts: LidarPoints | None, track: RotationTrack, X_old: np.ndarray,
+               X_new: np.ndarray) -> LidarPose:
+    """:func:`shift_for_deskew` of one pose on its window's (subsampled) points ``pts``."""
+    import gtsam
+    from dataclasses import replace as _replace
+
+    if not pose.ok or pts is None or len(pts) < 50:
+        return pose
+    map_xyz, map_n = _map_arrays(map_)
+    T = pose.T_lidar0_lidark
+    p_old = deskew(pts, int(pose.t_k), track, X_old)
+    p_new = deskew(pts, int(pose.t_k), track, X_new)
+    idx, d = _nearest(map_, p_old @ T[:3, :3].T + T[:3, 3])
+    inl = d < _final_gate(map_.config)
+    if inl.sum() < 12:
+        return pose
+    r_old, J, _ = _plane_terms(p_old[inl], T, map_xyz, map_n, idx[inl])
+    nr = J[:, 3:]  # rows n_i^T R
+    dr = np.einsum("ij,ij->i", nr, p_new[inl] - p_old[inl])
+    B = J.T @ J
+    step = -np.linalg.solve(_sym(B) + 1e-12 * np.trace(B) * np.eye(6), J.T @ dr)
+    T_new = T @ gtsam.Pose3.Expmap(step).matrix()
+    diag = dict(pose.diagnostics)
+    diag["deskew_shift"] = step.tolist()
+    return _replace(pose, T_lidar0_lidark=T_new, diagnostics=diag)
 
 
 class _PassContext:
@@ -967,6 +976,11 @@ class _PassContext:
             if pose.ok:
                 prev = pose
         return out
+
+    def shift(self, task) -> LidarPose:
+        """(pose, its window's points, the old extrinsic): :func:`shift_for_deskew` to ``self.X``."""
+        pose, pts, X_old = task
+        return _shift_one(self.map_, pose, pts, self.track, X_old, self.X)
 
     def send(self):
         """Put this context into the helper (the map only when the helper lacks it); its key."""
@@ -1049,6 +1063,14 @@ class _RemoteOne:
 
     def __call__(self, task):
         return _helper_ctx(self.key).one(task)
+
+
+class _RemoteShift:
+    def __init__(self, key):
+        self.key = key
+
+    def __call__(self, task):
+        return _helper_ctx(self.key).shift(task)
 
 
 class _RemoteChain:

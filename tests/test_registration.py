@@ -334,3 +334,27 @@ def test_vgicp_rough_pass_is_as_close_to_the_truth(office_windows):
     # measured: VGICP 13 of 13, 0.024 deg / 2.5 mm; GICP 12 of 13, 0.075 / 5.6
     assert e_v[2] >= e_g[2] and e_v[2] >= 0.9 * len(times), (e_v, e_g)
     assert e_v[0] <= e_g[0] + 0.005 and e_v[1] <= e_g[1] + 0.0005, (e_v, e_g)
+
+
+def test_first_order_redeskew_shared_with_the_helper_gives_the_same_poses(office_windows):
+    """shift_for_deskew with the windows shared with the helper process (workers=2) gives exactly
+    the poses it gives alone, and moves them (from a deskew 1 deg / 5 cm off the truth to the truth's;
+    a window not shifted would fail the second check)."""
+    from evlcal.service.registration import localise_windows, shift_for_deskew
+
+    rec, smap, track, times, t_static_end, truth = office_windows
+    X = truth.T_lidar_camera
+    h = 50_000_000
+    X_a = X @ gtsam.Pose3(gtsam.Rot3.Expmap(np.radians(1.0) * np.array([0.0, 0.6, 0.8])),
+                          np.array([0.03, 0.03, -0.03])).matrix()
+    rough = localise_windows(rec, smap, times, h, track, X_a, t_static_end=t_static_end, passes="wide",
+                             scan_voxel_m=0.15)
+    one = shift_for_deskew(rec, smap, rough, h, track, X_a, X, workers=1)
+    two = shift_for_deskew(rec, smap, rough, h, track, X_a, X, workers=2)
+    assert sum(p.ok for p in rough) >= 0.9 * len(times)
+    for r, a, b in zip(rough, one, two):
+        assert a.ok == b.ok == r.ok and a.t_k == b.t_k == r.t_k
+        np.testing.assert_array_equal(a.T_lidar0_lidark, b.T_lidar0_lidark)
+        np.testing.assert_array_equal(a.information, b.information)
+        if r.ok:
+            assert _error(a.T_lidar0_lidark, r.T_lidar0_lidark)[1] > 1e-6
