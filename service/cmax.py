@@ -376,9 +376,14 @@ class WindowObjective:
             self.weight = wpad.reshape(nc, L)
         self._uvz = np.empty((nc, 3, L), dt)
         self._axy = np.empty((nc, 2, L), dt)
-        self._idx4 = np.empty((nc, 4, L), np.intp)
-        self._w4 = np.empty((nc, 4, L), np.float64)
-        self._offsets = np.array([0, 1, self._Wp, self._Wp + 1], np.intp)[:, None]
+        # per event the flat index of its top-left vote cell; the four corners are that index plus
+        # self._offsets, voted (np.add.at) and gathered through views of the grid shifted by each offset,
+        # with the weights in the objective's dtype: no 4N index array, no float64 weights (the warp and
+        # vote of 49 k events 1.3 -> 0.9 ms; np.bincount on 4N float64 weights was 0.5 ms of it)
+        self._base = np.empty((nc, L), np.intp)
+        self._w4 = np.empty((4, nc, L), dt)
+        self._offsets = (0, 1, self._Wp, self._Wp + 1)
+        self._img = np.empty(self._Hp * self._Wp, dt)
         self._grad_pad = np.zeros((self._Hp, self._Wp), dt)
         self._q6 = np.empty((6, L), dt)
         self._q6[0] = 1.0
@@ -468,8 +473,8 @@ class WindowObjective:
             np.subtract(vc, y0, out=ay)
             y0 *= Wp
             y0 += x0
-            np.add(y0.astype(np.intp)[None, :], self._offsets, out=self._idx4[c])
-            w4 = self._w4[c]
+            self._base[c] = y0
+            w4 = self._w4[:, c, :]
             if self.weight is not None:
                 p = self.weight[c]
                 ax_w = ax * p
@@ -485,8 +490,12 @@ class WindowObjective:
                 np.subtract(ay, w4[3], out=w4[2])
                 np.subtract(1.0, ax, out=w4[0])
                 w4[0] -= w4[2]
-        img = np.bincount(self._idx4.ravel(), weights=self._w4.ravel(), minlength=Wp * Hp)
-        return img.reshape(Hp, Wp)[2:-2, 2:-2].astype(self.dtype)
+        img = self._img
+        img.fill(0.0)
+        base = self._base.reshape(-1)
+        for j, o in enumerate(self._offsets):
+            np.add.at(img[o:], base, self._w4[j].reshape(-1))
+        return img.reshape(Hp, Wp)[2:-2, 2:-2].copy()
 
     def _blur(self, img, dst=None):
         if dst is None:
@@ -523,15 +532,17 @@ class WindowObjective:
         Gp = self._grad_pad
         Gp[2:-2, 2:-2] = self._blur(Is)
         G = Gp.ravel()
+        Gs = [G[o:] for o in self._offsets]                    # the grid seen from each corner
         M = np.zeros((6, 6))
         g2, q6, wg = self._g2, self._q6, self._wg
         L = self._L
         for c in range(self._nc):
-            g4 = G[self._idx4[c]]                              # (4, L): g00, g10, g01, g11
-            t1 = np.subtract(g4[1], g4[0], out=g4[1])          # g10 - g00
-            t2 = np.subtract(g4[3], g4[2], out=g4[3])          # g11 - g01
-            t3 = np.subtract(g4[2], g4[0], out=g4[2])          # g01 - g00
-            d = np.subtract(t2, t1, out=g4[0])
+            base = self._base[c]
+            g00, g10, g01, g11 = (np.take(g, base) for g in Gs)
+            t1 = np.subtract(g10, g00, out=g10)                # g10 - g00
+            t2 = np.subtract(g11, g01, out=g11)                # g11 - g01
+            t3 = np.subtract(g01, g00, out=g01)                # g01 - g00
+            d = np.subtract(t2, t1, out=g00)
             ax, ay = self._axy[c]
             np.multiply(ay, d, out=g2[0])
             g2[0] += t1                                        # df/du
