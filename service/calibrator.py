@@ -289,7 +289,11 @@ class _Progress:
 # windows), its poses 0.104 deg / 7.7 mm off the truth (median) instead of 0.100 / 7.0, 59 of 60 ok
 # instead of 60, and bench_accuracy's four 3 s + 4 s recordings ended 0.071 deg / 0.43 cm (median)
 # instead of 0.069 / 0.44.  The paper's pipeline (joint=False) keeps these poses as its L_k: 10 cm.
-_ROUGH_VOXEL_M = 0.15
+# With the VGICP wide pass (registration_wide): 20 cm instead of 15 took it from 1.26 to 1.02 s CPU (60 windows,
+# one process), 60 of 60 ok either way, poses 0.083 deg / 5.2 mm off the truth (median) instead of 0.077 / 4.3
+# from the nominal; bench_accuracy office/lab 0-1 median 0.070 deg / 0.49 cm either way, worst 0.083 / 0.63
+# instead of 0.082 / 0.62 (benchmarks/RESULTS.md, issue 7 sixth pass)
+_ROUGH_VOXEL_M = 0.2
 _ROUGH_VOXEL_FIXED_M = 0.1
 
 
