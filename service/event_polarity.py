@@ -36,7 +36,7 @@ __all__ = ["edge_polarity", "dark_signs", "LagDarkEstimate", "update_lag_dark"]
 
 
 def edge_polarity(camera, config, events, t_k: int, omega, uv: np.ndarray, *, accel=None,
-                  pixel_mask: np.ndarray | None = None, max_events: int | None = None) -> np.ndarray:
+                  pixel_mask: np.ndarray | None = None, max_events: int | None = 25_000) -> np.ndarray:
     """Mean polarity (M,) in [-1, 1] of the events at the edge pixels ``uv`` (M,2, undistorted
     pixels of the window's sharp image, e.g. :attr:`evlcal.service.cmax.EdgePixels.uv`).
 
@@ -45,8 +45,8 @@ def edge_polarity(camera, config, events, t_k: int, omega, uv: np.ndarray, *, ac
     result) and voted twice into the sharp image's canvas, once counting and once with their
     polarity, both smoothed like the sharp image (``config.sigma_px``); ``p`` is their ratio,
     bilinear at ``uv`` (0 where no event voted).  ``config`` the :class:`~evlcal.service.cmax.CmaxConfig`
-    of the motion stage; every ``ceil(N / max_events)``-th event (``max_events`` default
-    ``config.image_max_events``)."""
+    of the motion stage; every ``ceil(N / max_events)``-th event (None: ``config.image_max_events``;
+    the default 25 k keeps it at ~7 ms a window, a sixth of the events of a 3 rad/s window)."""
     import math
 
     import cv2
@@ -59,7 +59,7 @@ def edge_polarity(camera, config, events, t_k: int, omega, uv: np.ndarray, *, ac
     counting = ContrastMaximizer(camera, replace(config, polarity=False), pixel_mask)
     voting = ContrastMaximizer(camera, replace(config, polarity=True), pixel_mask)
     n_in = len(counting._usable(events))
-    cap = config.image_max_events if max_events is None else max_events
+    cap = config.image_max_events if max_events is None else min(int(max_events), int(config.image_max_events or max_events))
     stride = max(1, math.ceil(n_in / cap)) if cap else 1
     w = np.asarray(omega, np.float64)
     cnt = counting.objective(events, int(t_k), stride=stride, accel=accel).image(w)
