@@ -105,7 +105,7 @@ class _Timeline:
                ("calibrator", "_solve_round"), ("calibrator", "_AssociationShare.__call__"),
                ("calibrator", "_holdout_cost"), ("calibrator", "_update_event_lag"),
                ("calibrator", "extrinsic_covariance"), ("calibrator", "_refine"),
-               ("calibrator", "_restarts_while_doubtful")]
+               ("calibrator", "_restarts_while_doubtful"), ("motion_stage", "_collect")]
 
     def __init__(self, dt: float = 0.02):
         import importlib
@@ -129,7 +129,12 @@ class _Timeline:
             t0, d = time.perf_counter(), self._depth
             self._depth += 1
             try:
-                return f(*a, **k)
+                out = f(*a, **k)
+                if label == "start_motion_stage":  # when the helper's contrast maximisation runs end
+                    for i, (_ex, fut) in enumerate(getattr(out, "futs", [])):
+                        fut.add_done_callback(lambda _f, i=i: self.spans.append(
+                            (f"helper CMax run {i + 1} done", time.perf_counter(), time.perf_counter(), 0)))
+                return out
             finally:
                 self._depth -= 1
                 self.spans.append((label, t0, time.perf_counter(), d))
