@@ -44,6 +44,7 @@ from typing import Callable
 import numpy as np
 
 from .event_lag import flow_signs, update_lag
+from .event_polarity import dark_signs, update_lag_dark
 from .estimation import (WindowState, associate_windows, json_safe, omega_information, pivot_from_motion,
                          rotation_angle_deg)
 from .association import EventIndex
@@ -112,6 +113,11 @@ class CalibrateParams:
     residuals in every round once a round at a gate of at most ``lag_gate_px`` moved X less
     than ``lag_settled_deg`` / ``lag_settled_m`` (simulator: 0.23-0.42 px estimated where the
     truth measures 0.35-0.39).
+    ``estimate_dark_side``: with the lag, the events' dark-side offset (:mod:`.event_polarity`:
+    event edges sit 0.1-0.3 px towards the dark side of the intensity edges; the edge pixels'
+    polarity tells which side is dark), in the joint graph only (``joint=False`` is the
+    paper's pipeline); it needs the windows' association to carry their pixels' polarity and
+    the offset (``_AssociationShare.dark_px``), without which the lag is estimated alone.
     ``max_std_rotation_deg`` / ``max_std_translation_m``: the accuracy the calibration is
     for; a direction whose 1-sigma (statistics plus the systematic floor) exceeds it makes
     the status ``ill_conditioned`` and is named in ``status_reason``.
@@ -162,6 +168,7 @@ class CalibrateParams:
     converge_lag_px: float = 0.02  # the loop stops when the lag also moves less than this
     lag_settled_deg: float = 0.1  # ... and only after a round that moved X less than this
     lag_settled_m: float = 0.005
+    estimate_dark_side: bool = True  # ... and with it the dark-side offset (event_polarity.update_lag_dark), joint only
     min_edge_linearity: float = 0.0  # keep edge points whose local PCA is at least this line-like
     sigma_px: float = 1.0
     hand_eye_sigma_rad: float = 2e-3  # per window: how strongly the motion ties the extrinsic rotation
@@ -564,9 +571,14 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
         # would absorb misfit that is not lag (measured: a 10 deg / 0.5 m start went astray)
         settled = settled or (gate <= cfg.lag_gate_px and d_deg < cfg.lag_settled_deg and d_m < cfg.lag_settled_m)
         if cfg.estimate_event_lag and settled:
-            est = _update_event_lag(states, assoc, sol, edges, X, K, lag)
+            # the dark-side offset lives on the association share, whose associations apply it
+            dark_on = cfg.joint and cfg.estimate_dark_side
+            est = _update_event_lag(states, assoc, sol, edges, X, K, lag,
+                                    getattr(share, "dark_px", 0.0) if dark_on else None)
             if est is not None:
                 lag_step, lag = est.step_px, est.lag_px
+                if hasattr(est, "dark_px"):
+                    share.dark_px = est.dark_px
                 lag_done = True
                 rounds[-1]["event_lag"] = est.to_dict()
         progress(0.65 + 0.3 * (i_start + (r + 1) / cfg.max_rounds) / n_starts,
@@ -578,10 +590,13 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
     return X, sol, rounds, lag
 
 
-def _update_event_lag(states, assoc, sol, edges, X, K, lag):
+def _update_event_lag(states, assoc, sol, edges, X, K, lag, dark=None):
     """One alternating step of the event-lag estimate (:mod:`.event_lag`) from this round's
-    solution: its residuals (centroids moved by the current lag) against the flow signs."""
-    res, sgn = [], []
+    solution: its residuals (centroids moved by the current lag) against the flow signs.
+    With ``dark`` (px, the current dark-side offset) and every association carrying its
+    pixels' polarity, the lag and the dark-side offset together (:func:`.event_polarity.update_lag_dark`,
+    a :class:`~.event_polarity.LagDarkEstimate`); otherwise the lag alone (:class:`~.event_lag.LagEstimate`)."""
+    res, sgn, drk = [], [], []
     for s in states:
         a = assoc.get(s.k)
         if a is None or s.k not in sol.residuals:
@@ -592,8 +607,11 @@ def _update_event_lag(states, assoc, sol, edges, X, K, lag):
         sg = flow_signs(a, edges.positions, s.L, X, s.motion.omega, K)
         res.append(np.asarray(d)[valid])
         sgn.append(sg[valid])
+        drk.append(None if a.polarity is None else dark_signs(a.polarity, sg)[valid])
     if not res:
         return None
+    if dark is not None and all(d is not None for d in drk):
+        return update_lag_dark(lag, float(dark), np.concatenate(res), np.concatenate(sgn), np.concatenate(drk))
     return update_lag(lag, np.concatenate(res), np.concatenate(sgn))
 
 
