@@ -61,10 +61,10 @@ Pipeline of :func:`extract_edges`:
    ``ring_refl_share`` of the step to its other partner; the point is placed half a column
    towards the partner (on the pixel itself when its reflectivity lies between its two
    neighbours' - the beam straddled the edge, ``ring_mixed_share``), or on the side planes'
-   crease.  The pixels of the same edge whose partner is in the next ring and that have
-   crossings within ``ring_run_cols`` columns in both rings are dropped (their place in the
-   gap is a guess to half a ring gap; the crossings and the bridging below sample that edge);
-   near-horizontal runs keep their in-gap points.  ``localisation_m`` says how well each point
+   crease.  The edge's other pixels (partner in the next ring) stay in the gap, half a ring
+   gap from their partner (dropping those next to crossings raised the simulator precision
+   only with a line projection across columns, and made a lab calibration worse).
+   ``localisation_m`` says how well each point
    is placed (half the gap, half a column, or half a pixel).  Pixels without points (filled
    holes) are not lifted.
 6. **Direction, line projection and thinning**: each 3D edge point gets the principal
@@ -87,8 +87,8 @@ Pipeline of :func:`extract_edges`:
    gaps, both directions agreeing to 25 deg; two ring crossings within ``bridge_cross_gaps``
    ring gaps, agreeing to acos ``bridge_cross_cos``: a slanted edge) and the segment between
    them is filled at the thinning spacing.  (Simulator, spinning32 1 s, seed 0, precision /
-   coverage under the issue's tolerance: office 0.649 / 0.315 -> 0.727 / 0.384, lab 0.594 /
-   0.269 -> 0.676 / 0.338 with ring crossings.)  The cloud is thinned on a voxel grid of
+   coverage under the issue's tolerance: office 0.649 / 0.315 -> 0.724 / 0.390, lab 0.594 /
+   0.269 -> 0.678 / 0.343 with ring crossings.)  The cloud is thinned on a voxel grid of
    ``spacing_m`` (one kept point per voxel, the one nearest the voxel's centroid) to an
    even density.
 
@@ -887,8 +887,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   bridge_rows: bool = True, bridge_max_gaps: float = 1.5,
                   crease_check: bool = True, ring_crossings: bool = True, ring_refl_step: float = 5.0,
                   ring_refl_share: float = 0.5, ring_mixed_share: float = 0.25,
-                  ring_drop_runs: bool = True, ring_run_cols: int = 2, ring_window_aspect: float = 0.4,
-                  ring_line_cols: int | None = 0,
+                  ring_window_aspect: float = 0.4, ring_line_cols: int | None = 0,
                   bridge_cross_gaps: float = 5.0, bridge_cross_cos: float = 0.97,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
@@ -1220,7 +1219,6 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     strength = np.concatenate([d_strength[ys_d, xs_d], c_strength[ys_c, xs_c] if ys_c.size else [],
                                r_contrast[ys_r, xs_r]]).astype(np.float32)
     pix_rad = float(max(model.resolution_rad))
-    n_runs_dropped = 0
     cross_k = None
     tm["lift"] = time.perf_counter() - t
 
@@ -1229,27 +1227,9 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     half = 3
     half_cols = half
     if ring_img and ring_crossings:
-        # a window about square in angle (rows are rings, 4 columns apart)
+        # rows are rings (~4 columns apart): a window ring_window_aspect of square in angle
         half_cols = int(np.ceil(half * ring_window_aspect * re / ra))
-        km = np.ones(pos.shape[0], bool)
-        if ring_drop_runs and pos.shape[0]:
-            # a pixel whose partner is in the next ring but with crossings of the same type within
-            # ring_run_cols columns in both its ring and its partner's: the edge crosses the rings
-            # steeply there and is sampled by those crossings (placed to half a column, then bridged
-            # ring to ring); its place in the gap would be guessed to half a ring gap.  Dropped.
-            # (Near-horizontal runs, with a crossing at one end at most, are kept in the gap.)
-            cross_img = np.zeros((2, H, W), np.uint8)
-            cross_img[etype[cross].astype(np.int64), ys_e[cross], xs_e[cross]] = 1
-            kr = np.ones((1, 2 * ring_run_cols + 1), np.uint8)
-            near_c = np.stack([cv2.dilate(cross_img[k], kr) > 0 for k in range(2)])
-            ty = etype.astype(np.int64)
-            run = mid & (py != ys_e) & near_c[ty, ys_e, xs_e] & \
-                near_c[ty, np.clip(py, 0, H - 1), np.clip(px, 0, W - 1)]
-            km = ~run
-            pos, uv, etype, strength, localisation, rng_e = (pos[km], uv[km], etype[km], strength[km],
-                                                             localisation[km], rng_e[km])
-            n_runs_dropped = int(run.sum())
-        cross_k = cross[km]            # per remaining point: a ring crossing?
+        cross_k = cross                # per point: a ring crossing?
     # same-surface neighbours: near in the image and within a range-relative radius (edges that
     # recede from the sensor have 3D neighbours much farther apart than one pixel footprint)
     radius = np.maximum((half + 0.5) * pix_rad * rng_e * 1.5, neighbour_rel * rng_e)
@@ -1325,11 +1305,10 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   spacing_m=float(spacing_m), bridge_rows=bridge_rows, bridge_max_gaps=bridge_max_gaps,
                   gap_rel_tol=gap_rel_tol, crease_check=crease_check, ring_crossings=ring_crossings,
                   ring_refl_step=ring_refl_step, ring_refl_share=ring_refl_share, ring_mixed_share=ring_mixed_share,
-                  ring_drop_runs=ring_drop_runs, ring_run_cols=ring_run_cols, ring_window_aspect=ring_window_aspect,
-                  ring_line_cols=ring_line_cols,
+                  ring_window_aspect=ring_window_aspect, ring_line_cols=ring_line_cols,
                   bridge_cross_gaps=bridge_cross_gaps, bridge_cross_cos=bridge_cross_cos,
                   ring_image=bool(ring_img), ring_crossing_points=int(cross.sum()) if ring_img and ring_crossings else 0,
-                  ring_runs_dropped=n_runs_dropped,
+
                   bridged_points=n_bridged, creases_placed=int(on_crease.sum()), n_points=int(xyz.shape[0]))
     return EdgeResult(edges=edges, model=model, depth=depth_img, reflectivity=refl_img, observed=observed,
                       depth_edges=d_edges | c_edges, reflectivity_edges=r_edges, reflectivity_edges_raw=r_raw,

@@ -219,10 +219,10 @@ def test_spinning_edges_that_cross_the_rings_are_filled_between_them(spinning):
 def test_spinning_ring_crossings_place_edges_that_cross_the_rings_to_a_column(spinning):
     """Where an edge crosses a ring the depth / reflectivity steps between two columns of that
     ring (0.35 deg apart), not between two rings (1.3 deg): with ``ring_crossings`` each crossing
-    is placed half a column towards its partner along the ring, the ring's other pixels of that
-    edge are dropped and the crossings bridged ring to ring.  Analytic room, measured with /
-    without: vertical edges within 2 cm 0.78 / 0.57 of their length, all points within 2 cm
-    0.79 / 0.75, within their stated localisation + 2 cm 0.997 / 0.984."""
+    is placed half a column towards its partner along the ring and the crossings are bridged
+    ring to ring.  Analytic room, measured with / without: vertical edges within 2 cm 0.78 /
+    0.57 of their length, all points within 2 cm 0.78 / 0.75, within their stated localisation
+    + 2 cm 0.996 / 0.984."""
     xyz, refl, info, sc, res = spinning
     off = extract_edges(xyz, refl, info, ring_crossings=False)
     samp, _ = sample_segments(sc.segments[_vertical(sc.segments)], 0.01)
@@ -237,7 +237,7 @@ def test_spinning_ring_crossings_place_edges_that_cross_the_rings_to_a_column(sp
     assert score["on"][1] >= score["off"][1] + 0.02, score
     assert score["on"][2] >= 0.95, score
     assert res.params["ring_image"] and res.params["ring_crossing_points"] > 100
-    assert res.params["ring_runs_dropped"] > 0 and not off.params["ring_crossing_points"]
+    assert not off.params["ring_crossing_points"]
 
 
 # ---------------------------------------------------------------- image model -------
@@ -519,9 +519,9 @@ def _sim_scores(sim, res, lidar, static_s=1.0, sampling=False):
 #   spinning32 office 0.649 / 0.315 | 0.850 / 0.504,   lab 0.594 / 0.269 | 0.788 / 0.426
 # (a 3 s static stage does not help the spinning32: it fires the same directions every turn).
 # 2026-12-13, ring crossings (an edge crossing a ring placed from the step along the ring, to
-# half a column; the ring's in-gap pixels of that edge dropped; crossings bridged up to 5 ring
-# gaps; the line projection along the same column only), measured:
-#   spinning32 office 0.727 / 0.384 | 0.908 / 0.572,   lab 0.676 / 0.338 | 0.846 / 0.475
+# half a column; crossings bridged up to 5 ring gaps; the line projection along the same column
+# only), measured:
+#   spinning32 office 0.724 / 0.390 | 0.908 / 0.580,   lab 0.678 / 0.343 | 0.847 / 0.482
 # (Avia unchanged).  The issue's targets (90 % / 70 %) are NOT met at 1 s (only the Avia lab
 # precision is), under either rule; the Avia meets them with a 3 s static stage (test below).
 _FLOORS = {"avia": {"issue": (0.87, 0.58), "sampling": (0.87, 0.58)},
