@@ -13,6 +13,13 @@ from .recording import Recording
 __all__ = ["run_motion_stage", "start_motion_stage", "finish_motion_stage", "MotionJob"]
 
 _CHAINS = 2  # contrast maximisation runs in this many independent warm-started runs of windows
+# the first run (solved in this process, which meanwhile extracts the static stage's edges and builds
+# its map: ~1 s before it starts on its run) holds this share of the windows, the helper's run the rest:
+# with halves the helper finished its run 0.8-1.2 s before this process (office 3 s + 4 s, load 5-6), with
+# 0.4 0.6 s before (benchmarks/RESULTS.md, issue 7 sixth pass); bench_accuracy office/lab 0-1 with 0.45:
+# median 0.068 deg / 0.47 cm, worst 0.081 / 0.62 (halves: 0.070 / 0.49, 0.083 / 0.63).  Fixed, so the runs
+# (and the omegas) do not depend on the number of workers or the load
+_FIRST_RUN_SHARE = 0.45
 
 
 def _solve_run(cm, items, step=None) -> list:
@@ -141,7 +148,10 @@ def start_motion_stage(rec: Recording, cfg, t_static_end: int) -> MotionJob:
     # the windows in _CHAINS contiguous runs, each warm-started along itself (its first window
     # from the coarse initialisation): independent, so a helper process solves the later runs
     # while this one solves the first; the split does not depend on the number of workers
-    bounds = np.linspace(0, len(wins), min(_CHAINS, max(1, len(wins))) + 1).round().astype(int)
+    n_ch = min(_CHAINS, max(1, len(wins)))
+    bounds = np.linspace(0, len(wins), n_ch + 1).round().astype(int)
+    if n_ch == 2:
+        bounds[1] = int(round(_FIRST_RUN_SHARE * len(wins)))
     runs = [[(w.t_k, w.t0, w.t1) for w in wins[bounds[c]:bounds[c + 1]]] for c in range(len(bounds) - 1)]
     futs = _submit_runs(rec, cmax_cfg, runs[1:], int(getattr(cfg, "workers", 1)))
     return MotionJob(rec, cfg, plan, m0, m1, cmax_cfg, runs, futs)
