@@ -5,7 +5,8 @@
 
 For every run: the simulator's recording (cached), one calibration from the nominal, and its error
 against the simulator's truth (rotation in deg, translation in cm, in X's tangent space [rot, trans],
-right perturbation: the covariance's), status, held-out PPRE, estimated event lag and NEES
+right perturbation: the covariance's), status, held-out PPRE, estimated event lag (and in the JSON the
+dark-side offset, when the calibration reports one: ``diagnostics.dark_side_px``) and NEES
 (error^T Cov^-1 error, 6 DoF).  Prints one line per run and the medians / mean NEES.
 ``--baseline`` also calibrates every recording with ``joint=false`` (the paper's pipeline: edge
 factors only, L_k fixed at the first GICP poses, no re-deskew; the same starts and outer loop) and
@@ -67,7 +68,8 @@ def main() -> None:
                    "trans_m": float(np.linalg.norm(e[3:])), "error_tangent": e.tolist(),
                    "std_rotation_deg": doc["std_rotation_deg"], "std_translation_m": doc["std_translation_m"],
                    "status": doc["status"], "holdout_ppre_px": doc["ppre_holdout_px"],
-                   "event_lag_px": doc["diagnostics"].get("event_lag_px"), "nees": nees, "cpu_s": cpu}
+                   "event_lag_px": doc["diagnostics"].get("event_lag_px"),
+                   "dark_side_px": doc["diagnostics"].get("dark_side_px"), "nees": nees, "cpu_s": cpu}
             rows.append(row)
             lag, hp = row["event_lag_px"], row["holdout_ppre_px"]
             print(f"| {run} | {name} | {row['rot_deg']:.3f} | {100 * row['trans_m']:.2f} | {row['status']} | "
