@@ -23,7 +23,10 @@ Pipeline of :func:`extract_edges`:
    more precision than it gained coverage) marks where the surface normal turns.
 4. **Depth priority**: a reflectivity edge pixel is dropped when a depth edge lies in
    its 5x5 neighbourhood (the first-echo artefacts of Fig. 6); ``depth_priority=False``
-   turns the rule off.  Edge pixels within ``border_px`` of unobserved image regions are
+   turns the rule off.  On a ring image the window spans +-``ring_priority_rows`` rings
+   (default 1: 3 x 5 pixels; 5 rings are 6 deg and took true reflectivity edges near depth
+   edges; on the simulator's spinning32 the 3 x 5 window still removes all 17 spurious
+   first-echo reflectivity points per scene that no rule leaves).  Edge pixels within ``border_px`` of unobserved image regions are
    dropped (the border of the data is not an edge).
 5. **Lifting**: a reflectivity edge pixel becomes the centre of its foreground cluster;
    a depth edge pixel takes the bearing of its foreground points in the half-pixel band
@@ -888,6 +891,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   crease_check: bool = True, ring_crossings: bool = True, ring_refl_step: float = 5.0,
                   ring_refl_share: float = 0.5, ring_mixed_share: float = 0.25,
                   ring_window_aspect: float = 0.4, ring_line_cols: int | None = 0,
+                  ring_priority_rows: int | None = 1,
                   bridge_cross_gaps: float = 5.0, bridge_cross_cos: float = 0.97,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
@@ -1087,7 +1091,10 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     r_raw = r_canny & ~near_border
     if depth_priority:
         dmask = (d_edges | d_raw | c_edges).astype(np.uint8)
-        near_depth = cv2.dilate(dmask, np.ones((priority_window, priority_window), np.uint8)) > 0
+        pw_rows = priority_window
+        if ring_img and ring_priority_rows is not None:
+            pw_rows = min(priority_window, 2 * ring_priority_rows + 1)
+        near_depth = cv2.dilate(dmask, np.ones((pw_rows, priority_window), np.uint8)) > 0
         r_edges = r_raw & ~near_depth
     else:
         r_edges = r_raw.copy()
@@ -1306,6 +1313,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   gap_rel_tol=gap_rel_tol, crease_check=crease_check, ring_crossings=ring_crossings,
                   ring_refl_step=ring_refl_step, ring_refl_share=ring_refl_share, ring_mixed_share=ring_mixed_share,
                   ring_window_aspect=ring_window_aspect, ring_line_cols=ring_line_cols,
+                  ring_priority_rows=ring_priority_rows,
                   bridge_cross_gaps=bridge_cross_gaps, bridge_cross_cos=bridge_cross_cos,
                   ring_image=bool(ring_img), ring_crossing_points=int(cross.sum()) if ring_img and ring_crossings else 0,
 

@@ -520,12 +520,12 @@ def _sim_scores(sim, res, lidar, static_s=1.0, sampling=False):
 # (a 3 s static stage does not help the spinning32: it fires the same directions every turn).
 # 2026-12-13, ring crossings (an edge crossing a ring placed from the step along the ring, to
 # half a column; crossings bridged up to 5 ring gaps; the line projection along the same column
-# only), measured:
-#   spinning32 office 0.724 / 0.390 | 0.908 / 0.580,   lab 0.678 / 0.343 | 0.847 / 0.482
+# only; the depth-priority window +-1 ring), measured:
+#   spinning32 office 0.715 / 0.398 | 0.912 / 0.596,   lab 0.676 / 0.369 | 0.852 / 0.519
 # (Avia unchanged).  The issue's targets (90 % / 70 %) are NOT met at 1 s (only the Avia lab
 # precision is), under either rule; the Avia meets them with a 3 s static stage (test below).
 _FLOORS = {"avia": {"issue": (0.87, 0.58), "sampling": (0.87, 0.58)},
-           "spinning32": {"issue": (0.66, 0.32), "sampling": (0.83, 0.46)}}
+           "spinning32": {"issue": (0.66, 0.35), "sampling": (0.83, 0.50)}}
 
 
 @pytest.mark.e2e
@@ -558,10 +558,12 @@ def test_simulator_avia_3s_static_stage_meets_the_issue_targets(scene, sim_dir):
 
 
 @pytest.mark.e2e
-def test_simulator_depth_priority_removes_first_echo_edges(sim_dir):
+@pytest.mark.parametrize("lidar, most_on, least_off", [("avia", 5, 30), ("spinning32", 2, 10)])
+def test_simulator_depth_priority_removes_first_echo_edges(sim_dir, lidar, most_on, least_off):
     """Reflectivity edges on the simulator's first-echo returns that are not true
-    reflectivity edges: (almost) none with the rule, many without it."""
-    sim, cloud, div = _sim_static("office", "avia", sim_dir)
+    reflectivity edges: (almost) none with the rule, many without it.  The spinning32's ring
+    image uses a 3 x 5 window (+-1 ring; measured office seed 0: 0 with it, 17 without)."""
+    sim, cloud, div = _sim_static("office", lidar, sim_dir)
     truth = sim.truth
     first_echo = sim.recording.all_points.xyz[truth.lidar_first_echo_idx]
     refl_true = truth.edges[np.array(truth.edge_types) == "reflectivity"]
@@ -572,5 +574,5 @@ def test_simulator_depth_priority_removes_first_echo_edges(sim_dir):
         on_echo = nearest_point_distance(r.positions, first_echo) < 0.03
         d, _ = min_segment_distance(r.positions, refl_true)
         counts[rule] = int(np.sum(on_echo & (d > np.maximum(0.02, 1.5 * div * np.linalg.norm(r.positions, axis=1)))))
-    assert counts[True] <= 5, counts
-    assert counts[False] >= 30, counts
+    assert counts[True] <= most_on, counts
+    assert counts[False] >= least_off, counts
