@@ -117,7 +117,10 @@ class CalibrateParams:
     event edges sit 0.1-0.3 px towards the dark side of the intensity edges; the edge pixels'
     polarity tells which side is dark), in the joint graph only (``joint=False`` is the
     paper's pipeline); it needs the windows' association to carry their pixels' polarity and
-    the offset (``_AssociationShare.dark_px``), without which the lag is estimated alone.
+    the offset (``_AssociationShare.dark_px``), without which the lag is estimated alone.  Off by
+    default: measured with that threading, 1 s + 1.5 s office/lab 0-3 median 0.109 deg / 0.83 cm ->
+    0.091 / 0.79, 3 s + 4 s 0.070 / 0.49 -> 0.052 / 0.22, but lab seed 2 (short) goes from 0.25 deg /
+    2.2 cm ``ill_conditioned`` to 0.34 deg / 3.2 cm ``ok`` (the offset soaks up the misfit of a wrong X).
     ``max_std_rotation_deg`` / ``max_std_translation_m``: the accuracy the calibration is
     for; a direction whose 1-sigma (statistics plus the systematic floor) exceeds it makes
     the status ``ill_conditioned`` and is named in ``status_reason``.
@@ -168,7 +171,9 @@ class CalibrateParams:
     converge_lag_px: float = 0.02  # the loop stops when the lag also moves less than this
     lag_settled_deg: float = 0.1  # ... and only after a round that moved X less than this
     lag_settled_m: float = 0.005
-    estimate_dark_side: bool = True  # ... and with it the dark-side offset (event_polarity.update_lag_dark), joint only
+    # ... and with it the dark-side offset (event_polarity.update_lag_dark), joint only; off: with the association
+    # threading it improves the medians but turns lab seed 2 (1 s + 1.5 s) into a 3 cm `ok` (RESULTS)
+    estimate_dark_side: bool = False
     min_edge_linearity: float = 0.0  # keep edge points whose local PCA is at least this line-like
     sigma_px: float = 1.0
     hand_eye_sigma_rad: float = 2e-3  # per window: how strongly the motion ties the extrinsic rotation
