@@ -383,7 +383,7 @@ def dark_side_estimate_patch(polarities: list, record: dict):
                                   dark_px=state["dark"])
         return out
 
-    def update(states, assoc, sol, edges, X, K, lag):
+    def update(states, assoc, sol, edges, X, K, lag, dark=None):  # dark: the calibrator's own (unused here)
         res, sgn, drk = [], [], []
         for s_ in states:
             a = assoc.get(s_.k)
