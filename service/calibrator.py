@@ -44,7 +44,7 @@ from typing import Callable
 import numpy as np
 
 from .event_lag import flow_signs, update_lag
-from .event_polarity import dark_signs, update_lag_dark
+from .event_polarity import dark_signs, edge_polarity, update_lag_dark
 from .estimation import (WindowState, associate_windows, json_safe, omega_information, pivot_from_motion,
                          rotation_angle_deg)
 from .association import EventIndex
@@ -371,6 +371,7 @@ class _AssociationShare:
         self.workers = max(1, int(workers))
         self._states = {s.k: s for s in states}
         self._key = None
+        self.dark_px = 0.0  # the dark-side offset the associations apply (set by the outer loop)
 
     def _send(self) -> bool:
         import uuid
@@ -383,7 +384,8 @@ class _AssociationShare:
         if not exs:
             return False
         key = uuid.uuid4().hex
-        windows = {k: (np.asarray(s.edge_px, np.float64), np.asarray(s.motion.omega, np.float64))
+        windows = {k: (np.asarray(s.edge_px, np.float64), np.asarray(s.motion.omega, np.float64),
+                       None if s.event_index is None else s.event_index.polarity)
                    for k, s in self._states.items()}
         payload = (np.asarray(self.edges.positions, np.float64),
                    None if self.edges.direction is None else np.asarray(self.edges.direction, np.float64),
@@ -402,16 +404,16 @@ class _AssociationShare:
         if self.workers <= 1 or len(eligible) <= self._CHUNK or any(s.k not in self._states for s in eligible) \
                 or not self._send():
             return associate_windows(states, self.edges, self.occ, self.K, self.cam, X, gate, m,
-                                     use_holdout=use_holdout, lag_px=lag_px)
+                                     use_holdout=use_holdout, lag_px=lag_px, dark_px=self.dark_px)
         by_k = {s.k: s for s in eligible}
         X = np.asarray(X, np.float64)
         tasks = [([(s.k, np.asarray(s.L, np.float64)) for s in eligible[i:i + self._CHUNK]], X, float(gate), int(m),
-                  bool(use_holdout), float(lag_px)) for i in range(0, len(eligible), self._CHUNK)]
+                  bool(use_holdout), float(lag_px), float(self.dark_px)) for i in range(0, len(eligible), self._CHUNK)]
 
         def local(task):
-            wins, X_, gate_, m_, hold_, lag_ = task
+            wins, X_, gate_, m_, hold_, lag_, dark_ = task
             return associate_windows([by_k[k] for k, _L in wins], self.edges, self.occ, self.K, self.cam, X_, gate_,
-                                     m_, use_holdout=hold_, lag_px=lag_)
+                                     m_, use_holdout=hold_, lag_px=lag_, dark_px=dark_)
 
         parts = parallel.run_split(tasks, local, _RemoteAssociation(self._key), self.workers)
         out = {}
@@ -432,9 +434,10 @@ def _remote_association_context(key, payload) -> None:
 
     positions, direction, occ, K, width, height, windows = payload
     states = {}
-    for k, (edge_px, omega) in windows.items():
+    for k, (edge_px, omega, polarity) in windows.items():
         st = WindowState(k, 0, _Lite(omega=omega), edge_px, np.eye(3))
         st.pose = _Lite(ok=True)
+        st.event_index = EventIndex(edge_px, polarity)
         states[k] = st
     helper_state()["association"] = (key, _Lite(edges=_Lite(positions=positions, direction=direction), occ=occ, K=K,
                                                 cam=_Lite(width=width, height=height), states=states))
@@ -450,13 +453,14 @@ class _RemoteAssociation:
         k_, ctx = helper_state().get("association", (None, None))
         if k_ != self.key:
             raise HelperLost("the helper process lacks the association context")  # the caller computes it
-        wins, X, gate, m, hold, lag = task
+        wins, X, gate, m, hold, lag, dark = task
         sts = []
         for k, L in wins:
             st = ctx.states[k]
             st.L, st.holdout = L, hold
             sts.append(st)
-        return associate_windows(sts, ctx.edges, ctx.occ, ctx.K, ctx.cam, X, gate, m, use_holdout=hold, lag_px=lag)
+        return associate_windows(sts, ctx.edges, ctx.occ, ctx.K, ctx.cam, X, gate, m, use_holdout=hold, lag_px=lag,
+                                 dark_px=dark)
 
 
 def _holdout_cost(states, edges, occluders, K, cam, X, gate, m, lag_px=0.0, share=None) -> tuple[float, float, int]:
@@ -523,6 +527,7 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
     rounds = []
     sol = None
     lag = float(cfg.event_lag_px)
+    share.dark_px = 0.0  # each start estimates its own dark-side offset
     settled = lag_done = False
     rough_left = bool(rough)  # the states still hold the rough first-pass poses
     for r in range(cfg.max_rounds):
@@ -595,6 +600,14 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
     return X, sol, rounds, lag
 
 
+def _polarity_cmax_config(cfg):
+    """The motion stage's contrast-maximisation configuration (its sharp images), for :func:`edge_polarity`."""
+    from .cmax import CmaxConfig
+
+    return CmaxConfig(max_events=int(min(cfg.cmax_max_events, cfg.cmax_fit_events)),
+                      image_max_events=int(cfg.cmax_max_events))
+
+
 def _update_event_lag(states, assoc, sol, edges, X, K, lag, dark=None):
     """One alternating step of the event-lag estimate (:mod:`.event_lag`) from this round's
     solution: its residuals (centroids moved by the current lag) against the flow signs.
@@ -660,7 +673,7 @@ def _restarts_while_doubtful(tried, recording, smap, states, track, edges, occ, 
             break  # the best start's own neighbourhood gives nothing to fit: keep what we have
         cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m, lag_i, share=share)
         cand = {"start": name, "X": X_fin, "sol": sol_i, "rounds": rounds_i, "states": st, "holdout": cost,
-                "lag": lag_i}
+                "lag": lag_i, "dark": share.dark_px}
         tried.append(cand)
         if _score(cand)[0] >= _score(best)[0]:
             break  # no better: a further restart from the same estimate would repeat this one
@@ -793,7 +806,13 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
         st = WindowState(i, int(mo.t_k), mo, mo.edges.uv if mo.edges is not None else np.empty((0, 2)), R)
         st.holdout = cfg.holdout_every > 0 and (i % cfg.holdout_every) == cfg.holdout_every // 2
         st.edge_positions = edges.positions
-        st.event_index = EventIndex(st.edge_px)  # shared by every start and round
+        pol = None
+        if cfg.joint and cfg.estimate_dark_side and cfg.estimate_event_lag and mo.edges is not None and len(mo.edges):
+            if mo.edges.polarity is None:  # kept on the prepared motions: computed once per recording
+                mo.edges.polarity = edge_polarity(cam, _polarity_cmax_config(cfg), recording.events(int(mo.t0), int(mo.t1)),
+                                                  int(mo.t_k), mo.omega, mo.edges.uv, accel=mo.accel)
+            pol = mo.edges.polarity
+        st.event_index = EventIndex(st.edge_px, pol)  # shared by every start and round
         states.append(st)
 
     # 3. LiDAR localisation ---------------------------------------------------------
@@ -871,7 +890,7 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
             continue
         cost = _holdout_cost(st, edges, occ, K, cam, X_fin, gate_final, cfg.association_m, lag_i, share=share)
         tried.append({"start": name, "X": X_fin, "sol": sol_i, "rounds": rounds_i, "states": st, "holdout": cost,
-                      "lag": lag_i})
+                      "lag": lag_i, "dark": share.dark_px})
     diag["starts_skipped"] = skipped
     if not tried:
         raise CalibrationError("; ".join(f"start {e['start']}: {e['error']}" for e in start_errors))
@@ -885,6 +904,8 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     X, sol, rounds, states, hold_end = best["X"], best["sol"], best["rounds"], best["states"], best["holdout"]
     # the start scored on the same LiDAR poses as the end (the refined, re-deskewed ones), so
     # only the extrinsic differs between the two costs (and with the lag the refinement found)
+    share.dark_px = float(best.get("dark", 0.0))
+    diag["dark_side_px"] = share.dark_px
     hold_start = _holdout_cost(states, edges, occ, K, cam, X_start, gate_final, cfg.association_m, best["lag"],
                                share=share)
     diag["event_lag_px"] = best["lag"]

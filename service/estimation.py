@@ -78,7 +78,7 @@ class WindowState:
     event_index: object = field(default=None, repr=False, compare=False)  # association.EventIndex of edge_px
 
 
-def associate_windows(states, edges, occluders, K, cam, X, gate, m, use_holdout, lag_px=0.0):
+def associate_windows(states, edges, occluders, K, cam, X, gate, m, use_holdout, lag_px=0.0, dark_px=0.0):
     """Point-to-edge association of every localised window (fitted ones, or the held-out
     ones with ``use_holdout``) at extrinsic ``X``; ``gate`` px, ``m`` nearest event pixels.
     Returns {window index: association.Association}."""
@@ -90,7 +90,7 @@ def associate_windows(states, edges, occluders, K, cam, X, gate, m, use_holdout,
         if s.event_index is None or s.event_index.px.shape != np.shape(s.edge_px):
             s.event_index = EventIndex(s.edge_px)
         a = associate(edges.positions, edges.direction, s.event_index, K, cam.width, cam.height, s.L, X, cfg,
-                      occluders_lidar0=occluders, omega=s.motion.omega, lag_px=lag_px)
+                      occluders_lidar0=occluders, omega=s.motion.omega, lag_px=lag_px, dark_px=dark_px)
         out[s.k] = a
     return out
 

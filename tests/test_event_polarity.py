@@ -159,8 +159,32 @@ def _measured_dark_side(sim, log_i, n_windows=10, half_window_ns=10_000_000) -> 
     return float(-coef[1])
 
 
+@pytest.fixture(scope="module")
+def office_dark_truth(sim_office):
+    """``(log_i, dark offset px)`` of the shared office recording, from the ground truth alone."""
+    log_i = _render_log_intensity(sim_office)
+    return log_i, _measured_dark_side(sim_office, log_i)
+
+
 @pytest.mark.e2e
-def test_the_dark_side_estimate_agrees_with_the_simulator_truth(sim_office):
+def test_the_calibrator_estimates_the_dark_side_offset_the_truth_shows(sim_office, office_dark_truth):
+    """``estimate_dark_side`` on (off by default): the whole calibration from the nominal reports an
+    offset near the one measured from the truth alone (measured: -0.121 against -0.102 px) and stays
+    accurate (measured 0.195 deg / 0.76 cm; without the offset 0.226 / 0.85)."""
+    from evlcal.service.calibrator import calibrate
+
+    doc = calibrate(sim_office.recording, {"estimate_dark_side": True}).document
+    dark = doc["diagnostics"]["dark_side_px"]
+    assert abs(dark - office_dark_truth[1]) < 0.06, (dark, office_dark_truth[1])
+    E = np.linalg.inv(np.asarray(sim_office.truth.T_lidar_camera)) @ np.asarray(doc["T_lidar_camera"])
+    rot = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
+    assert doc["status"] == "ok" and rot < 0.3 and np.linalg.norm(E[:3, 3]) < 0.012, (rot, E[:3, 3])
+    off = calibrate(sim_office.recording).document  # the default leaves it out
+    assert off["diagnostics"].get("dark_side_px", 0.0) == 0.0
+
+
+@pytest.mark.e2e
+def test_the_dark_side_estimate_agrees_with_the_simulator_truth(sim_office, office_dark_truth):
     """At the true extrinsic and LiDAR poses, with the true (camera-seen) edges as the edge cloud: the
     edge pixels' polarity (from the events at the CMax omega) finds the dark side the render shows, and
     the alternating estimate of lag and dark offset ends near the offset measured from the truth alone."""
@@ -172,8 +196,7 @@ def test_the_dark_side_estimate_agrees_with_the_simulator_truth(sim_office):
     sim = sim_office
     rec, tr = sim.recording, sim.truth
     cam, K = rec.camera, rec.camera.K
-    log_i = _render_log_intensity(sim)
-    dark_truth = _measured_dark_side(sim, log_i)
+    log_i, dark_truth = office_dark_truth
     assert -0.4 < dark_truth < -0.05  # the simulator's event edges really sit on the dark side
 
     prep = prepare(rec)
