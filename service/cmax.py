@@ -377,13 +377,15 @@ class WindowObjective:
         self._uvz = np.empty((nc, 3, L), dt)
         self._axy = np.empty((nc, 2, L), dt)
         # per event the flat index of its top-left vote cell; the four corners are that index plus
-        # self._offsets, voted (np.add.at) and gathered through views of the grid shifted by each offset,
-        # with the weights in the objective's dtype: no 4N index array, no float64 weights (the warp and
-        # vote of 49 k events 1.3 -> 0.9 ms; np.bincount on 4N float64 weights was 0.5 ms of it)
+        # self._offsets, voted (np.add.at) and gathered through views of the grid shifted by each offset:
+        # no 4N index array to build.  The votes are summed in float64 in the order np.bincount summed
+        # them (chunk, corner, event), so the image is bit-identical to the np.bincount one (float32 sums
+        # were faster still, 1.2 -> 0.9 ms for 49 k events, but the online estimator's test recording
+        # then ended 0.74 deg off instead of < 0.5: benchmarks/RESULTS.md, issue 7 sixth pass)
         self._base = np.empty((nc, L), np.intp)
-        self._w4 = np.empty((4, nc, L), dt)
+        self._w4 = np.empty((nc, 4, L), np.float64)
         self._offsets = (0, 1, self._Wp, self._Wp + 1)
-        self._img = np.empty(self._Hp * self._Wp, dt)
+        self._img = np.empty(self._Hp * self._Wp, np.float64)
         self._grad_pad = np.zeros((self._Hp, self._Wp), dt)
         self._q6 = np.empty((6, L), dt)
         self._q6[0] = 1.0
@@ -474,7 +476,7 @@ class WindowObjective:
             y0 *= Wp
             y0 += x0
             self._base[c] = y0
-            w4 = self._w4[:, c, :]
+            w4 = self._w4[c]
             if self.weight is not None:
                 p = self.weight[c]
                 ax_w = ax * p
@@ -492,10 +494,11 @@ class WindowObjective:
                 w4[0] -= w4[2]
         img = self._img
         img.fill(0.0)
-        base = self._base.reshape(-1)
-        for j, o in enumerate(self._offsets):
-            np.add.at(img[o:], base, self._w4[j].reshape(-1))
-        return img.reshape(Hp, Wp)[2:-2, 2:-2].copy()
+        for c in range(self._nc):
+            base, w4 = self._base[c], self._w4[c]
+            for j, o in enumerate(self._offsets):
+                np.add.at(img[o:], base, w4[j])
+        return img.reshape(Hp, Wp)[2:-2, 2:-2].astype(self.dtype)
 
     def _blur(self, img, dst=None):
         if dst is None:
