@@ -25,8 +25,9 @@ Pipeline of :func:`extract_edges`:
    its 5x5 neighbourhood (the first-echo artefacts of Fig. 6); ``depth_priority=False``
    turns the rule off.  On a ring image the window spans +-``ring_priority_rows`` rings
    (default 1: 3 x 5 pixels; 5 rings are 6 deg and took true reflectivity edges near depth
-   edges; on the simulator's spinning32 the 3 x 5 window still removes all 17 spurious
-   first-echo reflectivity points per scene that no rule leaves).  Edge pixels within ``border_px`` of unobserved image regions are
+   edges; on the simulator's spinning32 the 3 x 5 window still removes all the spurious
+   first-echo reflectivity points: 17 per scene without the rule).  Edge pixels within
+   ``border_px`` of unobserved image regions are
    dropped (the border of the data is not an edge).
 5. **Lifting**: a reflectivity edge pixel becomes the centre of its foreground cluster;
    a depth edge pixel takes the bearing of its foreground points in the half-pixel band
@@ -1315,7 +1316,8 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   ring_window_aspect=ring_window_aspect, ring_line_cols=ring_line_cols,
                   ring_priority_rows=ring_priority_rows,
                   bridge_cross_gaps=bridge_cross_gaps, bridge_cross_cos=bridge_cross_cos,
-                  ring_image=bool(ring_img), ring_crossing_points=int(cross.sum()) if ring_img and ring_crossings else 0,
+                  ring_image=bool(ring_img),
+                  ring_crossing_points=int(cross.sum()) if ring_img and ring_crossings else 0,
 
                   bridged_points=n_bridged, creases_placed=int(on_crease.sum()), n_points=int(xyz.shape[0]))
     return EdgeResult(edges=edges, model=model, depth=depth_img, reflectivity=refl_img, observed=observed,
