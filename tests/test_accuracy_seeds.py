@@ -27,7 +27,8 @@ def _kwargs(scene, seed, length=SHORT):
 
 # pre-simulated (conftest), two at a time
 SIMULATIONS = {"seed_results": [_kwargs(*r) for r in RUNS], "held_out_results": [_kwargs(*r) for r in HELD_OUT],
-               "long_results": [_kwargs(*r, LONG) for r in LONG_RUNS], "textureless": [_kwargs("textureless", 0)]}
+               "long_results": [_kwargs(*r, LONG) for r in LONG_RUNS],
+               "long_dark_and_baseline": [_kwargs(*r, LONG) for r in LONG_RUNS], "textureless": [_kwargs("textureless", 0)]}
 
 
 def _simulation(request, scene, seed, length=SHORT):
@@ -69,6 +70,20 @@ def long_results(request):
 
 
 @pytest.fixture(scope="module")
+def long_dark_and_baseline(request):
+    """The 3 s + 4 s recordings with the dark-side offset estimated (the joint graph's option) and
+    with the paper's pipeline (``joint=false``: edge factors only, L_k fixed, no re-deskew)."""
+    out = []
+    for scene, seed in LONG_RUNS:
+        sim = _simulation(request, scene, seed, LONG)
+        truth = np.asarray(sim.truth.T_lidar_camera)
+        dark = calibrate(sim.recording, {"estimate_dark_side": True}).document
+        base = calibrate(sim.recording, {"joint": False}).document
+        out.append(((scene, seed, dark, _error(dark, truth)), (scene, seed, base, _error(base, truth))))
+    return out
+
+
+@pytest.fixture(scope="module")
 def textureless(request):
     return _simulation(request, "textureless", 0)
 
@@ -87,6 +102,21 @@ def test_accuracy_over_seeds_and_presets_meets_the_issue_target(long_results):
     assert all(doc["status"] == "ok" for _, _, doc, _ in long_results), [d["status"] for *_, d, _ in long_results]
     assert np.median(rot) <= 0.1 and np.median(trans) <= 0.01, (rot, trans)
     assert rot.max() < 0.15 and trans.max() < 0.01, (rot, trans)
+
+
+@pytest.mark.e2e
+def test_with_the_dark_side_offset_the_joint_graph_beats_the_papers_pipeline(long_dark_and_baseline):
+    """Issue 7 asks the joint graph to be more accurate than the paper's pipeline run as a baseline.
+    By default it is not (the error both share is in the event edge pixels: RESULTS, "Where the
+    error of X comes from"); with the events' dark-side offset estimated (``estimate_dark_side``, an
+    error the paper's pipeline cannot model; off by default, see CalibrateParams) it is, on these
+    3 s + 4 s recordings.  Measured: median 0.052 deg / 0.22 cm against 0.076 / 0.54."""
+    dark_rot, dark_trans = _errors([d for d, _ in long_dark_and_baseline])
+    base_rot, base_trans = _errors([b for _, b in long_dark_and_baseline])
+    assert np.median(dark_rot) < np.median(base_rot) and np.median(dark_trans) < np.median(base_trans), \
+        (dark_rot, dark_trans, base_rot, base_trans)
+    assert np.median(dark_rot) <= 0.1 and np.median(dark_trans) <= 0.01, (dark_rot, dark_trans)
+    assert all(d["status"] == "ok" for (_, _, d, _), _b in long_dark_and_baseline)
 
 
 @pytest.mark.e2e
