@@ -10,7 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["measured_event_lag"]
+__all__ = ["measured_event_lag", "ridge_profiles"]
 
 _OFFS = np.arange(-2.0, 2.001, 0.1)
 
@@ -38,8 +38,11 @@ def _edge_samples(segs, T_wc, K, width, height):
     return u[inside], normal[inside], P[inside, 2], W[inside]
 
 
-def measured_event_lag(sim, n_windows: int = 10, half_window_ns: int = 10_000_000) -> float:
-    """Median lag (px) over ``n_windows`` windows spread over the motion stage of ``sim``."""
+def ridge_profiles(sim, n_windows: int = 10, half_window_ns: int = 10_000_000):
+    """Per window of ``n_windows`` spread over the motion stage: ``(t_k, u, n, peak, strong, flow_n)``
+    for the projected TRUE edge samples ``u`` (N,2 undistorted px) with unit normals ``n``: where
+    the ridge of the true-rotation event image lies along ``n`` (``peak`` px, -2..2), whether the
+    ridge is a clear one (``strong``), and the true image motion across the edge (``flow_n`` px/s)."""
     rec, tr = sim.recording, sim.truth
     cam = rec.camera
     K = cam.K
@@ -47,7 +50,6 @@ def measured_event_lag(sim, n_windows: int = 10, half_window_ns: int = 10_000_00
     m0, m1 = tr.motion_interval_ns
     margin = 20
     Wc, Hc = cam.width + 2 * margin, cam.height + 2 * margin
-    lags = []
     for t_k in np.linspace(m0 + 0.1 * (m1 - m0), m1 - 0.1 * (m1 - m0), n_windows).astype(np.int64):
         ev = rec.events(int(t_k - half_window_ns), int(t_k + half_window_ns))
         b = np.concatenate([cam.event_normalized(ev.x, ev.y), np.ones((len(ev), 1))], axis=1)
@@ -63,9 +65,8 @@ def measured_event_lag(sim, n_windows: int = 10, half_window_ns: int = 10_000_00
         for dx, dy, w in ((0, 0, (1 - ax) * (1 - ay)), (1, 0, ax * (1 - ay)), (0, 1, (1 - ax) * ay), (1, 1, ax * ay)):
             img += np.bincount(((y0 + dy) * Wc + x0 + dx)[ok], weights=w[ok], minlength=Hc * Wc)
         img = cv2.GaussianBlur(img.reshape(Hc, Wc).astype(np.float32), (7, 7), 1.0)
-        u, n, z, Pw = _edge_samples(segs, T_wc, K, cam.width, cam.height)
-        # is the sample the nearest surface? (its depth against the other samples is not enough:
-        # use the truth edge visibility from the static stage, already applied, plus a sane depth)
+        # the truth's edge visibility (from the static stage) is already applied to the samples
+        u, n, _z, Pw = _edge_samples(segs, T_wc, K, cam.width, cam.height)
         q = u[:, None, :] + _OFFS[None, :, None] * n[:, None, :] + margin
         prof = cv2.remap(img, q[..., 0].astype(np.float32), q[..., 1].astype(np.float32), cv2.INTER_CUBIC)
         j = np.clip(np.argmax(prof, axis=1), 1, _OFFS.size - 2)
@@ -74,12 +75,21 @@ def measured_event_lag(sim, n_windows: int = 10, half_window_ns: int = 10_000_00
         den = y_0 - 2 * y_1 + y_2
         peak = _OFFS[j] + 0.1 * np.clip(np.where(den < 0, 0.5 * (y_0 - y_2) / np.where(den < 0, den, -1), 0), -1, 1)
         strong = (den < 0) & (y_1 > 2.0 * np.median(img[img > 0]))
-        # image motion across the edge from the true poses (+-1 ms)
+
         def project(t):
             T = np.linalg.inv(tr.T_world_camera_at(int(t)))
             P = Pw @ T[:3, :3].T + T[:3, 3]
             return (K[:2, :2] @ (P[:, :2] / P[:, 2:]).T).T + K[:2, 2]
+
+        # image motion across the edge from the true poses (+-1 ms)
         flow_n = np.einsum("ij,ij->i", project(t_k + 1_000_000) - project(t_k - 1_000_000), n) / 2e-3
+        yield int(t_k), u, n, peak, strong, flow_n
+
+
+def measured_event_lag(sim, n_windows: int = 10, half_window_ns: int = 10_000_000) -> float:
+    """Median lag (px) over ``n_windows`` windows spread over the motion stage of ``sim``."""
+    lags = []
+    for _t, _u, _n, peak, strong, flow_n in ridge_profiles(sim, n_windows, half_window_ns):
         use = strong & (np.abs(flow_n) > 50.0) & (np.abs(peak) < 1.8)
         if use.sum() > 100:
             lags.append(-np.median(peak[use] * np.sign(flow_n[use])))
