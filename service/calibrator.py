@@ -117,10 +117,14 @@ class CalibrateParams:
     event edges sit 0.1-0.3 px towards the dark side of the intensity edges; the edge pixels'
     polarity tells which side is dark), in the joint graph only (``joint=False`` is the
     paper's pipeline); it needs the windows' association to carry their pixels' polarity and
-    the offset (``_AssociationShare.dark_px``), without which the lag is estimated alone.  Off by
-    default: measured with that threading, 1 s + 1.5 s office/lab 0-3 median 0.109 deg / 0.83 cm ->
-    0.091 / 0.79, 3 s + 4 s 0.070 / 0.49 -> 0.052 / 0.22, but lab seed 2 (short) goes from 0.25 deg /
-    2.2 cm ``ill_conditioned`` to 0.34 deg / 3.2 cm ``ok`` (the offset soaks up the misfit of a wrong X).
+    the offset (``_AssociationShare.dark_px``), without which the lag is estimated alone.  It is
+    estimated only after a start's lag-only loop has ended, and only where that solution's status
+    would be ``ok`` (X well determined without it), in at most ``_DARK_SIDE_ROUNDS`` more rounds:
+    estimated from the first settled round on, lab seed 2 (1 s + 1.5 s) went from 0.25 deg / 2.2 cm
+    ``ill_conditioned`` to 0.34 deg / 3.2 cm ``ok`` (the offset, -0.2 px where the truth says -0.03,
+    soaked up the misfit of a wrong X).  Measured with the gate (RESULTS, "Dark-side offset on by
+    default?"): 1 s + 1.5 s office/lab 0-3 median 0.125 deg / 0.88 cm -> 0.094 / 0.86 (lab 2
+    unchanged, ``ill_conditioned``), 3 s + 4 s office/lab 0-1 0.071 / 0.49 -> 0.058 / 0.29.
     ``max_std_rotation_deg`` / ``max_std_translation_m``: the accuracy the calibration is
     for; a direction whose 1-sigma (statistics plus the systematic floor) exceeds it makes
     the status ``ill_conditioned`` and is named in ``status_reason``.
@@ -171,9 +175,9 @@ class CalibrateParams:
     converge_lag_px: float = 0.02  # the loop stops when the lag also moves less than this
     lag_settled_deg: float = 0.1  # ... and only after a round that moved X less than this
     lag_settled_m: float = 0.005
-    # ... and with it the dark-side offset (event_polarity.update_lag_dark), joint only; off: with the association
-    # threading it improves the medians but turns lab seed 2 (1 s + 1.5 s) into a 3 cm `ok` (RESULTS)
-    estimate_dark_side: bool = False
+    # ... and with it the dark-side offset (event_polarity.update_lag_dark), joint only, after the lag-only loop
+    # and where its solution is `ok` (_refine): improves the medians on both lengths (RESULTS)
+    estimate_dark_side: bool = True
     min_edge_linearity: float = 0.0  # keep edge points whose local PCA is at least this line-like
     sigma_px: float = 1.0
     hand_eye_sigma_rad: float = 2e-3  # per window: how strongly the motion ties the extrinsic rotation
@@ -527,10 +531,13 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
     rounds = []
     sol = None
     lag = float(cfg.event_lag_px)
-    share.dark_px = 0.0  # each start estimates its own dark-side offset
+    share.dark_px = 0.0  # each start estimates its own dark-side offset ...
+    # ... once its lag-only loop has ended (converged, or max_rounds) with X well determined without
+    # it (_dark_side_allowed), in at most _DARK_SIDE_ROUNDS more rounds
+    dark_pending, dark_on = cfg.joint and cfg.estimate_dark_side and cfg.estimate_event_lag, False
     settled = lag_done = False
     rough_left = bool(rough)  # the states still hold the rough first-pass poses
-    for r in range(cfg.max_rounds):
+    for r in range(cfg.max_rounds + (_DARK_SIDE_ROUNDS if dark_pending else 0)):
         gate = float(cfg.gates_px[min(r, len(cfg.gates_px) - 1)])
         while True:
             assoc = share(states, X, gate, cfg.association_m, use_holdout=False, lag_px=lag)
@@ -580,22 +587,36 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
         # the lag is estimated once X has settled at a narrow gate: far from the solution it
         # would absorb misfit that is not lag (measured: a 10 deg / 0.5 m start went astray)
         settled = settled or (gate <= cfg.lag_gate_px and d_deg < cfg.lag_settled_deg and d_m < cfg.lag_settled_m)
+        lag_prev = lag
         if cfg.estimate_event_lag and settled:
             # the dark-side offset lives on the association share, whose associations apply it
-            dark_on = cfg.joint and cfg.estimate_dark_side
-            est = _update_event_lag(states, assoc, sol, edges, X, K, lag,
-                                    getattr(share, "dark_px", 0.0) if dark_on else None)
+            est = _update_event_lag(states, assoc, sol, edges, X, K, lag, share.dark_px if dark_on else None)
             if est is not None:
                 lag_step, lag = est.step_px, est.lag_px
                 if hasattr(est, "dark_px"):
                     share.dark_px = est.dark_px
                 lag_done = True
                 rounds[-1]["event_lag"] = est.to_dict()
-        progress(0.65 + 0.3 * (i_start + (r + 1) / cfg.max_rounds) / n_starts,
+        progress(0.65 + 0.3 * (i_start + min(1.0, (r + 1) / cfg.max_rounds)) / n_starts,
                  f"start {i_start + 1}/{n_starts} round {r + 1}: gate {gate:.1f} px, {n_rows} matches")
-        if r >= len(cfg.gates_px) - 1 and not rounds[-1].get("redeskew") and d_deg < cfg.converge_deg \
-                and d_m < cfg.converge_m and abs(lag_step) < cfg.converge_lag_px \
-                and (lag_done or not cfg.estimate_event_lag):
+        converged = r >= len(cfg.gates_px) - 1 and not rounds[-1].get("redeskew") and d_deg < cfg.converge_deg \
+            and d_m < cfg.converge_m and abs(lag_step) < cfg.converge_lag_px and (lag_done or not cfg.estimate_event_lag)
+        if dark_pending and (converged or r + 1 >= cfg.max_rounds):
+            # the lag-only loop ends here.  The offset is estimated only where X is well determined
+            # without it (the result's status rule on this solution says ok): elsewhere it soaks up
+            # the misfit of a wrong X (lab seed 2, 1 s + 1.5 s: -0.17..-0.20 px where the truth says
+            # -0.03) and the covariance, which does not know it was estimated, turns overconfident
+            dark_pending = False
+            dark_on = lag_done and _dark_side_allowed(sol, cfg)
+            rounds[-1]["dark_side_allowed"] = bool(dark_on)
+            if dark_on:  # the joint step from this round's residuals (instead of its lag-only step)
+                est = _update_event_lag(states, assoc, sol, edges, X, K, lag_prev, 0.0)
+                if est is not None and hasattr(est, "dark_px"):
+                    lag, share.dark_px = est.lag_px, est.dark_px
+                    rounds[-1]["event_lag"] = est.to_dict()
+                    continue
+                dark_on = False
+        if converged or r + 1 >= cfg.max_rounds and not dark_on:
             break
     return X, sol, rounds, lag
 
@@ -631,6 +652,28 @@ def _update_event_lag(states, assoc, sol, edges, X, K, lag, dark=None):
     if dark is not None and all(d is not None for d in drk):
         return update_lag_dark(lag, float(dark), np.concatenate(res), np.concatenate(sgn), np.concatenate(drk))
     return update_lag(lag, np.concatenate(res), np.concatenate(sgn))
+
+
+_DARK_SIDE_ROUNDS = 4
+"""Outer rounds beyond ``max_rounds`` for the dark-side offset (estimated after the lag-only loop
+has ended): measured (1 s + 1.5 s office 0-1, lab 1), it and X settle (steps < 0.02 px, 0.02 deg /
+2 mm) 2-3 rounds after the round that starts it."""
+
+
+def _dark_side_allowed(sol, cfg) -> bool:
+    """Whether X is determined well enough without the dark-side offset to estimate it:
+    the status the result would get from this (lag-only) solution is ``ok``, not
+    ``ill_conditioned`` (the covariance and observability rule of :func:`_calibrate`)."""
+    from evlcal.factors.graph import observability_report
+
+    try:
+        cov = extrinsic_covariance(sol, cfg.systematic_floor_deg, cfg.systematic_floor_m)[0]
+        obs = observability_report(np.linalg.inv(cov), cov, sol.observability.length_scale_m,
+                                   max_std_rotation_deg=cfg.max_std_rotation_deg,
+                                   max_std_translation_m=cfg.max_std_translation_m)
+    except (EvlcalError, ValueError, np.linalg.LinAlgError):
+        return False
+    return not obs.ill_conditioned
 
 
 def _score(c) -> tuple[float, float]:

@@ -168,19 +168,22 @@ def office_dark_truth(sim_office):
 
 @pytest.mark.e2e
 def test_the_calibrator_estimates_the_dark_side_offset_the_truth_shows(sim_office, office_dark_truth):
-    """``estimate_dark_side`` on (off by default): the whole calibration from the nominal reports an
-    offset near the one measured from the truth alone (measured: -0.121 against -0.102 px) and stays
-    accurate (measured 0.195 deg / 0.76 cm; without the offset 0.226 / 0.85)."""
+    """``estimate_dark_side`` (on by default): the whole calibration from the nominal reports an
+    offset near the one measured from the truth alone (measured: -0.110 against -0.102 px), estimated
+    after the lag-only loop found X well determined (``dark_side_allowed``), and stays accurate
+    (measured 0.211 deg / 0.82 cm; without the offset 0.226 / 0.85)."""
     from evlcal.service.calibrator import calibrate
 
-    doc = calibrate(sim_office.recording, {"estimate_dark_side": True}).document
+    doc = calibrate(sim_office.recording).document
     dark = doc["diagnostics"]["dark_side_px"]
     assert abs(dark - office_dark_truth[1]) < 0.06, (dark, office_dark_truth[1])
+    assert [r["dark_side_allowed"] for r in doc["diagnostics"]["rounds"] if "dark_side_allowed" in r] == [True]
     E = np.linalg.inv(np.asarray(sim_office.truth.T_lidar_camera)) @ np.asarray(doc["T_lidar_camera"])
     rot = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
     assert doc["status"] == "ok" and rot < 0.3 and np.linalg.norm(E[:3, 3]) < 0.012, (rot, E[:3, 3])
-    off = calibrate(sim_office.recording).document  # the default leaves it out
+    off = calibrate(sim_office.recording, {"estimate_dark_side": False}).document
     assert off["diagnostics"].get("dark_side_px", 0.0) == 0.0
+    assert not any("dark_side_allowed" in r for r in off["diagnostics"]["rounds"])
 
 
 @pytest.mark.e2e
