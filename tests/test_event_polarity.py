@@ -11,6 +11,9 @@ import pytest
 from evlcal.service.association import AssociationConfig, EventIndex, associate
 from evlcal.service.event_polarity import dark_signs, update_lag_dark
 
+LAB2 = dict(scene="lab", seed=2, static_s=1.0, motion_s=1.5, lidar="avia")
+SIMULATIONS = {"sim_lab2": [LAB2]}  # pre-simulated (conftest); test_accuracy_seeds shares it
+
 
 def _rows(n, lag_true, dark_true, lag_now, dark_now, rng, balance=0.0, dark_balance=0.0, outliers=0.1):
     s = np.where(rng.uniform(size=n) < 0.5 * (1 + balance), 1.0, -1.0)
@@ -248,3 +251,33 @@ def test_the_dark_side_estimate_agrees_with_the_simulator_truth(sim_office, offi
     assert total > 1000 and agree / total > 0.95, (agree, total)
     assert abs(dark - dark_truth) < 0.06, (dark, dark_truth)
     assert abs(est.step_px) < 0.02
+
+
+@pytest.fixture(scope="module")
+def sim_lab2(request):
+    from conftest import _cache_dir
+
+    from evlcal.clients.simulate.cache import cached_simulation
+
+    return cached_simulation(_cache_dir(request), **LAB2)
+
+
+@pytest.mark.e2e
+def test_no_dark_side_offset_where_the_extrinsic_is_ill_determined_without_it(sim_lab2):
+    """Lab seed 2 (1 s + 1.5 s): lag-only, X ends ``ill_conditioned`` (measured 0.270 deg / 2.34 cm
+    off).  With the offset estimated from the first settled round it reached -0.17..-0.20 px (the truth:
+    -0.03..-0.05), soaking up the misfit of the wrong X, and the covariance, which did not know it was
+    estimated, said ``ok`` with the error 3.7 sigma off.  The gate sees the lag-only solution is not
+    ``ok`` and leaves the offset at 0: no overconfident ``ok`` against the simulator's truth."""
+    import gtsam
+
+    from evlcal.service.calibrator import calibrate
+
+    doc = calibrate(sim_lab2.recording).document
+    rounds = doc["diagnostics"]["rounds"]
+    assert [r["dark_side_allowed"] for r in rounds if "dark_side_allowed" in r] == [False]
+    assert doc["diagnostics"]["dark_side_px"] == 0.0
+    E = np.linalg.inv(np.asarray(sim_lab2.truth.T_lidar_camera)) @ np.asarray(doc["T_lidar_camera"])
+    e = np.concatenate([gtsam.Rot3.Logmap(gtsam.Rot3(E[:3, :3])), E[:3, 3]])
+    sd = np.concatenate([np.radians(doc["std_rotation_deg"]), doc["std_translation_m"]])
+    assert doc["status"] != "ok" or np.all(np.abs(e) < 3.0 * sd), (doc["status"], e, sd)
