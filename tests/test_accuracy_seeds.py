@@ -97,7 +97,8 @@ def _errors(results):
 @pytest.mark.e2e
 def test_accuracy_over_seeds_and_presets_meets_the_issue_target(long_results):
     """Issue 7's target, median over seeds and presets <= 0.1 deg / 1 cm, on 3 s + 4 s recordings.
-    Measured (bench_accuracy.py, 4e3cd9a): median 0.070 deg / 0.49 cm, worst 0.081 / 0.57."""
+    Measured (bench_accuracy.py, 4e3cd9a, lag only): median 0.070 deg / 0.49 cm, worst 0.081 / 0.57; with
+    the dark-side offset on by default (1c21581): 0.058 / 0.29, worst 0.078 / 0.68."""
     rot, trans = _errors(long_results)
     assert all(doc["status"] == "ok" for _, _, doc, _ in long_results), [d["status"] for *_, d, _ in long_results]
     assert np.median(rot) <= 0.1 and np.median(trans) <= 0.01, (rot, trans)
@@ -109,8 +110,9 @@ def test_with_the_dark_side_offset_the_joint_graph_beats_the_papers_pipeline(lon
     """Issue 7 asks the joint graph to be more accurate than the paper's pipeline run as a baseline.
     By default it is not (the error both share is in the event edge pixels: RESULTS, "Where the
     error of X comes from"); with the events' dark-side offset estimated (``estimate_dark_side``, an
-    error the paper's pipeline cannot model; off by default, see CalibrateParams) it is, on these
-    3 s + 4 s recordings.  Measured: median 0.052 deg / 0.22 cm against 0.076 / 0.54."""
+    error the paper's pipeline cannot model; on by default since 1c21581, where the lag-only solution
+    is ``ok``, see CalibrateParams) it is, on these 3 s + 4 s recordings.  Measured: median 0.058 deg /
+    0.29 cm against 0.075 / 0.54 (1c21581; ungated, from the first settled round, 0.052 / 0.22)."""
     dark_rot, dark_trans = _errors([d for d, _ in long_dark_and_baseline])
     base_rot, base_trans = _errors([b for _, b in long_dark_and_baseline])
     assert np.median(dark_rot) < np.median(base_rot) and np.median(dark_trans) < np.median(base_trans), \
@@ -122,8 +124,9 @@ def test_with_the_dark_side_offset_the_joint_graph_beats_the_papers_pipeline(lon
 @pytest.mark.e2e
 def test_accuracy_on_the_short_recordings(seed_results):
     """The 1 s + 1.5 s recordings (fewer windows, a sparser edge cloud) fall short of the target:
-    measured median 0.115 deg / 0.86 cm over seeds 0-3 (222fee8); over these four (seeds 0-1)
-    0.116 deg / 0.72 cm, worst 0.231 deg (office seed 0) and 1.09 cm (office seed 1)."""
+    measured median 0.094 deg / 0.86 cm over seeds 0-3 (1c21581, the dark-side offset on; lag only
+    0.125 / 0.88); over these four (seeds 0-1) 0.092 deg / 0.62 cm, worst 0.211 deg (office seed 0)
+    and 0.99 cm (office seed 1)."""
     rot, trans = _errors(seed_results)
     assert all(doc["status"] == "ok" for _, _, doc, _ in seed_results), [d["status"] for *_, d, _ in seed_results]
     assert np.median(rot) < 0.15 and np.median(trans) < 0.01, (rot, trans)
@@ -139,7 +142,9 @@ def test_covariance_is_honest_over_seeds(seed_results, held_out_results):
     """Mean NEES of X over the seeds within the band the issue asks for ([3, 12]; chi2(6): 6),
     over 8 recordings of which 4 (seeds 2-3) were held out of fitting the covariance's constants.
     Measured on 4e3cd9a-era code (RESULTS, "Final wall time and robustness"): all 8 mean 5.5, median 3.9
-    (when the constants were fitted: 8.6, median 4.1, lab seed 2 the largest at 31.7)."""
+    (when the constants were fitted: 8.6, median 4.1, lab seed 2 the largest at 31.7); with the dark-side
+    offset on (1c21581; RESULTS, "Dark-side offset on by default?"): mean 4.6, median 3.3, the ok ones
+    within 2.2 sigma per axis (lab seed 2, ill_conditioned lag-only, gets no offset)."""
     fitted, held = _nees(seed_results), _nees(held_out_results)
     nees = np.concatenate([fitted, held])
     assert 3.0 <= np.mean(nees) <= 12.0, (fitted, held)
