@@ -105,51 +105,14 @@ def _render_log_intensity(sim):
 
 def _measured_dark_side(sim, log_i, n_windows=10, half_window_ns=10_000_000) -> float:
     """The dark-side offset (px) from the ground truth alone: every event of a window carried to its
-    centre by the TRUE rotation (tests/lag_truth.py's image), the ridge located along the normal of
+    centre by the TRUE rotation (tests/lag_truth.py's ridge_profiles), the ridge located along the normal of
     each projected TRUE edge, and its offset fitted as ``-lag s - dark d`` with ``s`` the true flow
     sign and ``d`` = +1 where the RENDER is darker along +n."""
-    import cv2
-    from lag_truth import _OFFS, _edge_samples
+    from lag_truth import ridge_profiles
 
-    rec, tr = sim.recording, sim.truth
-    cam = rec.camera
-    K = cam.K
-    segs = np.asarray(tr.edges)[np.asarray(tr.edge_visible, bool)]
-    m0, m1 = tr.motion_interval_ns
-    margin = 20
-    Wc, Hc = cam.width + 2 * margin, cam.height + 2 * margin
     cols, peaks = [], []
-    for t_k in np.linspace(m0 + 0.1 * (m1 - m0), m1 - 0.1 * (m1 - m0), n_windows).astype(np.int64):
-        ev = rec.events(int(t_k - half_window_ns), int(t_k + half_window_ns))
-        b = np.concatenate([cam.event_normalized(ev.x, ev.y), np.ones((len(ev), 1))], axis=1)
-        T_wc = tr.T_world_camera_at(int(t_k))
-        bins, inv = np.unique(ev.t // 200_000, return_inverse=True)
-        R = np.stack([tr.T_world_camera_at(int(q) * 200_000 + 100_000)[:3, :3] for q in bins])
-        Xk = np.einsum("nij,nj->ni", np.einsum("ji,njk->nik", T_wc[:3, :3], R)[inv], b)
-        uk = (K[:2, :2] @ (Xk[:, :2] / Xk[:, 2:]).T).T + K[:2, 2] + margin
-        x0, y0 = np.floor(uk[:, 0]).astype(int), np.floor(uk[:, 1]).astype(int)
-        ax, ay = uk[:, 0] - x0, uk[:, 1] - y0
-        ok = (x0 >= 0) & (x0 < Wc - 1) & (y0 >= 0) & (y0 < Hc - 1)
-        img = np.zeros(Hc * Wc)
-        for dx, dy, w in ((0, 0, (1 - ax) * (1 - ay)), (1, 0, ax * (1 - ay)), (0, 1, (1 - ax) * ay), (1, 1, ax * ay)):
-            img += np.bincount(((y0 + dy) * Wc + x0 + dx)[ok], weights=w[ok], minlength=Hc * Wc)
-        img = cv2.GaussianBlur(img.reshape(Hc, Wc).astype(np.float32), (7, 7), 1.0)
-        u, n, _z, Pw = _edge_samples(segs, T_wc, K, cam.width, cam.height)
-        q = u[:, None, :] + _OFFS[None, :, None] * n[:, None, :] + margin
-        prof = cv2.remap(img, q[..., 0].astype(np.float32), q[..., 1].astype(np.float32), cv2.INTER_CUBIC)
-        j = np.clip(np.argmax(prof, axis=1), 1, _OFFS.size - 2)
-        r = np.arange(len(prof))
-        y_0, y_1, y_2 = prof[r, j - 1], prof[r, j], prof[r, j + 1]
-        den = y_0 - 2 * y_1 + y_2
-        peak = _OFFS[j] + 0.1 * np.clip(np.where(den < 0, 0.5 * (y_0 - y_2) / np.where(den < 0, den, -1), 0), -1, 1)
-        strong = (den < 0) & (y_1 > 2.0 * np.median(img[img > 0]))
-
-        def project(t):
-            T = np.linalg.inv(tr.T_world_camera_at(int(t)))
-            P = Pw @ T[:3, :3].T + T[:3, 3]
-            return (K[:2, :2] @ (P[:, :2] / P[:, 2:]).T).T + K[:2, 2]
-
-        flow_n = np.einsum("ij,ij->i", project(t_k + 1_000_000) - project(t_k - 1_000_000), n) / 2e-3
+    for t_k, u, n, peak, strong, flow_n in ridge_profiles(sim, n_windows, half_window_ns):
+        T_wc = sim.truth.T_world_camera_at(t_k)
         dL = log_i(T_wc, u + 2.0 * n) - log_i(T_wc, u - 2.0 * n)
         use = strong & (np.abs(flow_n) > 50.0) & (np.abs(peak) < 1.8) & (np.abs(dL) > 0.2)
         cols.append(np.c_[np.sign(flow_n[use]), -np.sign(dL[use]), np.ones(int(use.sum()))])
