@@ -22,7 +22,7 @@ Stages (paper III-B..E, plus the joint graph):
    earlier if the extrinsic moved > 5 deg / 10 cm) and whenever the extrinsic moved more
    than a threshold, stop when the extrinsic stops moving (a round moving it < 0.02 deg /
    2 mm); a second start (the motion pivot, or the given start) runs only when the first
-   is doubtful (held-out PPRE above ``doubt_holdout_ppre_px``, 0.45 px) or failed; while
+   is doubtful (held-out PPRE above ``doubt_holdout_ppre_px``, 0.41 px) or failed; while
    the best is still doubtful, up to ``doubt_restarts`` (2) restarts from it, every window
    deskewed and registered afresh (the x-rotation / y-translation valley);
 6. held-out windows decide: a refinement whose held-out cost is worse than its start
@@ -164,8 +164,12 @@ class CalibrateParams:
     converge_m: float = 0.002
     starts: int = 3
     # converged runs score 0.29-0.41 px held out with the event lag (0.43-0.58 without); the 3 deg /
-    # 0.2 m protocol's 4 trials in a second minimum (0.22-0.30 deg / 2.4-3.1 cm off) scored 0.50-0.59
-    doubt_holdout_ppre_px: float = 0.45
+    # 0.2 m protocol's 4 trials in a second minimum (0.22-0.30 deg / 2.4-3.1 cm off) scored 0.50-0.59.
+    # With the dark-side offset converged runs score 0.27-0.39 (the tests' 1 s + 1.5 s recordings,
+    # 3 s + 4 s office/lab), and valley ends of the 10 deg / 0.5 m protocol 0.427-0.45 (0.20-0.23 deg /
+    # 1.9-2.2 cm off, `ok`): 0.45 let them through, 0.41 restarts them (all four then within 0.11 deg /
+    # 0.7 cm; benchmarks/RESULTS.md, session 6 final)
+    doubt_holdout_ppre_px: float = 0.41
     # restarts from the best estimate while it is still doubtful (_restarts_while_doubtful)
     doubt_restarts: int = 2
     association_m: int = 10

@@ -12,7 +12,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from evlcal.service.calibrator import calibrate, prepare
+from evlcal.service.calibrator import CalibrateParams, calibrate, prepare
 
 
 def _err(T_est, T_true):
@@ -54,7 +54,7 @@ def test_restarts_from_a_doubtful_best_are_scored_and_reach_the_truth(sim_office
     res2 = calibrate(rec, dict(init=X0.tolist(), motion_rotation=False, motion_translation=False), prepared=prep)
     d2 = res2.document["diagnostics"]
     assert [s["start"] for s in d2["starts"]] == ["start"]
-    assert d2["doubtful"] is False and res2.document["ppre_holdout_px"] <= 0.45
+    assert d2["doubtful"] is False and res2.document["ppre_holdout_px"] <= CalibrateParams().doubt_holdout_ppre_px
     r, t = _err(res2.T_lidar_camera, G)
     assert r < 0.35 and t < 0.015, (r, t)
 
