@@ -1,8 +1,8 @@
 """Issue 7 on several simulated recordings: accuracy over seeds and presets, the honesty of the
 covariance (NEES over seeds), and the textureless preset coming out ``ill_conditioned``.
 
-Ground truth: each simulation's ``T_lidar_camera``.  The issue's accuracy target is checked on
-3 s static + 4 s motion recordings (Livox Avia, office and lab, seeds 0-1); the test suite's short
+Ground truth: each simulation's ``T_lidar_camera``.  The issue's accuracy target, and the joint
+graph against the paper's pipeline, are checked on 3 s static + 4 s motion recordings (Livox Avia, office and lab, seeds 0-1); the test suite's short
 ones (1 s + 1.5 s) are checked against what they reach, and carry the covariance test.  Slow: e2e."""
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ def _kwargs(scene, seed, length=SHORT):
 # pre-simulated (conftest), two at a time
 SIMULATIONS = {"seed_results": [_kwargs(*r) for r in RUNS], "held_out_results": [_kwargs(*r) for r in HELD_OUT],
                "long_results": [_kwargs(*r, LONG) for r in LONG_RUNS],
-               "long_dark_and_baseline": [_kwargs(*r, LONG) for r in LONG_RUNS], "textureless": [_kwargs("textureless", 0)]}
+               "long_baseline": [_kwargs(*r, LONG) for r in LONG_RUNS], "textureless": [_kwargs("textureless", 0)]}
 
 
 def _simulation(request, scene, seed, length=SHORT):
@@ -70,16 +70,14 @@ def long_results(request):
 
 
 @pytest.fixture(scope="module")
-def long_dark_and_baseline(request):
-    """The 3 s + 4 s recordings with the dark-side offset estimated (the joint graph's option) and
-    with the paper's pipeline (``joint=false``: edge factors only, L_k fixed, no re-deskew)."""
+def long_baseline(request):
+    """The 3 s + 4 s recordings through the paper's pipeline (``joint=false``: edge factors only,
+    L_k fixed, no re-deskew, no event lag or dark-side offset)."""
     out = []
     for scene, seed in LONG_RUNS:
         sim = _simulation(request, scene, seed, LONG)
-        truth = np.asarray(sim.truth.T_lidar_camera)
-        dark = calibrate(sim.recording, {"estimate_dark_side": True}).document
-        base = calibrate(sim.recording, {"joint": False}).document
-        out.append(((scene, seed, dark, _error(dark, truth)), (scene, seed, base, _error(base, truth))))
+        doc = calibrate(sim.recording, {"joint": False}).document
+        out.append((scene, seed, doc, _error(doc, np.asarray(sim.truth.T_lidar_camera))))
     return out
 
 
@@ -106,25 +104,23 @@ def test_accuracy_over_seeds_and_presets_meets_the_issue_target(long_results):
 
 
 @pytest.mark.e2e
-def test_with_the_dark_side_offset_the_joint_graph_beats_the_papers_pipeline(long_dark_and_baseline):
+def test_the_joint_graph_beats_the_papers_pipeline(long_results, long_baseline):
     """Issue 7 asks the joint graph to be more accurate than the paper's pipeline run as a baseline.
-    By default it is not (the error both share is in the event edge pixels: RESULTS, "Where the
-    error of X comes from"); with the events' dark-side offset estimated (``estimate_dark_side``, an
-    error the paper's pipeline cannot model; on by default since 1c21581, where the lag-only solution
-    is ``ok``, see CalibrateParams) it is, on these 3 s + 4 s recordings.  Measured: median 0.058 deg /
-    0.29 cm against 0.075 / 0.54 (1c21581; ungated, from the first settled round, 0.052 / 0.22)."""
-    dark_rot, dark_trans = _errors([d for d, _ in long_dark_and_baseline])
-    base_rot, base_trans = _errors([b for _, b in long_dark_and_baseline])
-    assert np.median(dark_rot) < np.median(base_rot) and np.median(dark_trans) < np.median(base_trans), \
-        (dark_rot, dark_trans, base_rot, base_trans)
-    assert np.median(dark_rot) <= 0.1 and np.median(dark_trans) <= 0.01, (dark_rot, dark_trans)
-    assert all(d["status"] == "ok" for (_, _, d, _), _b in long_dark_and_baseline)
+    The error both share is in the event edge pixels (RESULTS, "Where the error of X comes from"); the
+    joint graph also estimates the part of it towards each edge's dark side (``estimate_dark_side``,
+    on by default where the lag-only solution is ``ok``), which the paper's pipeline cannot model.
+    Measured on these 3 s + 4 s recordings: median 0.058 deg / 0.29 cm against 0.075 / 0.54 (1c21581);
+    with the lag alone the two were level (0.071 / 0.49 against 0.075 / 0.54)."""
+    rot, trans = _errors(long_results)
+    base_rot, base_trans = _errors(long_baseline)
+    assert np.median(rot) < np.median(base_rot) and np.median(trans) < np.median(base_trans), \
+        (rot, trans, base_rot, base_trans)
 
 
 @pytest.mark.e2e
 def test_accuracy_on_the_short_recordings(seed_results):
-    """The 1 s + 1.5 s recordings (fewer windows, a sparser edge cloud) fall short of the target:
-    measured median 0.094 deg / 0.86 cm over seeds 0-3 (1c21581, the dark-side offset on; lag only
+    """The 1 s + 1.5 s recordings (fewer windows, a sparser edge cloud) meet the target with less
+    margin: measured median 0.094 deg / 0.86 cm over seeds 0-3 (1c21581, the dark-side offset on; lag only
     0.125 / 0.88); over these four (seeds 0-1) 0.092 deg / 0.62 cm, worst 0.211 deg (office seed 0)
     and 0.99 cm (office seed 1)."""
     rot, trans = _errors(seed_results)
