@@ -87,6 +87,8 @@ __all__ = [
     "ContrastMaximizer",
     "warp_normalized",
     "rotation_coefficients",
+    "mean_polarity",
+    "polarity_stride",
     "estimate_motion",
     "neighbour_acceleration",
 ]
@@ -136,6 +138,10 @@ class CmaxConfig:
                       the motion reverses inside it) is not reported converged.
     edge_sigmas       edge pixels: smoothed sharp image above mean + this many std.
     edge_min_neighbors  edge pixels: at least this many of the 8 neighbours are edges too.
+    polarity_events   > 0: a solved window's edge pixels also get the mean polarity of the events
+                      there (:attr:`EdgePixels.polarity`), voted in the sharp image's own warp from
+                      every ``ceil(N / polarity_events)``-th event (capped like the image by
+                      ``image_max_events``); 0: not computed.
     """
 
     sigma_px: float = 1.0
@@ -161,6 +167,7 @@ class CmaxConfig:
     max_reversal: float = 0.8
     edge_sigmas: float = 2.0
     edge_min_neighbors: int = 2
+    polarity_events: int = 0
 
     def __post_init__(self):
         checks = {"sigma_px": self.sigma_px > 0, "margin_px": self.margin_px >= 0,
@@ -171,7 +178,8 @@ class CmaxConfig:
                   "hessian_step_px": self.hessian_step_px > 0, "edge_sigmas": self.edge_sigmas >= 0,
                   "hessian_stride": int(self.hessian_stride) >= 1, "hessian_min_events": self.hessian_min_events >= 0,
                   "min_events": self.min_events >= 0, "max_reversal": self.max_reversal > 0,
-                  "edge_min_neighbors": 0 <= self.edge_min_neighbors <= 8}
+                  "edge_min_neighbors": 0 <= self.edge_min_neighbors <= 8,
+                  "polarity_events": self.polarity_events == 0 or self.polarity_events >= 100}
         for name, ok in checks.items():
             if not ok:
                 raise MotionError(f"CmaxConfig.{name} = {getattr(self, name)!r} is out of range")
@@ -267,6 +275,31 @@ def warp_normalized(xn: np.ndarray, tau: np.ndarray, omega) -> np.ndarray:
     tau = np.asarray(tau, np.float64)
     X, Y, Z = _rotate(xn[:, 0], xn[:, 1], tau, tau * tau, np.asarray(omega, np.float64))[:3]
     return np.stack([X / Z, Y / Z], axis=1)
+
+
+def polarity_stride(n_usable: int, config: "CmaxConfig", max_events: int | None = None) -> int:
+    """Every how many-th usable event the polarity of a window's edge pixels is voted from: at most
+    ``max_events`` (None: ``config.polarity_events``) events, capped by ``config.image_max_events``."""
+    cap = int(config.polarity_events) if max_events is None else int(max_events)
+    if config.image_max_events:
+        cap = min(cap, int(config.image_max_events)) if cap else int(config.image_max_events)
+    return max(1, math.ceil(int(n_usable) / cap)) if cap else 1
+
+
+def mean_polarity(count: np.ndarray, signed: np.ndarray, canvas: "Canvas", uv: np.ndarray) -> np.ndarray:
+    """Mean event polarity (M,) in [-1, 1] at undistorted pixels ``uv`` (M,2): ``signed / count``
+    of two smoothed canvas images (:meth:`WindowObjective.image_and_polarity`), each bilinear at
+    ``uv``; 0 where no event voted."""
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    if not uv.shape[0]:
+        return np.empty(0)
+    q = (uv - np.array([canvas.u0, canvas.v0], np.float64)).astype(np.float32)
+    mx, my = q[:, 0:1].copy(), q[:, 1:2].copy()
+    c = cv2.remap(np.ascontiguousarray(count, np.float32), mx, my, cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=0).ravel()
+    p = cv2.remap(np.ascontiguousarray(signed, np.float32), mx, my, cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=0).ravel()
+    return np.where(c > 1e-6, np.clip(p / np.maximum(c, 1e-6), -1.0, 1.0), 0.0).astype(np.float64)
 
 
 def _cross(a, b) -> np.ndarray:
@@ -505,11 +538,45 @@ class WindowObjective:
             return cv2.GaussianBlur(img, self._ksize, self.sigma, borderType=cv2.BORDER_CONSTANT)
         return cv2.GaussianBlur(img, self._ksize, self.sigma, dst=dst, borderType=cv2.BORDER_CONSTANT)
 
+    def _vote_every(self, every: int, polarity: np.ndarray | None) -> np.ndarray:
+        """Raw image (H, W) of every ``every``-th event of the last warp, counted (``polarity``
+        None) or weighted by ``polarity`` (n,) +-1.  The events are taken in chunks as an objective
+        of just those events would take them, and summed in float64 in its order (chunk, corner,
+        event), so the image is the one :meth:`image` of an objective of those events gives (to the
+        last bit of its warp)."""
+        n = self.n
+        Wp, Hp = self._Wp, self._Hp
+        base = self._base.ravel()[:n:every]
+        w4 = self._w4.transpose(1, 0, 2).reshape(4, -1)[:, :n:every]
+        if polarity is not None:
+            w4 = w4 * np.asarray(polarity, np.float64)[::every][None, :]
+        m = base.size
+        nc = max(1, -(-m // 32768))
+        L = max(1, -(-m // nc))
+        img = np.zeros(Hp * Wp, np.float64)
+        for c in range(nc):
+            b, w = base[c * L:(c + 1) * L], w4[:, c * L:(c + 1) * L]
+            for j, o in enumerate(self._offsets):
+                np.add.at(img[o:], b, w[j])
+        return img.reshape(Hp, Wp)[2:-2, 2:-2].astype(self.dtype)
+
     # -- public --------------------------------------------------------------------------
     def image(self, omega, smooth: bool = True) -> np.ndarray:
         """The (smoothed) image of warped events, (H, W) of this level."""
         img = self._warp_vote(np.asarray(omega, np.float64))
         return self._blur(img) if smooth else img
+
+    def image_and_polarity(self, omega, polarity, every: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """From ONE warp of the events at ``omega`` (rad/s): ``(sharp, count, signed)``, the smoothed
+        (H, W) image of all events (as :meth:`image`), and the smoothed images of every ``every``-th
+        event counted and weighted by its polarity (``polarity`` (n,) +-1, this objective's events in
+        order).  ``signed / count`` is the events' mean polarity per pixel (:func:`mean_polarity`)."""
+        p = np.asarray(polarity).ravel()
+        if p.shape[0] != self.n:
+            raise MotionError(f"{p.shape[0]} polarities for the objective's {self.n} events")
+        every = max(1, int(every))
+        sharp = self._blur(self._warp_vote(np.asarray(omega, np.float64)))
+        return sharp, self._blur(self._vote_every(every, None)), self._blur(self._vote_every(every, p))
 
     def warped_pixels(self, omega) -> np.ndarray:
         """Warped event positions (N,2) in undistorted pixels (full resolution coordinates),
@@ -573,8 +640,9 @@ class WindowObjective:
 class EdgePixels:
     """Edge event pixels of a sharp image: ``uv`` (M,2) undistorted pixel coordinates
     (float64, pixel centres) and ``strength`` (M,) smoothed image values there; ``polarity``
-    (M,) the mean polarity of the events voted there, in [-1, 1], when computed
-    (:func:`evlcal.service.event_polarity.edge_polarity`; None otherwise)."""
+    (M,) the mean polarity of the events voted there, in [-1, 1], when computed (by
+    :meth:`ContrastMaximizer.solve` with ``CmaxConfig.polarity_events``, or
+    :func:`evlcal.service.event_polarity.edge_polarity`; None otherwise)."""
 
     uv: np.ndarray
     strength: np.ndarray
@@ -680,6 +748,10 @@ class ContrastMaximizer:
             xn, yn = (X / Z).astype(np.float32), (Y / Z).astype(np.float32)
         weight = events.p.astype(dtype) if self.config.polarity else None
         return xn, yn, tau64.astype(dtype), weight
+
+    def usable(self, events: EventArray) -> EventArray:
+        """The events contrast maximisation uses: inside the sensor and not at a masked (hot) pixel."""
+        return self._usable(events)
 
     def _usable(self, events: EventArray) -> EventArray:
         """Events inside the sensor and not at a masked (hot) pixel."""
@@ -910,12 +982,20 @@ class ContrastMaximizer:
             img_stride = max(1, math.ceil(n_in / cfg.image_max_events)) if cfg.image_max_events else full_stride
             if img_stride != full_stride:
                 img_obj = self.objective(events, t_k, stride=img_stride, accel=accel)
-            sharp = img_obj.image(w)
+            if with_edges and cfg.polarity_events:
+                # the edge pixels' polarity from the same warp as the sharp image: every k-th of its
+                # events voted counting and with its polarity (the events edge_polarity would take)
+                every = max(1, round(polarity_stride(n_in, cfg) / img_stride))
+                sharp, cnt, sgn = img_obj.image_and_polarity(w, events.p[::img_stride], every)
+                res.edges = self.edge_pixels(sharp)
+                res.edges.polarity = mean_polarity(cnt, sgn, self.canvas, res.edges.uv)
+            else:
+                sharp = img_obj.image(w)
+                if with_edges:
+                    res.edges = self.edge_pixels(sharp)
             if with_images:
                 res.sharp_image = sharp
                 res.blurred_image = img_obj.image(np.zeros(3))
-            if with_edges:
-                res.edges = self.edge_pixels(sharp)
         return res
 
     def images(self, events: EventArray, t_k: int, omega, accel=None) -> tuple[np.ndarray, np.ndarray]:

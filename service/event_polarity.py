@@ -42,35 +42,26 @@ def edge_polarity(camera, config, events, t_k: int, omega, uv: np.ndarray, *, ac
 
     The events (``EventArray``, ``t`` ns, ``p`` +-1) are warped to ``t_k`` (ns) with ``omega``
     (3,) rad/s and ``accel`` (3,) rad/s^2 (camera frame, the window's contrast-maximisation
-    result) and voted twice into the sharp image's canvas, once counting and once with their
-    polarity, both smoothed like the sharp image (``config.sigma_px``); ``p`` is their ratio,
-    bilinear at ``uv`` (0 where no event voted).  ``config`` the :class:`~evlcal.service.cmax.CmaxConfig`
-    of the motion stage; every ``ceil(N / max_events)``-th event (None: ``config.image_max_events``;
-    the default 25 k keeps it at ~7 ms a window, a sixth of the events of a 3 rad/s window)."""
-    import math
+    result) and voted into the sharp image's canvas, counting and with their polarity, both
+    smoothed like the sharp image (``config.sigma_px``); ``p`` is their ratio, bilinear at ``uv``
+    (0 where no event voted).  ``config`` the :class:`~evlcal.service.cmax.CmaxConfig` of the
+    motion stage; every ``ceil(N / max_events)``-th event (None: ``config.image_max_events``; 25 k
+    keeps it at a sixth of the events of a 3 rad/s window).
 
-    import cv2
-
-    from .cmax import ContrastMaximizer
+    The motion stage computes the same inside contrast maximisation's own final warp of the window
+    (``CmaxConfig.polarity_events``, :meth:`~evlcal.service.cmax.ContrastMaximizer.solve`); this is
+    the stand-alone form, for windows solved without it."""
+    from .cmax import ContrastMaximizer, mean_polarity, polarity_stride
 
     uv = np.asarray(uv, np.float64).reshape(-1, 2)
     if not uv.shape[0]:
         return np.empty(0)
-    counting = ContrastMaximizer(camera, replace(config, polarity=False), pixel_mask)
-    voting = ContrastMaximizer(camera, replace(config, polarity=True), pixel_mask)
-    n_in = len(counting._usable(events))
-    cap = config.image_max_events if max_events is None else min(int(max_events), int(config.image_max_events or max_events))
-    stride = max(1, math.ceil(n_in / cap)) if cap else 1
-    w = np.asarray(omega, np.float64)
-    cnt = counting.objective(events, int(t_k), stride=stride, accel=accel).image(w)
-    pol = voting.objective(events, int(t_k), stride=stride, accel=accel).image(w)
-    canvas = counting.canvas
-    q = (uv - np.array([canvas.u0, canvas.v0], np.float64)).astype(np.float32)
-    c = cv2.remap(np.ascontiguousarray(cnt, np.float32), q[:, 0:1].copy(), q[:, 1:2].copy(), cv2.INTER_LINEAR,
-                  borderMode=cv2.BORDER_CONSTANT, borderValue=0).ravel()
-    p = cv2.remap(np.ascontiguousarray(pol, np.float32), q[:, 0:1].copy(), q[:, 1:2].copy(), cv2.INTER_LINEAR,
-                  borderMode=cv2.BORDER_CONSTANT, borderValue=0).ravel()
-    return np.where(c > 1e-6, np.clip(p / np.maximum(c, 1e-6), -1.0, 1.0), 0.0).astype(np.float64)
+    cm = ContrastMaximizer(camera, replace(config, polarity=False), pixel_mask)
+    usable = cm.usable(events)
+    stride = polarity_stride(len(usable), config, 0 if max_events is None else max_events)
+    obj = cm.objective(usable, int(t_k), stride=stride, accel=accel)
+    _, cnt, pol = obj.image_and_polarity(np.asarray(omega, np.float64), usable.p[::stride])
+    return mean_polarity(cnt, pol, cm.canvas, uv)
 
 
 def dark_signs(polarity: np.ndarray, flow_signs: np.ndarray) -> np.ndarray:

@@ -180,6 +180,41 @@ def test_sharp_image_and_edge_pixels_lie_on_the_true_edges(cam):
     assert np.median(dist(solver.edge_pixels(res.blurred_image).uv)) > np.median(d)
 
 
+def test_edge_pixels_carry_the_mean_polarity_of_their_events(cam):
+    """``polarity_events``: the solve votes the events' polarity in the sharp image's own warp.  Events
+    are given polarity by construction: +1 left of the sensor's middle column, right of it -1 with
+    probability 0.8 (mean -0.6).  Edge pixels well inside either half (judged at their raw pixel) carry
+    that mean; the stand-alone event_polarity.edge_polarity reads the same from the same events."""
+    from dataclasses import replace
+
+    from evlcal.service.event_polarity import edge_polarity
+
+    omega = np.array([1.8, -1.0, 0.4])
+    sim, ev = _window(cam, omega, n=40_000, seed=10)
+    rng = np.random.default_rng(3)
+    right = ev.x >= cam.width // 2
+    p = np.where(right & (rng.uniform(size=len(ev)) < 0.8), -1, 1).astype(ev.p.dtype)
+    ev = EventArray(ev.x, ev.y, ev.t, p)
+    cfg = CmaxConfig(polarity_events=25_000)  # 40 k events: every 2nd votes the polarity
+    res = ContrastMaximizer(cam, cfg).solve(ev, T_K, with_edges=True)
+    assert res.converged and len(res.edges) > 300
+    pol = res.edges.polarity
+    assert pol.shape == (len(res.edges),) and np.all(np.abs(pol) <= 1.0)
+    K = cam.K
+    raw_x = cam.normalized_to_pixels((res.edges.uv - K[:2, 2]) / [K[0, 0], K[1, 1]])[:, 0]
+    left, far_right = raw_x < cam.width / 2 - 15, raw_x > cam.width / 2 + 15
+    assert left.sum() > 50 and far_right.sum() > 50
+    assert np.mean(pol[left]) > 0.97, np.mean(pol[left])
+    assert abs(np.median(pol[far_right]) + 0.6) < 0.1, np.median(pol[far_right])
+    alone = edge_polarity(cam, replace(cfg, polarity_events=0), ev, T_K, res.omega, res.edges.uv)
+    assert np.mean(alone[left]) > 0.97 and abs(np.median(alone[far_right]) + 0.6) < 0.1
+    # without polarity_events the edges carry none, and omega and the edges are the same
+    plain = ContrastMaximizer(cam, CmaxConfig()).solve(ev, T_K, with_edges=True)
+    assert plain.edges.polarity is None
+    np.testing.assert_array_equal(plain.omega, res.omega)
+    np.testing.assert_array_equal(plain.edges.uv, res.edges.uv)
+
+
 def _distance_to(points: np.ndarray, canvas, up: int = 4):
     """Distance (undistorted px) from query pixels to the nearest of ``points``, via a
     distance transform on a ``up``-times finer grid of the canvas."""

@@ -155,12 +155,11 @@ def test_the_calibrator_estimates_the_dark_side_offset_the_truth_shows(sim_offic
 @pytest.mark.e2e
 def test_the_dark_side_estimate_agrees_with_the_simulator_truth(sim_office, office_dark_truth):
     """At the true extrinsic and LiDAR poses, with the true (camera-seen) edges as the edge cloud: the
-    edge pixels' polarity (from the events at the CMax omega) finds the dark side the render shows, and
-    the alternating estimate of lag and dark offset ends near the offset measured from the truth alone."""
-    from evlcal.service.calibrator import CalibrateParams, prepare
-    from evlcal.service.cmax import CmaxConfig
+    edge pixels' polarity (voted by the motion stage in contrast maximisation's own warp at the solved
+    omega) finds the dark side the render shows, and the alternating estimate of lag and dark offset
+    ends near the offset measured from the truth alone."""
+    from evlcal.service.calibrator import prepare
     from evlcal.service.event_lag import flow_signs
-    from evlcal.service.event_polarity import edge_polarity
 
     sim = sim_office
     rec, tr = sim.recording, sim.truth
@@ -169,9 +168,6 @@ def test_the_dark_side_estimate_agrees_with_the_simulator_truth(sim_office, offi
     assert -0.4 < dark_truth < -0.05  # the simulator's event edges really sit on the dark side
 
     prep = prepare(rec)
-    p = CalibrateParams()
-    cmax_cfg = CmaxConfig(max_events=int(min(p.cmax_max_events, p.cmax_fit_events)),
-                          image_max_events=int(p.cmax_max_events))
     X = np.asarray(tr.T_lidar_camera, np.float64)
     types = np.asarray(tr.edge_types)
     sel = np.asarray(tr.edge_visible, bool) & ((types != "reflectivity") | np.asarray(tr.edge_also_albedo, bool))
@@ -183,9 +179,8 @@ def test_the_dark_side_estimate_agrees_with_the_simulator_truth(sim_office, offi
     for mo in prep.motions[::2]:
         if mo.edges is None or len(mo.edges) < 50:
             continue
-        pol = edge_polarity(cam, cmax_cfg, rec.events(int(mo.t0), int(mo.t1)), int(mo.t_k), mo.omega, mo.edges.uv,
-                            accel=mo.accel)
-        windows.append((mo, EventIndex(mo.edges.uv, pol), np.asarray(tr.T_world_lidar_at(int(mo.t_k)), np.float64)))
+        assert mo.edges.polarity is not None and mo.edges.polarity.shape == (len(mo.edges),)
+        windows.append((mo, EventIndex(mo.edges.uv, mo.edges.polarity), np.asarray(tr.T_world_lidar_at(int(mo.t_k)), np.float64)))
     assert len(windows) >= 8
     cfg = AssociationConfig(gate_px=3.0)
     lag = dark = 0.0
