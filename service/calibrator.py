@@ -51,6 +51,7 @@ from .association import EventIndex
 from .errors import CalibrationError, EvlcalError
 from .covariance import extrinsic_covariance
 from .motion_stage import finish_motion_stage, start_motion_stage
+from .parallel import single_threaded_blas
 from .recording import Recording
 
 __all__ = ["CalibrateParams", "CalibrationResult", "Prepared", "prepare", "calibrate", "service_engine", "PARAMETERS", "nominal_extrinsic",
@@ -775,6 +776,7 @@ def _check_recording(recording: Recording) -> None:
                                "deskewed, so the motion stage cannot be used")
 
 
+@single_threaded_blas()  # numpy's BLAS threads only spin here (parallel.py); the same results
 def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
             progress: ProgressFn | None = None) -> Prepared:
     """Stages 1-2 (static stage, edges, map, contrast maximisation) for :func:`calibrate`'s ``prepared=``."""
@@ -827,6 +829,7 @@ def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
     return Prepared(key, se, edges, smap, occ, plan, motions, track, R_abs, mi, timings, diag)
 
 
+@single_threaded_blas()  # (see prepare)
 def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | None = None) -> CalibrationResult:
     from evlcal.factors.graph import observability_report
 

@@ -11,16 +11,26 @@ may rely on state an earlier task left there (:func:`helper_state`).
 Whatever runs in a helper gives the same result as in this process (the split of the work
 never depends on how many helpers there are); where no helper can be had (a daemonic
 process cannot have children, or spawning failed) the callers run everything here.
+
+BLAS threads: numpy's OpenBLAS starts one thread per core in every process, and its threads
+spin while they wait; contrast maximisation's matrix products (3 x 9 by 9 x 32 k, 6 x 32 k by
+32 k x 6) are far too small to gain from them.  With two processes on two cores each had two
+BLAS threads: a window's event image (30 k events) took 2.2-8 ms CPU instead of 1.1-1.3 ms with
+one.  So the helpers run with one BLAS thread, and the calibrator runs its work here inside
+:func:`single_threaded_blas`; the results are bit-identical (OpenBLAS splits a product's
+output, not its sums, among threads: checked on the office 3 s + 4 s calibration).
 """
 
 from __future__ import annotations
 
 import atexit
+import contextlib
 import multiprocessing as mp
 import threading
 from concurrent.futures import Future, ProcessPoolExecutor
 
-__all__ = ["helpers", "warm_up", "helper_state", "run_split", "helper_cpu_s", "shutdown"]
+__all__ = ["helpers", "warm_up", "helper_state", "run_split", "helper_cpu_s", "shutdown", "single_threaded_blas",
+           "blas_threads"]
 
 _lock = threading.Lock()
 _helpers: list[ProcessPoolExecutor] = []
@@ -37,7 +47,7 @@ def helpers(n: int) -> list[ProcessPoolExecutor]:
         return []
     with _lock:
         while len(_helpers) < n:
-            ex = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
+            ex = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=_init_helper)
             try:
                 with _main_hidden():
                     ex.submit(_noop)  # starts the process now, with __main__ hidden
@@ -74,6 +84,100 @@ class _main_hidden:
 
 def _noop() -> int:
     return 0
+
+
+def _init_helper() -> None:
+    """A helper's start: one BLAS thread (see the module doc)."""
+    try:
+        _set_blas_threads(1)
+    except Exception:  # noqa: BLE001 - a failing initializer would break the helper; it runs as it is
+        pass
+
+
+# ---------------------------------------------------------------------------------------
+# BLAS threads
+# ---------------------------------------------------------------------------------------
+
+_blas: list | None = None          # [(get, set), ...] of the OpenBLAS libraries loaded here
+_blas_depth = 0
+_blas_saved: list = []
+
+
+def _blas_controls() -> list:
+    """``[(get_num_threads, set_num_threads), ...]`` (ctypes) of every OpenBLAS library loaded in
+    this process (numpy's; scipy's when loaded), found through ``/proc/self/maps`` (Linux; ``[]``
+    elsewhere or when none exports the calls)."""
+    global _blas
+    if _blas is not None:
+        return _blas
+    import ctypes
+
+    import numpy  # noqa: F401 - loads numpy's OpenBLAS
+
+    paths = []
+    try:
+        with open("/proc/self/maps") as f:
+            for line in f:
+                parts = line.split(maxsplit=5)
+                if len(parts) == 6 and "openblas" in parts[5].lower() and parts[5].strip() not in paths:
+                    paths.append(parts[5].strip())
+    except OSError:
+        pass
+    found = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for pre in ("scipy_openblas", "openblas"):
+            for suf in ("64_", "_64_", ""):
+                get = getattr(lib, f"{pre}_get_num_threads{suf}", None)
+                put = getattr(lib, f"{pre}_set_num_threads{suf}", None)
+                if get is not None and put is not None:
+                    get.restype, get.argtypes = ctypes.c_int, []
+                    put.restype, put.argtypes = None, [ctypes.c_int]
+                    found.append((get, put))
+                    break
+            else:
+                continue
+            break
+    _blas = found
+    return found
+
+
+def blas_threads() -> list[int]:
+    """The thread count of every OpenBLAS library loaded in this process (``[]``: none found)."""
+    return [int(get()) for get, _ in _blas_controls()]
+
+
+def _set_blas_threads(n) -> None:
+    ctl = _blas_controls()
+    for (_, put), k in zip(ctl, n if isinstance(n, list) else [n] * len(ctl)):
+        put(int(k))
+
+
+class single_threaded_blas(contextlib.ContextDecorator):
+    """Context (or decorator): this process's OpenBLAS runs on one thread inside (restored on exit;
+    nests, and threads entering it share one setting).  The calibration's two processes then use
+    the two cores instead of four spinning BLAS threads (module doc); results do not change."""
+
+    def __enter__(self):
+        global _blas, _blas_depth, _blas_saved
+        with _lock:
+            if _blas_depth == 0:
+                _blas = None  # look again: a library loaded since (scipy's) is found too
+                _blas_saved = blas_threads()
+                _set_blas_threads(1)
+            _blas_depth += 1
+        return self
+
+    def __exit__(self, *exc):
+        global _blas_depth
+        with _lock:
+            _blas_depth -= 1
+            if _blas_depth == 0:
+                _set_blas_threads(list(_blas_saved))
+        return False
 
 
 def warm_up(n: int) -> None:

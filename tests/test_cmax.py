@@ -215,6 +215,30 @@ def test_edge_pixels_carry_the_mean_polarity_of_their_events(cam):
     np.testing.assert_array_equal(plain.edges.uv, res.edges.uv)
 
 
+def test_one_blas_thread_in_the_calibration_gives_the_same_window(cam):
+    """parallel.single_threaded_blas: numpy's BLAS on one thread inside (restored after), the helper
+    processes on one from their start; a window's solve does not change with it."""
+    from evlcal.service import parallel
+
+    if not parallel.blas_threads():
+        pytest.fail("no OpenBLAS library found in this process (numpy's should be)")
+    before = parallel.blas_threads()
+    sim, ev = _window(cam, (1.0, 0.5, -0.3), n=30_000, seed=4)
+    a = ContrastMaximizer(cam).solve(ev, T_K, (1.1, 0.4, -0.3))
+    with parallel.single_threaded_blas():
+        assert set(parallel.blas_threads()) == {1}
+        with parallel.single_threaded_blas():
+            assert set(parallel.blas_threads()) == {1}
+        assert set(parallel.blas_threads()) == {1}
+        b = ContrastMaximizer(cam).solve(ev, T_K, (1.1, 0.4, -0.3))
+    assert parallel.blas_threads() == before
+    np.testing.assert_array_equal(a.omega, b.omega)
+    assert a.converged and _rel_err(a.omega, sim.omega_at(T_K)) < 0.02
+    exs = parallel.helpers(1)
+    if exs:
+        assert set(exs[0].submit(parallel.blas_threads).result()) == {1}
+
+
 def _distance_to(points: np.ndarray, canvas, up: int = 4):
     """Distance (undistorted px) from query pixels to the nearest of ``points``, via a
     distance transform on a ``up``-times finer grid of the canvas."""
