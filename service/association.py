@@ -28,7 +28,7 @@ import numpy as np
 
 from .errors import CalibrationError
 
-__all__ = ["AssociationConfig", "Association", "EventIndex", "camera_points", "project_pinhole", "zbuffer_visible",
+__all__ = ["AssociationConfig", "Association", "EventIndex", "Occluders", "camera_points", "project_pinhole", "zbuffer_visible",
            "image_flow", "associate"]
 
 
@@ -84,26 +84,63 @@ def zbuffer_visible(p_c: np.ndarray, occluders_c: np.ndarray, K: np.ndarray, wid
     The occluders (the static cloud, downsampled) are splatted into a coarse depth
     buffer of ``zbuffer_cell_px`` cells, holes closed by a 3x3 minimum over cells that
     already hold a depth; a point is hidden when it lies clearly behind that depth."""
+    q = np.asarray(occluders_c, np.float64)
+    zmin = _depth_buffer(np.ascontiguousarray(q.T), np.eye(3), np.zeros(3), K, width, height, cfg)
+    return _visible(p_c, zmin, K, cfg)
+
+
+def _depth_buffer(occ_t: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int,
+                  cfg: AssociationConfig) -> np.ndarray:
+    """The eroded coarse depth buffer (H/cell, W/cell) float32 (1e9 where no occluder) of the
+    occluders ``occ_t`` (3,M) seen by a camera at ``p_c = R^T (P - t)`` (m; ``K`` of the
+    undistorted pixels).  Vectorised on the (3,M) rows without masked copies of the cloud: the
+    splat is one 3x3 product (``K R^T P - K R^T t``: pixel coordinates times depth, and depth)
+    and 1-D arithmetic on M values (0.5-0.7 ms for 47 k occluders, was 2.7 ms with the (M,3)
+    camera points, their masked copy and per-column projection)."""
     import cv2
 
     cell = max(1, int(cfg.zbuffer_cell_px))
     W, H = (width + cell - 1) // cell, (height + cell - 1) // cell
-    zb = np.full(W * H, np.inf, np.float32)
-    front = occluders_c[:, 2] > cfg.min_depth_m
-    q = occluders_c[front]
-    uq = project_pinhole(q, K)
-    cx = np.floor(uq[:, 0] / cell).astype(np.int64)
-    cy = np.floor(uq[:, 1] / cell).astype(np.int64)
-    ok = (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)
-    np.minimum.at(zb, cy[ok] * W + cx[ok], q[ok, 2].astype(np.float32))
-    zb = zb.reshape(H, W)
-    finite = np.where(np.isfinite(zb), zb, np.float32(1e9))
-    zmin = cv2.erode(finite, np.ones((3, 3), np.uint8))  # 3x3 minimum
+    A = np.diag([1.0 / cell, 1.0 / cell, 1.0]) @ np.asarray(K, np.float64) @ R.T
+    uvw = A @ occ_t  # rows: cell x * depth, cell y * depth, depth
+    uvw -= (A @ t)[:, None]
+    z = uvw[2]
+    front = z > cfg.min_depth_m
+    zi = np.where(front, z, 1.0)
+    np.divide(1.0, zi, out=zi)
+    cxf, cyf = uvw[0], uvw[1]
+    cxf *= zi  # cell coordinates, in place
+    cyf *= zi
+    ok = front & (cxf >= 0) & (cxf < W) & (cyf >= 0) & (cyf < H)
+    cell_of = cyf.astype(np.int64)  # >= 0 where ok: truncation is the floor
+    cell_of *= W
+    cell_of += cxf.astype(np.int64)
+    cell_of[~ok] = W * H  # a spare cell for the occluders out of view
+    zb = np.full(W * H + 1, np.float32(1e9), np.float32)
+    np.minimum.at(zb, cell_of, z.astype(np.float32))
+    return cv2.erode(zb[:-1].reshape(H, W), np.ones((3, 3), np.uint8))  # 3x3 minimum
+
+
+def _visible(p_c: np.ndarray, zmin: np.ndarray, K: np.ndarray, cfg: AssociationConfig) -> np.ndarray:
+    """Camera points (N,3) that are not clearly behind the depth buffer ``zmin`` (from :func:`_depth_buffer`)."""
+    cell = max(1, int(cfg.zbuffer_cell_px))
+    H, W = zmin.shape
     up = project_pinhole(p_c, K)
     px = np.clip(np.floor(up[:, 0] / cell).astype(np.int64), 0, W - 1)
     py = np.clip(np.floor(up[:, 1] / cell).astype(np.int64), 0, H - 1)
     zref = zmin[py, px]
     return p_c[:, 2] <= zref * (1.0 + cfg.zbuffer_tolerance) + 0.05
+
+
+class Occluders:
+    """The z-buffer's occluder cloud (M,3, ``lidar0``), kept transposed (3,M) for the splat;
+    :func:`associate` takes it in place of the array (build it once for many windows)."""
+
+    def __init__(self, points_lidar0: np.ndarray):
+        self.points_t = np.ascontiguousarray(np.asarray(points_lidar0, np.float64).reshape(-1, 3).T)
+
+    def __len__(self) -> int:
+        return int(self.points_t.shape[1])
 
 
 def _pad3(a: np.ndarray) -> np.ndarray:
@@ -128,6 +165,33 @@ class EventIndex:
                 raise CalibrationError(f"{self.polarity.shape[0]} polarities for {self.px.shape[0]} edge event pixels")
         self._pts = _pad3(self.px)  # the tree's points (z = 0), kept alive with it
         self._tree = small_gicp.KdTree(self._pts) if self.px.shape[0] else None
+        self._box = None  # (x0, y0, summed-area table of the pixels per 1 px cell), built on first use
+
+    def count_in_box(self, queries2d: np.ndarray, radius: float) -> np.ndarray:
+        """Per query (Q,2): how many pixels fall in the 1 px cells ``floor(q -+ radius)`` (Q,) int -
+        an upper bound on the number within ``radius`` (every pixel ``p`` with ``|p - q| <= radius``
+        has ``floor(q - r) <= floor(p) <= floor(q + r)`` per axis), so a query with fewer than
+        ``m`` there cannot have ``m`` neighbours within ``radius``.  A summed-area table over
+        the pixels' cells (once per window) and four lookups per query."""
+        q = np.asarray(queries2d, np.float64).reshape(-1, 2)
+        if not self.px.shape[0]:
+            return np.zeros(q.shape[0], np.int64)
+        if self._box is None:
+            c = np.floor(self.px).astype(np.int64)
+            lo = c.min(axis=0)
+            c -= lo
+            hi = c.max(axis=0)
+            grid = np.zeros((int(hi[1]) + 2, int(hi[0]) + 2), np.int64)  # [y + 1, x + 1]: a zero first row/column
+            np.add.at(grid, (c[:, 1] + 1, c[:, 0] + 1), 1)
+            self._box = (lo, hi, grid.cumsum(axis=0).cumsum(axis=1))
+        lo, hi, S = self._box
+        # cell bounds, clipped into the table (clipping both the pixels' cells, which are inside
+        # already, and the bounds to the same range keeps every pixel of the box counted)
+        a = np.clip(np.floor(q - radius).astype(np.int64) - lo, 0, hi)
+        b = np.clip(np.floor(q + radius).astype(np.int64) - lo, -1, hi) + 1
+        x0, y0, x1, y1 = a[:, 0], a[:, 1], b[:, 0], b[:, 1]
+        n = S[y1, x1] - S[y0, x1] - S[y1, x0] + S[y0, x0]
+        return np.where((b[:, 0] > a[:, 0]) & (b[:, 1] > a[:, 1]), n, 0)
 
     def __len__(self) -> int:
         return int(self.px.shape[0])
@@ -159,6 +223,7 @@ def associate(edge_xyz: np.ndarray, edge_dir: np.ndarray | None, event_px, K: np
     """Associate edge points (``edge_xyz`` (N,3) in lidar0, unit ``edge_dir`` (N,3) or None)
     with edge event pixels ``event_px`` (M,2, undistorted pixels of I_k), or an
     :class:`EventIndex` of them (built once per window, reused over rounds).
+    ``occluders_lidar0``: the z-buffer's occluders (M,3, lidar0) or an :class:`Occluders` of them.
 
     Event lag: an event fires only once the log intensity has changed by the contrast
     threshold, so the edge of the sharp event image trails the intensity edge along the
@@ -190,18 +255,25 @@ def associate(edge_xyz: np.ndarray, edge_dir: np.ndarray | None, event_px, K: np
         & (u[:, 1] >= cfg.margin_px) & (u[:, 1] <= height - 1 - cfg.margin_px)
     counts["in_view"] = int(keep.sum())
     if occluders_lidar0 is not None and keep.any():
-        occ_c = camera_points(occluders_lidar0, T_lidar0_lidark, T_lidar_camera)
+        occ = occluders_lidar0 if isinstance(occluders_lidar0, Occluders) else Occluders(occluders_lidar0)
+        T = np.asarray(T_lidar0_lidark, np.float64) @ np.asarray(T_lidar_camera, np.float64)  # T_lidar0_camk
+        zmin = _depth_buffer(occ.points_t, T[:3, :3], T[:3, 3], K, width, height, cfg)
         vis = np.zeros_like(keep)
-        vis[keep] = zbuffer_visible(p_c[keep], occ_c, K, width, height, cfg)
+        vis[keep] = _visible(p_c[keep], zmin, K, cfg)
         counts["hidden"] = int(keep.sum() - vis.sum())
         keep = vis
     idx = np.flatnonzero(keep)
     if not idx.size:
         return empty
-    nb, dist = (index if index is not None else EventIndex(event_px)).knn(u[idx], cfg.m)
+    index = index if index is not None else EventIndex(event_px)
+    # points with fewer than m pixels in the gate's box cannot pass the gate: no kNN query for
+    # them (62 % of the queries at the 3 px gate, office 3 s + 4 s; the associations are the same)
+    few = index.count_in_box(u[idx], cfg.gate_px) < cfg.m
+    idx_q = idx[~few]
+    nb, dist = index.knn(u[idx_q], cfg.m)
     gate = dist[:, -1] <= cfg.gate_px
-    counts["outside_gate"] = int((~gate).sum())
-    idx, nb, uq = idx[gate], nb[gate], u[idx[gate]]
+    counts["outside_gate"] = int((~gate).sum()) + int(few.sum())
+    idx, nb, uq = idx_q[gate], nb[gate], u[idx_q[gate]]
     if not idx.size:
         return empty
     nbp = event_px[nb]  # (N, m, 2)

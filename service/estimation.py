@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .association import AssociationConfig, EventIndex, associate
+from .association import AssociationConfig, EventIndex, Occluders, associate
 
 __all__ = ["WindowState", "associate_windows", "omega_information", "pivot_from_motion", "json_safe",
            "rotation_angle_deg"]
@@ -84,6 +84,8 @@ def associate_windows(states, edges, occluders, K, cam, X, gate, m, use_holdout,
     Returns {window index: association.Association}."""
     out = {}
     cfg = AssociationConfig(m=m, gate_px=gate)
+    if occluders is not None and not isinstance(occluders, Occluders):
+        occluders = Occluders(occluders)  # transposed once for all the windows
     for s in states:
         if s.holdout != use_holdout or s.L is None or (s.pose is not None and not s.pose.ok):
             continue

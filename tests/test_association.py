@@ -108,3 +108,43 @@ def test_event_lag_compensation_moves_centroids_along_the_flow():
     s_plain = np.sign(np.einsum("ij,ij->i", plain.n, f[plain.index])) * plain.residual
     assert np.median(s_plain) > 0.2  # biased along the flow
     assert np.median(np.abs(comp.residual)) < 0.5 * np.median(np.abs(plain.residual))
+
+
+def test_box_count_never_undercounts_the_pixels_within_the_radius():
+    """The kNN pre-filter (EventIndex.count_in_box) may only reject a point that truly has fewer
+    than m edge pixels within the gate: brute-force counts, queries inside, on the rim of and far
+    outside the pixels' extent, radii of the rounds' gates and the widened first gate."""
+    from evlcal.service.association import EventIndex
+
+    rng = np.random.default_rng(5)
+    px = np.concatenate([rng.uniform([-3, -3], [W + 3, H + 3], (3000, 2)),
+                         np.stack([np.linspace(10, 300, 600), 0.3 * np.linspace(10, 300, 600) + 40], 1)])
+    idx = EventIndex(px)
+    q = np.concatenate([rng.uniform([-60, -60], [W + 60, H + 60], (4000, 2)), px[:200] + rng.normal(0, 0.5, (200, 2))])
+    for r in (3.0, 6.0, 12.0, 48.0):
+        box = idx.count_in_box(q, r)
+        within = (np.linalg.norm(q[:, None, :] - px[None, :, :], axis=2) <= r).sum(axis=1)
+        assert np.all(box >= within)
+        assert np.mean(box) < 2.0 * np.mean(within) + 1  # and it is a useful bound (box / disc area 4/pi)
+
+
+def test_the_prefilter_keeps_every_association():
+    """associate() with the box pre-filter gives what a kNN query of every in-view point gives."""
+    from evlcal.service import association as A
+
+    rng = np.random.default_rng(6)
+    pts, dirs = _scene(rng)
+    X, L = _nominal(), np.eye(4)
+    ev = _events_of(pts, L, X, rng)
+    X_off = X @ gtsam.Pose3(gtsam.Rot3.Expmap(np.radians([0.3, -0.2, 0.1])), [0.01, -0.02, 0.0]).matrix()
+    for gate in (3.0, 8.0):
+        cfg = AssociationConfig(gate_px=gate)
+        a = associate(pts, dirs, A.EventIndex(ev), K, W, H, L, X_off, cfg)
+        # the reference: the same association with a pre-filter that rejects nothing
+        idx = A.EventIndex(ev)
+        idx.count_in_box = lambda q, r: np.full(len(q), 10**9)
+        b = associate(pts, dirs, idx, K, W, H, L, X_off, cfg)
+        assert len(a) > 50
+        np.testing.assert_array_equal(a.index, b.index)
+        np.testing.assert_array_equal(a.residual, b.residual)
+        assert a.counts == b.counts
