@@ -74,7 +74,13 @@ Pipeline of :func:`extract_edges`:
    their noise, from each pixel's range spread) and meet between the two rings' rays, a crease
    point is added there (floor-wall, wall-ceiling and box-top corners, which make no step for
    Canny; simulator spinning32 1 s, sampling rule, coverage office 0.596 -> 0.676, lab 0.519
-   -> 0.601 at unchanged precision).  ``localisation_m`` says how well each point
+   -> 0.601 at unchanged precision).  A depth edge placed in the gap between two rings is dropped
+   when its near surface recedes across the rings by more than ``ring_gap_depth_max_step``
+   (relative range step per ring; a box top seen at grazing incidence: where it ends in the gap
+   is unknown, and half a gap on its plane was 10-25 cm off) or its slope is unknown (first and
+   last ring: the ceiling seen by the top ring made depth edges with the wall); simulator
+   precision, sampling rule, office 0.913 -> 0.934, lab 0.853 -> 0.905, coverage -0.008 lab.
+   ``localisation_m`` says how well each point
    is placed (half the gap, half a column, or half a pixel).  Pixels without points (filled
    holes) are not lifted.
 6. **Direction, line projection and thinning**: each 3D edge point gets the principal
@@ -957,6 +963,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   ring_window_aspect: float = 0.4, ring_line_cols: int | None = 0,
                   ring_priority_rows: int | None = 1, ring_column_creases: bool = True,
                   ring_crease_deg: float = 30.0, ring_crease_sigmas: float = 3.0,
+                  ring_gap_depth_max_step: float | None = 0.05,
                   bridge_cross_gaps: float = 5.0, bridge_cross_cos: float = 0.97,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
@@ -1292,6 +1299,18 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         on_crease[ti] = crease_t
         rng_e = np.linalg.norm(pos, axis=1)
     localisation = 0.5 * np.where(mid & ~on_crease, gap, fine) * rng_e
+    drop_gap = np.zeros(pos.shape[0], bool)
+    if ring_img and ring_gap_depth_max_step is not None and ys_d.size:
+        # a depth edge between two rings whose near surface recedes steeply across the rings (a
+        # box top seen at grazing incidence): where that surface ends inside the gap is unknown
+        nd = ys_d.size
+        in_gap = mid[:nd] & ~on_crease[:nd] & (py[:nd] != ys_d)
+        by = ys_d - (py[:nd] - ys_d)
+        inb = (by >= 0) & (by < H)
+        byc = np.clip(by, 0, H - 1)
+        st = np.abs(logd[byc, xs_d] - logd[ys_d, xs_d])
+        # (in the first or last ring, or next to no data, the near surface's slope is unknown)
+        drop_gap[:nd] = in_gap & (~inb | ~observed[byc, xs_d] | (st > np.log1p(ring_gap_depth_max_step)))
     etype = np.concatenate([np.full(ys_d.size + ys_c.size, DEPTH_EDGE, np.int8),
                             np.full(ys_r.size, REFLECTIVITY_EDGE, np.int8)])
     strength = np.concatenate([d_strength[ys_d, xs_d], c_strength[ys_c, xs_c] if ys_c.size else [],
@@ -1345,6 +1364,8 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     if pos.shape[0]:
         direction, linearity, nn = _edge_directions(uv, pos, etype, (H, W), radius, half, half_cols=half_cols)
         keep = nn >= min_neighbours + 1            # the point itself counts
+        if drop_gap.any():
+            keep[:drop_gap.size] &= ~drop_gap
         for _ in range(line_iterations):
             # onto the local edge line: averages the range noise of the neighbours along the edge
             direction, linearity, nn, centre = _edge_directions(uv, pos, etype, (H, W), radius, half,
@@ -1420,6 +1441,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   ring_crossing_points=int(cross.sum()) if ring_img and ring_crossings else 0,
 
                   ring_column_creases=ring_column_creases, ring_crease_deg=ring_crease_deg,
+                  ring_gap_depth_max_step=ring_gap_depth_max_step, gap_depth_dropped=int(drop_gap.sum()),
                   ring_crease_sigmas=ring_crease_sigmas,
                   column_crease_points=n_col_creases,
                   bridged_points=n_bridged, creases_placed=int(on_crease.sum()), n_points=int(xyz.shape[0]))

@@ -558,11 +558,13 @@ def test_simulator_avia_3s_static_stage_meets_the_issue_targets(scene, sim_dir):
 
 
 @pytest.mark.e2e
-@pytest.mark.parametrize("lidar, most_on, least_off", [("avia", 5, 30), ("spinning32", 2, 10)])
+@pytest.mark.parametrize("lidar, most_on, least_off", [("avia", 5, 30), ("spinning32", 2, 6)])
 def test_simulator_depth_priority_removes_first_echo_edges(sim_dir, lidar, most_on, least_off):
     """Reflectivity edges on the simulator's first-echo returns that are not true
     reflectivity edges: (almost) none with the rule, many without it.  The spinning32's ring
-    image uses a 3 x 5 window (+-1 ring; measured office seed 0: 0 with it, 17 without)."""
+    image uses a 3 x 5 window (+-1 ring; measured office seed 0: 0 with it, 17 without; 9 without
+    since the column creases and the dropped steep in-gap depth edges, which change the voxels of
+    the final thinning: before it the spurious points are the same)."""
     sim, cloud, div = _sim_static("office", lidar, sim_dir)
     truth = sim.truth
     first_echo = sim.recording.all_points.xyz[truth.lidar_first_echo_idx]
