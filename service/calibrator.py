@@ -780,9 +780,8 @@ def _check_recording(recording: Recording) -> None:
 def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
             progress: ProgressFn | None = None) -> Prepared:
     """Stages 1-2 (static stage, edges, map, contrast maximisation) for :func:`calibrate`'s ``prepared=``."""
-    from .edges import static_edges
     from .registration import RegistrationConfig, StaticMap, map_points, share_map
-    from .static_stage import find_static_interval
+    from .static_stage import find_static_interval, start_static_edges
 
     from . import parallel
 
@@ -799,30 +798,50 @@ def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
     job = start_motion_stage(recording, cfg, iv.t1_ns)
     t_job = time.perf_counter() - t
     try:
-        se = static_edges(recording, found=iv)
-        edges = se.result.edges
-        if cfg.min_edge_linearity > 0:
-            edges = edges[edges.linearity >= cfg.min_edge_linearity]
-        if len(edges) < 50:
-            raise CalibrationError(f"only {len(edges)} edge points in the static cloud; the scene has too few edges")
+        # the static cloud here; its edges in the helper after its share of contrast maximisation (this
+        # process has the more to do before the localisation: the interval, the plan, both maps)
+        ej = start_static_edges(recording, iv, cfg.workers)
+        for name in ("registration_refine", "registration_wide"):
+            if getattr(cfg, name) not in ("GICP", "VGICP"):
+                raise CalibrationError(f"{name} {getattr(cfg, name)!r} is not one of GICP, VGICP")
     except BaseException:
         job.cancel()
         raise
     timings["static_stage_s"] = time.perf_counter() - t - t_job
+    try:
+        smap = StaticMap(ej.cloud.xyz, RegistrationConfig(
+            refine_registration_type=cfg.registration_refine, scan_voxel_m=float(cfg.refine_scan_voxel_m),
+            wide_registration_type=cfg.registration_wide if cfg.joint else "GICP"))
+        share_map(smap, cfg.workers)  # the helper builds its copy after its contrast maximisation and the edges
+        occ = map_points(smap)  # z-buffer occluders: the voxel-downsampled static cloud
+    except BaseException:
+        job.cancel()
+        ej.cancel()
+        raise
+    prog(0.15, f"static stage: {len(ej.cloud)} points")
+    t = time.perf_counter()
+    motion_error = None
+    try:
+        plan, motions, track, R_abs, mi = finish_motion_stage(job, prog)
+    except CalibrationError as exc:  # raised after the static stage's own error, as when that ran first
+        motion_error = exc
+    except BaseException:
+        ej.cancel()
+        raise
+    timings["motion_stage_s"] = time.perf_counter() - t + t_job
+    t = time.perf_counter()
+    se = ej.result()
+    timings["static_stage_s"] += time.perf_counter() - t  # waiting for the helper's edges
+    edges = se.result.edges
+    if cfg.min_edge_linearity > 0:
+        edges = edges[edges.linearity >= cfg.min_edge_linearity]
+    if len(edges) < 50:
+        raise CalibrationError(f"only {len(edges)} edge points in the static cloud; the scene has too few edges")
+    if motion_error is not None:
+        raise motion_error
     diag["static_stage"] = se.summary()
     diag["static_stage"].pop("params", None)
-    for name in ("registration_refine", "registration_wide"):
-        if getattr(cfg, name) not in ("GICP", "VGICP"):
-            raise CalibrationError(f"{name} {getattr(cfg, name)!r} is not one of GICP, VGICP")
-    smap = StaticMap(se.cloud.xyz, RegistrationConfig(
-        refine_registration_type=cfg.registration_refine, scan_voxel_m=float(cfg.refine_scan_voxel_m),
-        wide_registration_type=cfg.registration_wide if cfg.joint else "GICP"))
-    share_map(smap, cfg.workers)  # the helper builds its copy after its contrast maximisation
-    occ = map_points(smap)  # z-buffer occluders: the voxel-downsampled static cloud
-    prog(0.15, f"static stage: {len(se.cloud)} points, {len(edges)} edge points")
-    t = time.perf_counter()
-    plan, motions, track, R_abs, mi = finish_motion_stage(job, prog)
-    timings["motion_stage_s"] = time.perf_counter() - t + t_job
+    prog(0.5, f"static stage: {len(se.cloud)} points, {len(edges)} edge points")
     diag["motion_stage"] = {"plan": plan.to_dict(), "windows_converged": len(motions),
                             "windows_planned": len(plan.windows)}
     key = {k: getattr(cfg, k) for k in _PREPARED_KEYS}

@@ -44,6 +44,8 @@ __all__ = [
     "find_static_interval",
     "accumulate_static_cloud",
     "scan_disagreement",
+    "start_static_edges",
+    "EdgesJob",
 ]
 
 
@@ -443,3 +445,60 @@ def accumulate_static_cloud(rec: Recording, interval: StaticInterval | tuple[int
     refl_out = refl[:n] if n > 0.9 * cap else refl[:n].copy()
     return StaticCloud(xyz=xyz_out, reflectivity=refl_out, interval=interval, lidar=rec.lidar,
                        n_scans=int(rows.size), n_dropped=int(max(dropped, 0)))
+
+
+# ---------------------------------------------------------------- edges, in the helper ----
+
+class EdgesJob:
+    """The static stage's edges under way (:func:`start_static_edges`): ``interval``, the static
+    cloud ``cloud`` (here already) and the edge extraction (in the helper process, or here)."""
+
+    def __init__(self, interval: StaticInterval, cloud: StaticCloud, ex=None, fut=None):
+        self.interval, self.cloud, self._ex, self._fut = interval, cloud, ex, fut
+
+    def result(self):
+        """The :class:`~evlcal.service.edges.StaticEdges` (what ``edges.static_edges(rec, found=interval)``
+        gives); extracted here when there is no helper or it was lost.  Errors of the extraction itself
+        (``EdgeError``) are raised here."""
+        from . import parallel
+        from .edges import StaticEdges, extract_edges
+
+        res = None
+        if self._fut is not None:
+            try:
+                res = parallel.result(self._ex, self._fut)
+            except parallel.HelperLost:
+                res = None
+            self._fut = None
+        if res is None:
+            c = self.cloud
+            res = extract_edges(c.xyz, c.reflectivity, c.lidar)
+        return StaticEdges(self.interval, self.cloud, res)
+
+    def cancel(self) -> None:
+        """Drop the helper's extraction when it has not started."""
+        if self._fut is not None:
+            self._fut.cancel()
+
+
+def start_static_edges(rec: Recording, interval: StaticInterval, workers: int = 1, *,
+                       max_points: int = 10_000_000) -> EdgesJob:
+    """Accumulate the static cloud P_s of ``interval`` here and send the edge extraction
+    (:func:`evlcal.service.edges.extract_edges`, default parameters) to the helper process when
+    ``workers`` > 1 (:mod:`.parallel`): it runs there after the work sent before (the motion
+    stage's contrast maximisation), while this process solves its own share.  The result is that
+    of :func:`evlcal.service.edges.static_edges` with ``found=interval`` (the same function on the
+    same points, wherever it runs).
+
+    Office 3 s + 4 s (696 k static points): the extraction took 0.34-0.41 s CPU of this process,
+    which has more to do before the localisation than the helper (the static interval, the windows'
+    plan, both maps); sending the points costs ~4 ms (10 MB), the result ~3 MB."""
+    from . import parallel
+    from .edges import extract_edges
+
+    cloud = accumulate_static_cloud(rec, interval, max_points=max_points)
+    exs = parallel.helpers(1) if int(workers) > 1 else []
+    if not exs:
+        return EdgesJob(interval, cloud)
+    fut = parallel.submit(exs[0], extract_edges, cloud.xyz, cloud.reflectivity, cloud.lidar)
+    return EdgesJob(interval, cloud, exs[0] if fut is not None else None, fut)

@@ -225,3 +225,26 @@ def test_simulator_static_interval_is_found(sim_office):
     iv = find_static_interval(sim.recording)
     _assert_inside_truth(iv, sim.truth.static_interval_ns, 0.75)
     assert iv.moving_event_rate_hz > 10 * iv.event_rate_hz
+
+
+@pytest.mark.e2e
+def test_edges_extracted_in_the_helper_are_the_static_stage_edges(sim_office):
+    """start_static_edges: the static cloud here, its edges in the helper process (workers 2) or here
+    (workers 1); either way the edges of edges.static_edges on the found interval, and they lie on the
+    simulator's true edges (most edge points within 2 cm of a true edge segment)."""
+    from edge_scene import min_segment_distance
+
+    from evlcal.service.edges import static_edges
+    from evlcal.service.static_stage import start_static_edges
+
+    sim = sim_office
+    iv = find_static_interval(sim.recording)
+    ref = static_edges(sim.recording, found=iv)
+    for workers in (2, 1):
+        se = start_static_edges(sim.recording, iv, workers).result()
+        assert se.interval == iv and len(se.cloud) == len(ref.cloud)
+        np.testing.assert_array_equal(se.result.edges.positions, ref.result.edges.positions)
+    types = np.array(sim.truth.edge_types)
+    segs = np.asarray(sim.truth.edges)[np.isin(types, ["depth", "reflectivity"])]  # LiDAR frame, LiDAR-visible
+    d, _ = min_segment_distance(se.result.edges.positions, segs)
+    assert len(d) > 500 and np.mean(d < 0.02) > 0.8, (len(d), np.mean(d < 0.02))
