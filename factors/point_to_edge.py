@@ -88,26 +88,60 @@ def _check_inputs(points, centroids, normals):
     return P, C, Nm / norm[:, None]
 
 
+class _Columns:
+    """A factor's constant inputs as contiguous columns (and the normals scaled by fx, fy),
+    prepared once: the callback then runs on 1-D arrays (the same arithmetic, in the same
+    order, as on the (N,2) arrays: results identical to the last bit)."""
+
+    __slots__ = ("P", "c0", "c1", "n0", "n1", "n0fx", "n1fy", "n")
+
+    def __init__(self, P, C, Nm, K):
+        fx, fy = K[0], K[1]
+        self.P = np.ascontiguousarray(P, np.float64)
+        self.c0, self.c1 = np.ascontiguousarray(C[:, 0]), np.ascontiguousarray(C[:, 1])
+        self.n0, self.n1 = np.ascontiguousarray(Nm[:, 0]), np.ascontiguousarray(Nm[:, 1])
+        self.n0fx, self.n1fy = self.n0 * fx, self.n1 * fy
+        self.n = int(self.P.shape[0])
+
+
 def _rows(T: np.ndarray, P, C, Nm, K, min_depth, with_jacobian: bool):
     """Residuals (N,), J wrt right perturbation of T (N,6) or None, valid mask (N,)."""
+    return _rows_cols(T, _Columns(P, C, Nm, K), K, min_depth, with_jacobian)
+
+
+def _rows_cols(T: np.ndarray, cols: _Columns, K, min_depth, with_jacobian: bool):
+    """:func:`_rows` on prepared columns (the factor's callback: ~2x fewer numpy calls)."""
     fx, fy, cx, cy = K
     R, t = T[:3, :3], T[:3, 3]
-    pc = (P - t) @ R
+    pc = (cols.P - t) @ R
     z = pc[:, 2]
     valid = z > min_depth
-    zs = np.where(valid, z, 1.0)
-    xn, yn = pc[:, 0] / zs, pc[:, 1] / zs
+    all_valid = bool(valid.all())
+    zs = z if all_valid else np.where(valid, z, 1.0)
+    p0, p1 = pc[:, 0], pc[:, 1]
+    xn, yn = p0 / zs, p1 / zs
     u = fx * xn + cx
     v = fy * yn + cy
-    d = Nm[:, 0] * (u - C[:, 0]) + Nm[:, 1] * (v - C[:, 1])
-    d = np.where(valid, d, 0.0)
+    d = cols.n0 * (u - cols.c0) + cols.n1 * (v - cols.c1)
+    if not all_valid:
+        d = np.where(valid, d, 0.0)
     if not with_jacobian:
         return d, None, valid
-    # g = n^T du/dp_c, du/dp_c = [[fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]]
-    a, b = Nm[:, 0] * fx / zs, Nm[:, 1] * fy / zs
-    g = np.stack([a, b, -(a * xn + b * yn)], axis=1)
-    J = np.concatenate([np.cross(g, pc), -g], axis=1)
-    J[~valid] = 0.0
+    # g = n^T du/dp_c, du/dp_c = [[fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]]; J = [g x p_c, -g]
+    a, b = cols.n0fx / zs, cols.n1fy / zs
+    g2 = -(a * xn + b * yn)
+    J = np.empty((cols.n, 6))
+    np.multiply(b, z, out=J[:, 0])  # the cross product as numpy.cross computes it
+    J[:, 0] -= g2 * p1
+    np.multiply(g2, p0, out=J[:, 1])
+    J[:, 1] -= a * z
+    np.multiply(a, p1, out=J[:, 2])
+    J[:, 2] -= b * p0
+    np.negative(a, out=J[:, 3])
+    np.negative(b, out=J[:, 4])
+    np.negative(g2, out=J[:, 5])
+    if not all_valid:
+        J[~valid] = 0.0
     return d, J, valid
 
 
@@ -178,6 +212,7 @@ class PointToEdgeFactor:
         else:
             self.lidar_pose = None
         self.n_rows = int(self.points.shape[0])
+        self._cols = _Columns(self.points, self.centroids, self.normals, self.intrinsics)
         self.noise = robust_noise(self.n_rows, sigma_px, loss, robust_k)
         self.behind_count = 0
         keys = [self.key_x] if self.key_l is None else [self.key_x, self.key_l]
@@ -194,16 +229,14 @@ class PointToEdgeFactor:
         L = self.lidar_pose if L is None else as_pose3("L", L)
         if L is None:
             raise FactorInputError("L: this factor has no constant lidar_pose; pass L")
-        d, _, valid = _rows(L.compose(X).matrix(), self.points, self.centroids, self.normals,
-                            self.intrinsics, self.min_depth_m, False)
+        d, _, valid = _rows_cols(L.compose(X).matrix(), self._cols, self.intrinsics, self.min_depth_m, False)
         return d, valid
 
     def _evaluate(self, this: gtsam.CustomFactor, values: gtsam.Values, H):
         X, L = self._poses(values)
         T = L.compose(X).matrix()
         want_h = H is not None
-        d, J, valid = _rows(T, self.points, self.centroids, self.normals, self.intrinsics,
-                            self.min_depth_m, want_h)
+        d, J, valid = _rows_cols(T, self._cols, self.intrinsics, self.min_depth_m, want_h)
         self.behind_count = int(self.n_rows - np.count_nonzero(valid))
         if want_h:
             H[0] = J

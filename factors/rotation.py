@@ -72,15 +72,31 @@ def rotation_between_factor(key_k: int, key_k1: int, measured, information) -> g
     return gtsam.BetweenFactorRot3(int(key_k), int(key_k1), as_rot3("measured", measured), noise)
 
 
+_I3 = np.eye(3)
+
+
+def _jr_inverse(e: np.ndarray) -> np.ndarray:
+    """:func:`right_jacobian_inverse` of one 3-vector, the same arithmetic without its
+    conversions (the hand-eye callback runs ~15 times per window per solve)."""
+    theta = float(np.sqrt(e @ e))
+    w = np.array([[0.0, -e[2], e[1]], [e[2], 0.0, -e[0]], [-e[1], e[0], 0.0]])
+    if theta < 1e-5:
+        coef = 1.0 / 12.0
+    else:
+        coef = 1.0 / theta**2 - (1.0 + np.cos(theta)) / (2.0 * theta * np.sin(theta))
+    return _I3 + 0.5 * w + coef * (w @ w)
+
+
 def _hand_eye(RX: np.ndarray, RL: np.ndarray, RC: np.ndarray, with_jacobian: bool):
     E = RL.T @ RX @ RC @ RX.T
     e = np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(E)), dtype=np.float64).reshape(3)
     if not with_jacobian:
         return e, None
-    Ji = right_jacobian_inverse(e)
-    z = np.zeros((3, 3))
-    HX = np.hstack([Ji @ RX @ (RC.T - np.eye(3)), z])
-    HL = np.hstack([-Ji @ E.T, z])
+    Ji = _jr_inverse(e)
+    HX = np.zeros((3, 6))
+    HX[:, :3] = Ji @ RX @ (RC.T - _I3)
+    HL = np.zeros((3, 6))
+    HL[:, :3] = -Ji @ E.T
     HR = Ji @ RX
     return e, (HX, HL, HR)
 

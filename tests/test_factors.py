@@ -146,6 +146,11 @@ def test_points_behind_camera_give_zero_rows_and_are_counted():
     assert A.shape == (30, 12)
     _, valid = point_to_edge_residuals(T, P2, c, n, INTR)
     assert np.array_equal(np.flatnonzero(~valid), behind)
+    # the rows in front keep their exact Jacobians when others are behind (the callback's masked branch)
+    hx_num = numericalDerivative21(lambda x, l: f.residuals(x, l)[0], X, L, 1e-6)
+    hl_num = numericalDerivative22(lambda x, l: f.residuals(x, l)[0], X, L, 1e-6)
+    assert _rel(H[0][front], hx_num[front]) < 1e-6
+    assert _rel(H[1][front], hl_num[front]) < 1e-6
 
 
 @pytest.mark.parametrize("loss,k", [("cauchy", 1.5), ("huber", 1.345)])
