@@ -141,6 +141,16 @@ class RegistrationConfig:
     omega_accel_sigma: float = 20.0  # rad/s^2, angular acceleration where the track extrapolates
     covariance_inflation: float = 1.1  # what the terms above leave (seeds 2-3 of the simulator)
     num_threads: int = 1
+    # the VGICP steps (registration._align_steps; GICP's stay plain): while a step moves the pose more than
+    # step_relax_above_m, for the first step_relax_steps steps, take step_relax x the Gauss-Newton step
+    # (its convergence is linear, ~0.55 x per step: the correspondences change as the pose moves);
+    # 1.0 = plain steps.  Office 3 s + 4 s, the calibrator's refine pass (60 windows from the graph's
+    # poses, X 2.5 deg / 6 cm from the rough pass's): 7.97 -> 6.12 steps a window, the poses within
+    # 0.06 mm (median; max 0.0049 deg / 0.47 mm) of the plain steps', 0.0274 deg / 1.88 mm off the
+    # truth (median) instead of 0.0269 / 1.93
+    step_relax: float = 1.5
+    step_relax_above_m: float = 5e-4
+    step_relax_steps: int = 4
 
 
 def so3_exp(w: np.ndarray) -> np.ndarray:
@@ -357,8 +367,68 @@ def deskew(points: LidarPoints, t_k: int, omega, T_lidar_camera: np.ndarray) -> 
     X = np.asarray(T_lidar_camera, np.float64)
     R_x, t_x = X[:3, :3], X[:3, 3]
     track = omega if isinstance(omega, RotationTrack) else RotationTrack.constant(t_k, omega)
+    if track.times_ns.size > 1 and len(points):
+        return _deskew_on_grid(track, int(t_k), points.t, points.xyz, R_x, t_x)
     q = (points.xyz.astype(np.float64) - t_x) @ R_x  # rows: R_X^T (p_j - t_X)
     return track.rotate_relative(int(t_k), points.t, q) @ R_x.T + t_x
+
+
+def _deskew_on_grid(track: RotationTrack, t_k: int, t: np.ndarray, xyz: np.ndarray, R_x: np.ndarray,
+                    t_x: np.ndarray) -> np.ndarray:
+    """:func:`deskew` along a track of >= 2 samples: ``R_X R_camk_camt R_X^T (p - t_X) + t_X``
+    (N,3) for the points ``xyz`` (N,3, ``lidar`` at their times ``t`` ns), the rotations of
+    :meth:`RotationTrack.rotate_relative` (the same grid, the same midpoint angular velocity
+    within a step) carried into the LiDAR frame once per grid step instead of per point:
+    ``R_X Exp(phi) R_X^T = Exp(R_X phi)``.  The step fraction ``Exp(phi) w`` is Rodrigues'
+    formula with its coefficients' series to ``|phi|^4`` (``|phi|`` = |omega| x at most one
+    1 ms step: 3e-3 rad at 3 rad/s, where the series' error is ~1e-14 relative), the closed
+    form above 0.02 rad.  Arrays of coordinates rather than of points (rows x, y, z), and the
+    per-step values spread by ``np.repeat`` when the times are sorted (a LiDAR window's are).
+    Agrees with ``rotate_relative`` to ~1e-14 m (office 3 s + 4 s, 60 windows of 24 k points)
+    at ~2.3 instead of ~4.9 ms a window."""
+    n = t.size
+    track._ensure_grid(int(min(t_k, t.min())), int(max(t_k, t.max())))
+    Rk = track.absolute(np.array([t_k]))[0]
+    st = track.step_ns
+    i = np.clip((t - track._grid_t0) // st, 0, track._grid_R.shape[0] - 2)
+    i0, i1 = int(i.min()), int(i.max())
+    j = i - i0
+    d = (t - (track._grid_t0 + i * st)).astype(np.float64) * 1e-9  # s into the step
+    ends = track.omega_at(track._grid_t0 + st * np.arange(i0, i1 + 2, dtype=np.int64))
+    slope = np.diff(ends, axis=0) * (0.5 / (st * 1e-9))  # as rotate_relative: omega at the middle of [t_i, t]
+    A = R_x[None] @ (Rk.T[None] @ track._grid_R[i0:i1 + 1]) @ R_x.T[None]  # LiDAR rotation per grid step
+    # per grid step (columns): the angular velocity at its start and its slope, in the LiDAR frame, and A
+    G = np.concatenate([R_x @ ends[:-1].T, R_x @ slope.T, A.reshape(-1, 9).T], axis=0)
+    if n > 1 and np.all(j[1:] >= j[:-1]):
+        P = np.repeat(G, np.bincount(j, minlength=G.shape[1]), axis=1)
+    else:
+        P = np.take(G, j, axis=1)
+    w = xyz.T.astype(np.float64)
+    w -= np.asarray(t_x, np.float64)[:, None]
+    phi = P[3:6] * d
+    phi += P[0:3]
+    phi *= d
+    px, py, pz = phi
+    wx, wy, wz = w
+    th2 = px * px + py * py + pz * pz
+    if float(th2.max()) < 4e-4:
+        a = 1.0 - th2 * (1.0 / 6.0 - th2 / 120.0)
+        b = 0.5 - th2 * (1.0 / 24.0 - th2 / 720.0)
+    else:
+        small = th2 < 1e-12
+        th = np.sqrt(np.where(small, 1.0, th2))
+        a = np.where(small, 1.0, np.sin(th) / th)
+        b = np.where(small, 0.5, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
+    cx = py * wz - pz * wy  # phi x w
+    cy = pz * wx - px * wz
+    cz = px * wy - py * wx
+    vx = wx + a * cx + b * (py * cz - pz * cy)  # + b phi x (phi x w)
+    vy = wy + a * cy + b * (pz * cx - px * cz)
+    vz = wz + a * cz + b * (px * cy - py * cx)
+    out = np.empty((n, 3))
+    for r in range(3):
+        out[:, r] = P[6 + 3 * r] * vx + P[7 + 3 * r] * vy + P[8 + 3 * r] * vz + t_x[r]
+    return out
 
 
 def window_points(recording: Recording, t_k: int, half_window_ns: int, config: RegistrationConfig
@@ -368,7 +438,9 @@ def window_points(recording: Recording, t_k: int, half_window_ns: int, config: R
     h = int(max(1, half_window_ns))
     while True:
         pts = recording.points(t_k - h, t_k + h)
-        pts = pts[pts.finite()]
+        fin = pts.finite()
+        if not fin.all():  # a copy only when some point is not finite
+            pts = pts[fin]
         if len(pts) >= config.min_points or h >= config.max_half_window_ns:
             return pts, h
         h = min(2 * h, int(config.max_half_window_ns))
@@ -500,7 +572,7 @@ def _plane_terms(src_xyz: np.ndarray, T: np.ndarray, map_xyz: np.ndarray, map_no
     r = np.einsum("ij,ij->i", n, src_xyz @ R.T + t - q)
     # T Exp([w, v]) p = R (p + w x p + v) + t  ->  dr/dw = (R^T n) x p ... = -(n^T R [p]x), dr/dv = n^T R
     nr = n @ R  # rows: (R^T n_i)^T
-    return r, np.concatenate([np.cross(src_xyz, nr), nr], axis=1), q
+    return r, np.concatenate([_cross_rows(src_xyz, nr), nr], axis=1), q
 
 
 def point_to_plane_information(src_xyz: np.ndarray, T: np.ndarray, map_xyz: np.ndarray, map_normals: np.ndarray,
@@ -532,6 +604,36 @@ def cov_max(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return _sym(S @ (U * np.maximum(lam, 1.0)) @ U.T @ S.T)
 
 
+def _cell_labels(q: np.ndarray, cell_m: float) -> tuple[np.ndarray, int]:
+    """Cluster label (N,) of each point ``q`` (N,3, metres) by cubic cell of ``cell_m``, labels
+    0..G-1 in the order of the cells' linear index; returns (labels, G).  A dense count over the
+    cells' bounding box (no sort) when it is small, else ``np.unique``: the same partition."""
+    if q.shape[0] == 0:
+        return np.zeros(0, np.int64), 0
+    c = np.clip(np.floor(q / cell_m).astype(np.int64) + (1 << 20), 0, (1 << 21) - 1)  # +-2^20 cells per axis
+    lo = c.min(axis=0)
+    c -= lo
+    ext = c.max(axis=0) + 1
+    cells = int(ext[0]) * int(ext[1]) * int(ext[2])
+    if cells <= 4 * q.shape[0] + 100_000:
+        lin = (c[:, 2] * ext[1] + c[:, 1]) * ext[0] + c[:, 0]
+        used = np.bincount(lin, minlength=cells) > 0
+        remap = np.cumsum(used) - 1
+        return remap[lin], int(remap[-1]) + 1
+    _, g = np.unique((c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2], return_inverse=True)
+    g = g.reshape(-1)
+    return g, int(g.max()) + 1
+
+
+def _label_sums(g: np.ndarray, G: int, V: np.ndarray) -> np.ndarray:
+    """Row sums of ``V`` (N,k) per label ``g`` (N,) in 0..G-1: (max(G,1), k), each sum in the
+    rows' order (as ``np.add.at``), by one ``np.bincount`` per column."""
+    out = np.zeros((max(G, 1), V.shape[1]))
+    for k in range(V.shape[1]):
+        out[:G, k] = np.bincount(g, weights=V[:, k], minlength=G)
+    return out
+
+
 def scan_covariance(src_xyz: np.ndarray, T: np.ndarray, map_xyz: np.ndarray, map_normals: np.ndarray,
                     idx: np.ndarray, cell_m: float, map_sigma_m: float = 0.0) -> tuple[np.ndarray, dict]:
     """Covariance (6x6, [rot, trans], right perturbation) of the pose from the point-to-plane
@@ -556,20 +658,15 @@ def scan_covariance(src_xyz: np.ndarray, T: np.ndarray, map_xyz: np.ndarray, map
     Bi = np.linalg.inv(_sym(B) + 1e-12 * np.trace(B) * np.eye(6))
     sigma2 = float(np.sum(r * r) / max(1, m - 6))
     cov_iid = sigma2 * Bi
-    c = np.clip(np.floor(q / cell_m).astype(np.int64) + (1 << 20), 0, (1 << 21) - 1)  # +-2^20 cells per axis
-    _, g = np.unique((c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2], return_inverse=True)
-    g = g.reshape(-1)
-    G = int(g.max()) + 1 if g.size else 0
-    S = np.zeros((max(G, 1), 6))
-    np.add.at(S, g, J * r[:, None])
+    g, G = _cell_labels(q, cell_m)
+    S = _label_sums(g, G, J * r[:, None])
     if G > 6:
         cov_cl = Bi @ (S.T @ S) @ Bi * (G / (G - 1.0)) * ((m - 1.0) / max(1.0, m - 6.0))
         cov = cov_max(cov_iid, _sym(cov_cl))
     else:
         cov = cov_iid
     if map_sigma_m > 0:
-        Gs = np.zeros((max(G, 1), 6))
-        np.add.at(Gs, g, J)
+        Gs = _label_sums(g, G, J)
         cov = cov + map_sigma_m ** 2 * (Bi @ (Gs.T @ Gs) @ Bi)
     return _sym(cov), {"plane_sigma_m": float(np.sqrt(sigma2)), "clusters": G, "residuals": int(m),
                        "cluster_over_iid": float(np.trace(np.linalg.solve(cov_iid, cov)) / 6.0)}
@@ -615,7 +712,7 @@ def deskew_covariance(map_: StaticMap, xyz_k: np.ndarray, dt_s: np.ndarray, T: n
     nr = J[:, 3:]  # n^T R
     R_x, t_x = T_lidar_camera[:3, :3], T_lidar_camera[:3, 3]
     # n^T R (a x lever) = a . (lever x R^T n) with a = dt R_X d_omega: row dt (lever x nr) R_X
-    rot_rows = np.cross(p - t_x, nr) @ R_x
+    rot_rows = _cross_rows(p - t_x, nr) @ R_x
     A = np.concatenate([tau[:, None] * rot_rows, tau[:, None] * nr, (0.5 * out * out)[:, None] * rot_rows], axis=1)
     B = J.T @ J
     Gm = np.linalg.solve(_sym(B) + 1e-12 * np.trace(B) * np.eye(6), J.T @ A)
@@ -634,6 +731,48 @@ def _information(cov: np.ndarray) -> np.ndarray:
         return np.zeros((6, 6))
     w = np.maximum(w, 1e-12 * w[-1])
     return _sym((V / w) @ V.T)
+
+
+def _align_steps(map_: StaticMap, voxels, src, T: np.ndarray, gate: float) -> tuple[np.ndarray, bool, int]:
+    """small_gicp registration of the preprocessed scan ``src`` against the map (``voxels``: its
+    Gaussian voxel map, VGICP; None: its points and kd-tree with ``cfg.registration_type``) from
+    ``T`` (4x4 ``T_lidar0_lidark``) with the correspondence gate ``gate`` (m), one Gauss-Newton
+    step per ``small_gicp.align`` call (``max_iterations=1``) until a step is within the config's
+    rotation / translation epsilons or ``max_iterations`` steps were taken.
+
+    The same steps as one ``align`` call with ``max_iterations`` (its Levenberg-Marquardt
+    damping starts at 1e-3 against a Hessian of ~1e6-1e7, so each accepted step is the
+    Gauss-Newton step of the current correspondences), but cheaper: near the optimum the
+    correspondences flip at the 0.1 mm level, a step then raises the error, and the one-call
+    optimiser's damping escalates through up to 10 more error evaluations per iteration
+    before it stops.  Office 3 s + 4 s, 60 windows refined (VGICP, 7 cm scans) from the rough
+    poses at the true extrinsic: the poses the same to 1e-4 mm, 21 instead of 27 ms CPU per
+    window (load ~2).  A step that all of LM's damping trials reject ends the loop, not
+    converged, as the one call would.  Returns (T, converged, steps)."""
+    import gtsam
+    import small_gicp
+
+    cfg = map_.config
+    kw = dict(max_correspondence_distance=gate, num_threads=cfg.num_threads, max_iterations=1,
+              rotation_epsilon=cfg.rotation_epsilon_rad, translation_epsilon=cfg.translation_epsilon_m)
+    relax = float(cfg.step_relax) if voxels is not None else 1.0  # VGICP only: GICP's steps stay plain
+    for n in range(1, max(1, int(cfg.max_iterations)) + 1):
+        if voxels is not None:
+            res = small_gicp.align(voxels, src, init_T_target_source=T, **kw)
+        else:
+            res = small_gicp.align(map_._cloud, src, map_._tree, init_T_target_source=T,
+                                   registration_type=cfg.registration_type, **kw)
+        T_new = np.asarray(res.T_target_source, np.float64)
+        if bool(res.converged):
+            return T_new, True, n
+        if np.array_equal(T_new, T):  # every damping trial raised the error
+            return T, False, n
+        if relax != 1.0 and n <= cfg.step_relax_steps:
+            D = np.linalg.inv(T) @ T_new  # the step, right perturbation
+            if np.linalg.norm(D[:3, 3]) > cfg.step_relax_above_m:
+                T_new = T @ gtsam.Pose3.Expmap(relax * gtsam.Pose3.Logmap(gtsam.Pose3(D))).matrix()
+        T = T_new
+    return T, False, n
 
 
 def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: np.ndarray, t_k: int = 0,
@@ -679,21 +818,12 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
                                               num_neighbors=cfg.num_neighbors, num_threads=cfg.num_threads)
         T = init
         converged = True
+        n_steps = 0
         for i_gate, gate in enumerate(gates):
             voxels = getattr(map_, "_voxels" if i_gate >= n_wide else "_wide_voxels", None)
-            if voxels is not None:  # VGICP (cfg.refine_registration_type / wide_registration_type)
-                res = small_gicp.align(voxels, src, init_T_target_source=T, max_correspondence_distance=gate,
-                                       num_threads=cfg.num_threads, max_iterations=cfg.max_iterations,
-                                       rotation_epsilon=cfg.rotation_epsilon_rad,
-                                       translation_epsilon=cfg.translation_epsilon_m)
-            else:
-                res = small_gicp.align(map_._cloud, src, map_._tree, init_T_target_source=T,
-                                       registration_type=cfg.registration_type, max_correspondence_distance=gate,
-                                       num_threads=cfg.num_threads, max_iterations=cfg.max_iterations,
-                                       rotation_epsilon=cfg.rotation_epsilon_rad,
-                                       translation_epsilon=cfg.translation_epsilon_m)
-            T = np.asarray(res.T_target_source, np.float64)
-            converged = converged and bool(res.converged)
+            T, ok_, n_ = _align_steps(map_, voxels, src, T, gate)
+            converged = converged and ok_
+            n_steps += n_
         src_pts = np.asarray(src.points())[:, :3]
     else:
         import open3d as o3d
@@ -745,6 +875,8 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
         reasons.append(f"degenerate geometry (information eigenvalue ratio {ratio:.1e})")
     if jump_deg > cfg.max_jump_deg or jump_m > cfg.max_jump_m:
         reasons.append(f"moved {jump_deg:.1f} deg / {jump_m:.2f} m from the initial guess")
+    if map_.backend == "small_gicp":
+        diag["gicp_steps"] = n_steps
     diag.update({"inliers": int(inl.sum()), "inliers_final_gate": int(fin.sum()), "jump_deg": jump_deg,
                  "jump_m": jump_m, "information_ratio": ratio, "backend": map_.backend})
     return LidarPose(t_k, T, info, not reasons, "; ".join(reasons), fitness, rmse, int(scan_xyz.shape[0]),

@@ -358,3 +358,101 @@ def test_first_order_redeskew_shared_with_the_helper_gives_the_same_poses(office
         np.testing.assert_array_equal(a.information, b.information)
         if r.ok:
             assert _error(a.T_lidar0_lidark, r.T_lidar0_lidark)[1] > 1e-6
+
+
+# ----------------------------------------------------------------------------- the cheaper localisation (issue 7)
+
+@pytest.mark.parametrize("rate", [2.5, 40.0])  # rad/s: 2.5 mrad per 1 ms grid step (series), 40 mrad (closed form)
+def test_deskew_along_a_track_undoes_the_rotation_independently_computed(rate):
+    """deskew along a RotationTrack of several samples (the per-grid-step path) against GTSAM's own
+    rotation for a constant angular velocity (every sample the same omega, so the rotation from
+    t_j to t_k is exactly Exp(omega (t_k - t_j)) about the camera centre), points in time order
+    and shuffled; and the same as the track's rotate_relative applied per point."""
+    from evlcal.service.registration import RotationTrack
+
+    rng = np.random.default_rng(5)
+    X = _pose(rng, 0.5, 0.2)
+    omega = rate * np.array([0.48, -0.6, 0.64])
+    t_k = 1_700_000_000_000_000_000
+    track = RotationTrack(t_k + np.arange(-200, 201, 50, dtype=np.int64) * 1_000_000, np.tile(omega, (9, 1)))
+    n = 3000
+    P_k = rng.uniform(-8, 8, (n, 3))
+    dt_ns = np.sort(rng.integers(-50_000_000, 50_000_000, n))
+    meas = np.empty_like(P_k)
+    for i in range(n):
+        T_ck_cj = gtsam.Pose3(gtsam.Rot3.Expmap(omega * dt_ns[i] * 1e-9), np.zeros(3))
+        meas[i] = (gtsam.Pose3(X) * T_ck_cj * gtsam.Pose3(X).inverse()).inverse().transformFrom(P_k[i])
+    pts = LidarPoints(meas.astype(np.float32), np.zeros(n), t_k + dt_ns, 0)
+    out = deskew(pts, t_k, track, X)
+    P32 = pts.xyz.astype(np.float64)  # what the deskew sees (float32 storage)
+    exact = np.array([(gtsam.Pose3(X) * gtsam.Pose3(gtsam.Rot3.Expmap(omega * d * 1e-9), np.zeros(3))
+                       * gtsam.Pose3(X).inverse()).transformFrom(p) for p, d in zip(P32, dt_ns)])
+    np.testing.assert_allclose(out, exact, atol=1e-9)
+    assert np.max(np.linalg.norm(P32 - exact, axis=1)) > 0.05  # the rotation is not negligible
+    perm = rng.permutation(n)
+    np.testing.assert_allclose(deskew(pts[perm], t_k, track, X), exact[perm], atol=1e-9)
+    R_x, t_x = X[:3, :3], X[:3, 3]
+    ref = track.rotate_relative(t_k, pts.t, (P32 - t_x) @ R_x) @ R_x.T + t_x
+    np.testing.assert_allclose(out, ref, atol=1e-12)
+
+
+def test_cluster_labels_partition_the_points_by_cell():
+    """The covariance's cell clusters: the same partition as np.unique of the cell keys, for a
+    compact cloud (dense count) and a sparse one spanning kilometres (the np.unique branch)."""
+    from evlcal.service.registration import _cell_labels, _label_sums
+
+    rng = np.random.default_rng(3)
+    for q in (rng.uniform(-6, 6, (5000, 3)), np.concatenate([rng.uniform(-6, 6, (500, 3)),
+                                                          rng.uniform(-3000, 3000, (500, 3))])):
+        g, G = _cell_labels(q, 0.5)
+        _, ref = np.unique(np.floor(q / 0.5).astype(np.int64), axis=0, return_inverse=True)
+        ref = ref.reshape(-1)
+        assert G == ref.max() + 1 and g.min() == 0 and g.max() == G - 1
+        # one-to-one between the labellings
+        pairs = np.unique(np.stack([g, ref], axis=1), axis=0)
+        assert pairs.shape[0] == G
+        V = rng.normal(size=(q.shape[0], 6))
+        S = _label_sums(g, G, V)
+        S_ref = np.zeros((G, 6))
+        np.add.at(S_ref, ref, V)
+        np.testing.assert_allclose(S[pairs[:, 0]], S_ref[pairs[:, 1]], atol=1e-12)
+
+
+def test_gauss_newton_steps_match_one_align_call_and_relaxed_steps_are_as_near_the_truth(office_windows):
+    """registration._align_steps (one small_gicp step per call): with plain steps the pose one
+    small_gicp.align call reaches (VGICP, 7 cm scans, the narrow gate, from 4-8 mm off); with the
+    default relaxed steps fewer steps and the poses as near the simulator's LiDAR poses."""
+    import small_gicp
+
+    from evlcal.service.registration import _align_steps, window_points
+
+    rec, smap, track, times, t_static_end, truth = office_windows
+    X = truth.T_lidar_camera
+    vmap = StaticMap(smap._xyz, RegistrationConfig(refine_registration_type="VGICP", scan_voxel_m=0.07))
+    plain = StaticMap(smap._xyz, RegistrationConfig(refine_registration_type="VGICP", scan_voxel_m=0.07,
+                                                    step_relax=1.0))
+    cfg = vmap.config
+    rng = np.random.default_rng(11)
+    steps, err_plain, err_relax = [], [], []
+    for t_k in times:
+        pts, _ = window_points(rec, int(t_k), 50_000_000, cfg)
+        src, _ = small_gicp.preprocess_points(deskew(pts, int(t_k), track, X), downsampling_resolution=0.07,
+                                              num_neighbors=cfg.num_neighbors)
+        T_true = truth.T_world_lidar_at(int(t_k))
+        d = rng.normal(size=6)
+        T0 = T_true @ gtsam.Pose3.Expmap(np.concatenate([np.radians(0.05) * d[:3] / np.linalg.norm(d[:3]),
+                                                         0.006 * d[3:] / np.linalg.norm(d[3:])])).matrix()
+        one = small_gicp.align(vmap._voxels, src, init_T_target_source=T0, max_correspondence_distance=0.1,
+                               max_iterations=cfg.max_iterations, rotation_epsilon=cfg.rotation_epsilon_rad,
+                               translation_epsilon=cfg.translation_epsilon_m)
+        T_p, ok_p, n_p = _align_steps(plain, plain._voxels, src, T0, 0.1)
+        T_r, ok_r, n_r = _align_steps(vmap, vmap._voxels, src, T0, 0.1)
+        assert ok_p and ok_r and one.converged
+        assert _error(T_p, np.asarray(one.T_target_source))[1] < 1e-5  # measured ~1e-10 m
+        steps.append((n_p, n_r))
+        err_plain.append(_error(T_p, T_true))
+        err_relax.append(_error(T_r, T_true))
+    steps = np.array(steps)
+    assert steps[:, 1].mean() < steps[:, 0].mean() - 0.5, steps.mean(axis=0)
+    mp, mr = np.median(err_plain, axis=0), np.median(err_relax, axis=0)
+    assert mr[0] <= mp[0] + 0.003 and mr[1] <= mp[1] + 0.0003, (mr, mp)
