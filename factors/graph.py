@@ -570,8 +570,12 @@ class _WindowBuilder:
         edge = self.edge_factor(w) if len(w.points) else None
         factors = [] if edge is None else [edge.factor]
         init = {}
+        # the Window's arrays were validated (and the informations symmetrised) by Window itself: the
+        # factors are built from them directly (the same matrices; validating again cost ~0.1 s of the
+        # calibrator's ~9 outer rounds)
         if w.lidar_information is not None:
-            factors.append(pose_prior_factor(lidar_key(w.index), w.lidar_pose, w.lidar_information))
+            factors.append(gtsam.PriorFactorPose3(lidar_key(w.index), w.lidar_pose,
+                                                  gtsam.noiseModel.Gaussian.Information(w.lidar_information)))
             init[lidar_key(w.index)] = w.lidar_pose
         if w.omega is not None:
             if w.camera_rotation is not None:
@@ -589,11 +593,23 @@ class _WindowBuilder:
             if prev is not None and prev.omega is not None:
                 dt = (w.t_ns - prev.t_ns) * 1e-9
                 if 0 < dt <= o.max_between_dt_s:
-                    meas, info = omega_between_measurement(prev.omega, w.omega, dt,
-                                                           prev.omega_information, w.omega_information)
-                    factors.append(rotation_between_factor(rotation_key(prev.index), rotation_key(w.index),
-                                                           meas, info))
+                    # omega_between_measurement on the validated informations, their inverses kept per window
+                    cov = (_omega_covariance(prev) + _omega_covariance(w)) * (dt * dt / 4.0)
+                    info = np.linalg.inv(cov)
+                    meas = gtsam.Rot3.Expmap(0.5 * (prev.omega + w.omega) * dt)
+                    factors.append(gtsam.BetweenFactorRot3(
+                        rotation_key(prev.index), rotation_key(w.index), meas,
+                        gtsam.noiseModel.Gaussian.Information(0.5 * (info + info.T))))
         return factors, edge, init
+
+
+def _omega_covariance(w: Window) -> np.ndarray:
+    """``inv(w.omega_information)``, computed once per Window (each is the later and the earlier
+    window of a between factor)."""
+    cov = w.__dict__.get("_omega_cov")
+    if cov is None:
+        cov = w.__dict__["_omega_cov"] = np.linalg.inv(w.omega_information)
+    return cov
 
 
 def _values_from(init: dict) -> gtsam.Values:
@@ -663,15 +679,18 @@ class CalibrationGraph:
               ) -> GraphSolution:
         """Build and solve with Levenberg-Marquardt from ``initial_X`` (Pose3 or 4x4);
         ``relative_error_tol`` overrides ``options.relative_error_tol``."""
-        graph, values, edges, result, e0, iterations = self._optimize(initial_X, freeze, x_prior, relative_error_tol)
-        sol = _solution(graph, result, edges, self.windows, self.options, e0, iterations)
+        graph, values, edges, result, (e0, e1), iterations = self._optimize(initial_X, freeze, x_prior,
+                                                                             relative_error_tol)
+        sol = _solution(graph, result, edges, self.windows, self.options, e0, iterations, error_final=e1)
         sol.factor_windows = list(self.factor_windows)
         sol.freeze = freeze
         return sol
 
     def _optimize(self, initial_X, freeze, x_prior, relative_error_tol):
-        """Build and run Levenberg-Marquardt: (graph, initial values, edge factors, result, initial error,
-        iterations)."""
+        """Build and run Levenberg-Marquardt: (graph, initial values, edge factors, result, (initial error,
+        final error), iterations).  Both errors are the optimizer's own (``graph.error`` of its start and
+        of its result, computed once by LM): each further ``graph.error`` would run every Python factor
+        callback again (~5 ms for 48 windows)."""
         graph, values, edges = self.build(initial_X, freeze, x_prior)
         o = self.options
         params = gtsam.LevenbergMarquardtParams()
@@ -679,9 +698,9 @@ class CalibrationGraph:
         params.setRelativeErrorTol(float(o.relative_error_tol if relative_error_tol is None else relative_error_tol))
         params.setAbsoluteErrorTol(float(o.absolute_error_tol))
         opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-        e0 = float(graph.error(values))
+        e0 = float(opt.error())
         result = opt.optimize()
-        return graph, values, edges, result, e0, int(opt.iterations())
+        return graph, values, edges, result, (e0, float(opt.error())), int(opt.iterations())
 
     def solve_staged(self, initial_X, stages=("rotation", "translation", "all"), x_prior=None) -> GraphSolution:
         """Solve in stages: "rotation" (translation frozen), "translation" (rotation frozen),
@@ -697,9 +716,9 @@ class CalibrationGraph:
                 raise FactorInputError(f"stages: expected 'rotation', 'translation' or 'all', got {s!r}")
             tol = self.options.stage_relative_error_tol if freeze_of[s] is not None else None
             if i < len(stages) - 1:  # only its X goes on: no residuals, marginals, observability
-                graph, _v, _e, result, _e0, _it = self._optimize(X, freeze_of[s], x_prior, tol)
+                graph, _v, _e, result, (_e0, e1), _it = self._optimize(X, freeze_of[s], x_prior, tol)
                 X = result.atPose3(X_KEY)
-                history.append((s, X.matrix().copy(), float(graph.error(result))))
+                history.append((s, X.matrix().copy(), e1))
                 continue
             sol = self.solve(X, freeze=freeze_of[s], x_prior=x_prior, relative_error_tol=tol)
             X = sol.X
@@ -723,7 +742,7 @@ def _x_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values):
         return _floored_inverse(info), info, False
 
 
-def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations) -> GraphSolution:
+def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations, error_final=None) -> GraphSolution:
     X = result.atPose3(X_KEY)
     residuals, behind, depths = {}, {}, []
     for k, edge in edges.items():
@@ -746,7 +765,8 @@ def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations) ->
         X=X, T_lidar_camera=X.matrix(), covariance=cov, covariance_from_marginals=from_marg, observability=obs,
         lidar_poses=lidar_poses, camera_rotations=cam, residuals=residuals, behind_camera=behind,
         reprojection=reprojection_stats(residuals.values()), error_initial=e0,
-        error_final=float(graph.error(result)), iterations=iterations, values=result, graph=graph)
+        error_final=float(graph.error(result)) if error_final is None else float(error_final), iterations=iterations,
+        values=result, graph=graph)
 
 
 class IncrementalCalibrationGraph:
