@@ -102,7 +102,11 @@ Pipeline of :func:`extract_edges`:
    point of the next row that continues its edge line (within ``bridge_max_gaps`` ring
    gaps, both directions agreeing to 25 deg; two ring crossings within ``bridge_cross_gaps``
    ring gaps, agreeing to acos ``bridge_cross_cos``: a slanted edge) and the segment between
-   them is filled at the thinning spacing.  (Simulator, spinning32 1 s, seed 0, precision /
+   them is filled at the thinning spacing; two crossings of consecutive rings whose steps lie on
+   the same side (and, for reflectivity, have the same sign) are linked within
+   ``bridge_pair_gaps`` ring gaps when the directions agree to acos ``bridge_pair_cos`` (the PCA
+   directions of crossings are tilted by the edge's in-gap pixels; spinning32 1 s, sampling
+   rule, coverage +0.009-0.010, precision -0.004-0.005).  (Simulator, spinning32 1 s, seed 0, precision /
    coverage under the issue's tolerance: office 0.649 / 0.315 -> 0.724 / 0.390, lab 0.594 /
    0.269 -> 0.678 / 0.343 with ring crossings.)  The cloud is thinned on a voxel grid of
    ``spacing_m`` (one kept point per voxel, the one nearest the voxel's centroid) to an
@@ -816,7 +820,9 @@ def _edge_directions(uv: np.ndarray, pos: np.ndarray, etype: np.ndarray, shape: 
 def _bridge_rows(uv: np.ndarray, pos: np.ndarray, etype: np.ndarray, direction: np.ndarray, shape: tuple[int, int],
                  max_len: np.ndarray, spacing: float, half_cols: int, min_cos: float = 0.9,
                  long_ok: np.ndarray | None = None, long_len: np.ndarray | None = None,
-                 long_min_cos: float = 0.97) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                 long_min_cos: float = 0.97, pair_side: np.ndarray | None = None,
+                 pair_len: np.ndarray | None = None, pair_min_cos: float = 0.7
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Links between edge points of consecutive image rows that lie on one 3D edge line.
 
     For a LiDAR whose rows are its rings, an edge that crosses the rings is sampled once
@@ -825,7 +831,10 @@ def _bridge_rows(uv: np.ndarray, pos: np.ndarray, etype: np.ndarray, direction: 
     same-type point in row v + 1 (within ``half_cols`` columns) nearest to it in 3D,
     provided the segment is shorter than ``max_len`` (per point, m) - or, when both points
     are marked in ``long_ok``, than ``long_len`` - and agrees with both points' edge
-    directions (``|cos| >= min_cos``).  Returns ``(i, j, fraction,
+    directions (``|cos| >= min_cos``).  With ``pair_side`` two ``long_ok`` points whose codes
+    are equal and non-zero (two ring crossings of one edge: the step on the same side, of the
+    same sign) are also linked within ``pair_len`` when the directions agree to ``pair_min_cos``
+    (their directions come from neighbours that include the edge's in-gap pixels).  Returns ``(i, j, fraction,
     positions)`` of the inserted points: every ``spacing`` m strictly between ``pos[i]``
     and ``pos[j]``.
     """
@@ -850,6 +859,11 @@ def _bridge_rows(uv: np.ndarray, pos: np.ndarray, etype: np.ndarray, direction: 
             far = ~short & long_ok & long_ok[jj] & (d <= long_len)
             agree &= short | ((c1 >= long_min_cos) & (c2 >= long_min_cos))
             short |= far
+        if pair_side is not None:
+            pair = long_ok & long_ok[jj] & (pair_side != 0) & (pair_side[jj] == pair_side) & (d <= pair_len) & \
+                (c1 >= pair_min_cos) & (c2 >= pair_min_cos)
+            agree = (agree & short) | pair
+            short = short | pair
         ok &= (etype[jj] == etype) & short & (d < best_d) & agree
         best = np.where(ok, jj, best)
         best_d = np.where(ok, d, best_d)
@@ -963,7 +977,8 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   ring_window_aspect: float = 0.4, ring_line_cols: int | None = 0,
                   ring_priority_rows: int | None = 1, ring_column_creases: bool = True,
                   ring_crease_deg: float = 30.0, ring_crease_sigmas: float = 3.0,
-                  ring_gap_depth_max_step: float | None = 0.05,
+                  ring_gap_depth_max_step: float | None = 0.05, bridge_pair_gaps: float | None = 2.0,
+                  bridge_pair_cos: float = 0.7,
                   bridge_cross_gaps: float = 5.0, bridge_cross_cos: float = 0.97,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
@@ -1282,6 +1297,13 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     if ring_img and ring_crossings:
         # a ring crossing: the edge lies between the two columns - half a column towards the partner
         cross = p_ok & (py == ys_e) & (px != xs_e)
+        # which side the step is on (depth: towards the far side; reflectivity: x2, and which side is brighter)
+        side_code = np.sign(px - xs_e).astype(np.int8)
+        nr0 = ys_r.size
+        if nr0:
+            r_par = r8[np.clip(py[-nr0:], 0, H - 1), np.clip(px[-nr0:], 0, W - 1)].astype(np.int32)
+            side_code[-nr0:] *= (2 * np.sign(r_par - r8[ys_r, xs_r].astype(np.int32))).astype(np.int8)
+        side_code = np.where(cross, side_code, 0).astype(np.int8)
         mid |= cross
         s_mid[ys_d.size + ys_c.size:][r_mixed] = 0.0
     on_crease = np.zeros(pos.shape[0], bool)
@@ -1345,6 +1367,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
             on_crease = np.concatenate([on_crease, np.ones(n_col_creases, bool)])
             if ring_crossings:
                 cross = np.concatenate([cross, np.zeros(n_col_creases, bool)])
+                side_code = np.concatenate([side_code, np.zeros(n_col_creases, np.int8)])
     pix_rad = float(max(model.resolution_rad))
     cross_k = None
     tm["lift"] = time.perf_counter() - t
@@ -1357,6 +1380,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         # rows are rings (~4 columns apart): a window ring_window_aspect of square in angle
         half_cols = int(np.ceil(half * ring_window_aspect * re / ra))
         cross_k = cross                # per point: a ring crossing?
+        side_k = side_code
     # same-surface neighbours: near in the image and within a range-relative radius (edges that
     # recede from the sensor have 3D neighbours much farther apart than one pixel footprint)
     radius = np.maximum((half + 0.5) * pix_rad * rng_e * 1.5, neighbour_rel * rng_e)
@@ -1385,6 +1409,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
             pos[keep], etype[keep], direction[keep], strength[keep], linearity[keep], rng_e[keep], localisation[keep])
         if cross_k is not None:
             cross_k = cross_k[keep]
+            side_k = side_k[keep]
     else:
         direction, linearity = np.empty((0, 3)), np.empty(0)
     if spacing_m is None:
@@ -1397,15 +1422,18 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         # rows are rings (a sampling gap apart): fill the edges that cross them
         uv_k = uv[keep]
         max_len = bridge_max_gaps * re * rng_e
-        long_ok = long_len = None
+        long_ok = long_len = side_arg = pair_len = None
         reach = bridge_max_gaps
         if ring_crossings and cross_k is not None:
             # two ring crossings (each placed to a column) may be linked farther: a slanted edge
             long_ok, long_len = cross_k, bridge_cross_gaps * re * rng_e
+            if bridge_pair_gaps is not None:
+                side_arg, pair_len = side_k, bridge_pair_gaps * re * rng_e
             reach = max(reach, bridge_cross_gaps)
         hc = int(np.ceil(reach * re / ra))
         ii, jj, frac, new = _bridge_rows(uv_k, pos, etype, direction, (H, W), max_len, spacing_m, hc,
-                                         long_ok=long_ok, long_len=long_len, long_min_cos=bridge_cross_cos)
+                                         long_ok=long_ok, long_len=long_len, long_min_cos=bridge_cross_cos,
+                                         pair_side=side_arg, pair_len=pair_len, pair_min_cos=bridge_pair_cos)
         if ii.size:
             seg = pos[jj] - pos[ii]
             dnew = seg / np.maximum(np.linalg.norm(seg, axis=1), 1e-12)[:, None]
@@ -1442,6 +1470,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
 
                   ring_column_creases=ring_column_creases, ring_crease_deg=ring_crease_deg,
                   ring_gap_depth_max_step=ring_gap_depth_max_step, gap_depth_dropped=int(drop_gap.sum()),
+                  bridge_pair_gaps=bridge_pair_gaps, bridge_pair_cos=bridge_pair_cos,
                   ring_crease_sigmas=ring_crease_sigmas,
                   column_crease_points=n_col_creases,
                   bridged_points=n_bridged, creases_placed=int(on_crease.sum()), n_points=int(xyz.shape[0]))
