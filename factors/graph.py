@@ -678,10 +678,13 @@ class CalibrationGraph:
     def solve(self, initial_X, freeze: str | None = None, x_prior=None, relative_error_tol: float | None = None
               ) -> GraphSolution:
         """Build and solve with Levenberg-Marquardt from ``initial_X`` (Pose3 or 4x4);
-        ``relative_error_tol`` overrides ``options.relative_error_tol``."""
+        ``relative_error_tol`` overrides ``options.relative_error_tol``.  The solution's
+        ``covariance``, ``covariance_from_marginals`` and ``observability`` are computed when first
+        read (GTSAM's Marginals at the solution, as before; a caller that never reads them skips it)."""
         graph, values, edges, result, (e0, e1), iterations = self._optimize(initial_X, freeze, x_prior,
                                                                              relative_error_tol)
-        sol = _solution(graph, result, edges, self.windows, self.options, e0, iterations, error_final=e1)
+        sol = _solution(graph, result, edges, self.windows, self.options, e0, iterations, error_final=e1,
+                        lazy_marginals=True)
         sol.factor_windows = list(self.factor_windows)
         sol.freeze = freeze
         return sol
@@ -742,7 +745,30 @@ def _x_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values):
         return _floored_inverse(info), info, False
 
 
-def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations, error_final=None) -> GraphSolution:
+_LAZY_FIELDS = ("covariance", "covariance_from_marginals", "observability")
+
+
+class _LazyMarginalsSolution(GraphSolution):
+    """A batch :class:`GraphSolution` whose marginal covariance of X and observability report are
+    computed on first access (the same computation on the same graph and values as an eager
+    solve): the calibrator's outer rounds read them from the deciding and the final solution
+    only (Marginals re-linearises every factor: ~12 ms a round for 48 windows)."""
+
+    def __getattr__(self, name):
+        pending = self.__dict__.get("_pending_marginals")
+        if name in _LAZY_FIELDS and pending is not None:
+            graph, result, ell, o = pending
+            cov, info, from_marg = _x_marginals(graph, result)
+            obs = observability_report(info, cov, ell, o.max_condition, o.max_std_rotation_deg,
+                                       o.max_std_translation_m)
+            self.__dict__.update(covariance=cov, covariance_from_marginals=from_marg, observability=obs)
+            del self.__dict__["_pending_marginals"]
+            return self.__dict__[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+
+def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations, error_final=None,
+              lazy_marginals: bool = False) -> GraphSolution:
     X = result.atPose3(X_KEY)
     residuals, behind, depths = {}, {}, []
     for k, edge in edges.items():
@@ -753,20 +779,31 @@ def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations, er
         T = L.compose(X).matrix()
         z = ((edge.points - T[:3, 3]) @ T[:3, :3])[:, 2]
         depths.append(z[valid])
-    cov, info, from_marg = _x_marginals(graph, result)
     dz = np.concatenate(depths) if depths else np.zeros(0)
     ell = o.length_scale_m if o.length_scale_m is not None else (float(np.median(dz)) if dz.size else 1.0)
-    obs = observability_report(info, cov, ell, o.max_condition, o.max_std_rotation_deg, o.max_std_translation_m)
+    if lazy_marginals:
+        cov = from_marg = obs = None
+    else:
+        cov, info, from_marg = _x_marginals(graph, result)
+        obs = observability_report(info, cov, ell, o.max_condition, o.max_std_rotation_deg, o.max_std_translation_m)
     lidar_poses = {w.index: (result.atPose3(lidar_key(w.index)).matrix() if result.exists(lidar_key(w.index))
                              else w.lidar_pose.matrix()) for w in windows.values()}
     cam = {w.index: result.atRot3(rotation_key(w.index)).matrix()
            for w in windows.values() if result.exists(rotation_key(w.index))}
-    return GraphSolution(
+    cls = _LazyMarginalsSolution if lazy_marginals else GraphSolution
+    sol = cls(
         X=X, T_lidar_camera=X.matrix(), covariance=cov, covariance_from_marginals=from_marg, observability=obs,
         lidar_poses=lidar_poses, camera_rotations=cam, residuals=residuals, behind_camera=behind,
         reprojection=reprojection_stats(residuals.values()), error_initial=e0,
         error_final=float(graph.error(result)) if error_final is None else float(error_final), iterations=iterations,
         values=result, graph=graph)
+    if lazy_marginals:
+        if not (np.isfinite(ell) and ell > 0):  # the eager path's observability_report raises here
+            raise FactorInputError(f"length_scale_m: must be a positive number, got {ell}")
+        for name in _LAZY_FIELDS:
+            del sol.__dict__[name]
+        sol.__dict__["_pending_marginals"] = (graph, result, ell, o)
+    return sol
 
 
 class IncrementalCalibrationGraph:

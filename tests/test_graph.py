@@ -64,6 +64,24 @@ def test_batch_recovers_truth_from_2deg_5cm():
     assert all(v == 0 for v in sol.behind_camera.values())
 
 
+def test_solution_marginals_computed_on_first_read_are_gtsams():
+    """A batch solution's covariance is read lazily: when read it is GTSAM's marginal of X at the
+    solution, and the errors are the graph's own (LM's, not recomputed: the same numbers)."""
+    scene = make_scene(3)
+    X0 = perturb(scene.X, np.random.default_rng(8), 1.0, 0.03)
+    sol = _graph(scene).solve(X0)
+    assert "covariance" not in sol.__dict__  # not computed yet
+    ref = np.asarray(gtsam.Marginals(sol.graph, sol.values).marginalCovariance(X_KEY))
+    np.testing.assert_allclose(sol.covariance, 0.5 * (ref + ref.T), rtol=1e-12, atol=0)
+    assert sol.covariance_from_marginals and not sol.observability.ill_conditioned
+    _, _, xi = pose_error(scene.X, sol.X)
+    assert np.all(np.abs(xi) < 5 * np.sqrt(np.diag(sol.covariance)))
+    assert sol.error_final == sol.graph.error(sol.values)
+    graph, values, _ = _graph(scene).build(X0)
+    assert sol.error_initial == graph.error(values)
+    assert sol.to_dict()["status"] == "ok"
+
+
 def test_nees_over_seeds_is_consistent():
     nees, rot_err = [], []
     for seed in range(10, 18):
