@@ -6,6 +6,17 @@ preprocessing time (done once per calibration), per-window registration time
 (median of N windows, one thread), and the accuracy against the known poses.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_registration.py [--append]
+
+``--sim``: the calibrator's localisation passes on a simulated recording (3 s static + 4 s motion,
+Livox Avia; ``--scene``, ``--seed``) at the true extrinsic, with the calibrator's registration
+settings: the rough pass (wide gate, VGICP, 20 cm scans, two chains from the CMax rotation track),
+the refine pass from its poses (narrow gate, VGICP, 7 cm scans), a refine pass deskewed with an
+extrinsic 0.3 deg / 1.9 cm off, and the first-order shift of its poses to the true one.  Prints
+per pass: CPU ms per window (the minimum of ``--repeat`` runs: the machine is shared), windows ok,
+median error against the simulator's LiDAR poses (deg / mm) and the pose NEES (6 for an exact
+covariance).  One process (``workers`` 1).
+
+    .venv/bin/python benchmarks/bench_registration.py --sim [--scene office --seed 0 --repeat 3]
 """
 
 from __future__ import annotations
@@ -38,11 +49,77 @@ def room(rng, n_total, sigma=0.005):
     return P + rng.normal(0, sigma, P.shape)
 
 
+def sim_passes(scene: str, seed: int, repeat: int) -> list[tuple]:
+    """The calibrator's localisation passes (see the module doc); rows (pass, ms per window, ok,
+    windows, median deg, median mm, NEES mean, NEES median)."""
+    import tempfile
+
+    from evlcal.clients.simulate.cache import cached_simulation
+    from evlcal.service.calibrator import CalibrateParams, prepare
+    from evlcal.service.registration import localise_windows, shift_for_deskew
+
+    sim = cached_simulation(str(Path(tempfile.gettempdir()) / "evlcal-bench-sim"), scene=scene, seed=seed,
+                            static_s=3.0, motion_s=4.0, lidar="avia")
+    rec, truth = sim.recording, sim.truth
+    prep = prepare(rec, CalibrateParams(workers=1))  # the calibrator's map (VGICP settings), track and windows
+    smap, track = prep.smap, prep.track
+    times = np.array([m.t_k for m in prep.motions], np.int64)
+    t_ref, h = prep.motion_interval[0], 50_000_000
+    X = truth.T_lidar_camera
+    X_off = X @ gtsam.Pose3(gtsam.Rot3.Expmap(np.radians(0.3) * np.array([0.6, -0.8, 0.0])),
+                            np.array([0.01, -0.015, 0.005])).matrix()
+
+    def timed(f):
+        best, out = np.inf, None
+        for _ in range(max(1, repeat)):
+            c = time.process_time()
+            out = f()
+            best = min(best, time.process_time() - c)
+        return out, best
+
+    def row(name, poses, cpu):
+        rot, trans, nees = [], [], []
+        for p in poses:
+            if p.ok:
+                e = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(truth.T_world_lidar_at(int(p.t_k))) @ p.T_lidar0_lidark))
+                rot.append(np.degrees(np.linalg.norm(e[:3])))
+                trans.append(1000 * np.linalg.norm(e[3:]))
+                nees.append(float(e @ p.information @ e))
+        return (name, 1000 * cpu / len(poses), len(rot), len(poses), float(np.median(rot)), float(np.median(trans)),
+                float(np.mean(nees)), float(np.median(nees)))
+
+    rows = []
+    rough, c = timed(lambda: localise_windows(rec, smap, times, h, track, X, t_static_end=t_ref, passes="wide",
+                                              scan_voxel_m=0.2, chains=2))
+    rows.append(row("rough (wide, VGICP, 20 cm)", rough, c))
+    init = [p.T_lidar0_lidark if p.ok else None for p in rough]
+    ref, c = timed(lambda: localise_windows(rec, smap, times, h, track, X, t_static_end=t_ref, initial=init,
+                                            passes_initial="refine"))
+    rows.append(row("refine (narrow, VGICP, 7 cm)", ref, c))
+    init = [p.T_lidar0_lidark if p.ok else None for p in ref]
+    off, c = timed(lambda: localise_windows(rec, smap, times, h, track, X_off, t_static_end=t_ref, initial=init,
+                                            passes_initial="refine"))
+    rows.append(row("refine, deskew 0.3 deg / 1.9 cm off", off, c))
+    sh, c = timed(lambda: shift_for_deskew(rec, smap, off, h, track, X_off, X))
+    rows.append(row("first-order shift to the truth", sh, c))
+    for r in rows:
+        print(f"{r[0]:38s} {r[1]:6.1f} ms/window  ok {r[2]}/{r[3]}  {r[4]:.4f} deg {r[5]:.2f} mm  "
+              f"NEES mean {r[6]:.2f} median {r[7]:.2f}")
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--windows", type=int, default=10)
     ap.add_argument("--append", action="store_true", help="append the table to benchmarks/RESULTS.md")
+    ap.add_argument("--sim", action="store_true", help="the calibrator's passes on a simulated recording")
+    ap.add_argument("--scene", default="office")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
+    if args.sim:
+        sim_passes(args.scene, args.seed, args.repeat)
+        return
     rng = np.random.default_rng(0)
     rows = []
     for map_size in (1_000_000, 5_000_000):

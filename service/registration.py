@@ -141,16 +141,6 @@ class RegistrationConfig:
     omega_accel_sigma: float = 20.0  # rad/s^2, angular acceleration where the track extrapolates
     covariance_inflation: float = 1.1  # what the terms above leave (seeds 2-3 of the simulator)
     num_threads: int = 1
-    # the VGICP steps (registration._align_steps; GICP's stay plain): while a step moves the pose more than
-    # step_relax_above_m, for the first step_relax_steps steps, take step_relax x the Gauss-Newton step
-    # (its convergence is linear, ~0.55 x per step: the correspondences change as the pose moves);
-    # 1.0 = plain steps.  Office 3 s + 4 s, the calibrator's refine pass (60 windows from the graph's
-    # poses, X 2.5 deg / 6 cm from the rough pass's): 7.97 -> 6.12 steps a window, the poses within
-    # 0.06 mm (median; max 0.0049 deg / 0.47 mm) of the plain steps', 0.0274 deg / 1.88 mm off the
-    # truth (median) instead of 0.0269 / 1.93
-    step_relax: float = 1.5
-    step_relax_above_m: float = 5e-4
-    step_relax_steps: int = 4
 
 
 def so3_exp(w: np.ndarray) -> np.ndarray:
@@ -733,48 +723,6 @@ def _information(cov: np.ndarray) -> np.ndarray:
     return _sym((V / w) @ V.T)
 
 
-def _align_steps(map_: StaticMap, voxels, src, T: np.ndarray, gate: float) -> tuple[np.ndarray, bool, int]:
-    """small_gicp registration of the preprocessed scan ``src`` against the map (``voxels``: its
-    Gaussian voxel map, VGICP; None: its points and kd-tree with ``cfg.registration_type``) from
-    ``T`` (4x4 ``T_lidar0_lidark``) with the correspondence gate ``gate`` (m), one Gauss-Newton
-    step per ``small_gicp.align`` call (``max_iterations=1``) until a step is within the config's
-    rotation / translation epsilons or ``max_iterations`` steps were taken.
-
-    The same steps as one ``align`` call with ``max_iterations`` (its Levenberg-Marquardt
-    damping starts at 1e-3 against a Hessian of ~1e6-1e7, so each accepted step is the
-    Gauss-Newton step of the current correspondences), but cheaper: near the optimum the
-    correspondences flip at the 0.1 mm level, a step then raises the error, and the one-call
-    optimiser's damping escalates through up to 10 more error evaluations per iteration
-    before it stops.  Office 3 s + 4 s, 60 windows refined (VGICP, 7 cm scans) from the rough
-    poses at the true extrinsic: the poses the same to 1e-4 mm, 21 instead of 27 ms CPU per
-    window (load ~2).  A step that all of LM's damping trials reject ends the loop, not
-    converged, as the one call would.  Returns (T, converged, steps)."""
-    import gtsam
-    import small_gicp
-
-    cfg = map_.config
-    kw = dict(max_correspondence_distance=gate, num_threads=cfg.num_threads, max_iterations=1,
-              rotation_epsilon=cfg.rotation_epsilon_rad, translation_epsilon=cfg.translation_epsilon_m)
-    relax = float(cfg.step_relax) if voxels is not None else 1.0  # VGICP only: GICP's steps stay plain
-    for n in range(1, max(1, int(cfg.max_iterations)) + 1):
-        if voxels is not None:
-            res = small_gicp.align(voxels, src, init_T_target_source=T, **kw)
-        else:
-            res = small_gicp.align(map_._cloud, src, map_._tree, init_T_target_source=T,
-                                   registration_type=cfg.registration_type, **kw)
-        T_new = np.asarray(res.T_target_source, np.float64)
-        if bool(res.converged):
-            return T_new, True, n
-        if np.array_equal(T_new, T):  # every damping trial raised the error
-            return T, False, n
-        if relax != 1.0 and n <= cfg.step_relax_steps:
-            D = np.linalg.inv(T) @ T_new  # the step, right perturbation
-            if np.linalg.norm(D[:3, 3]) > cfg.step_relax_above_m:
-                T_new = T @ gtsam.Pose3.Expmap(relax * gtsam.Pose3.Logmap(gtsam.Pose3(D))).matrix()
-        T = T_new
-    return T, False, n
-
-
 def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: np.ndarray, t_k: int = 0,
                   *, passes: str = "all", scan_voxel_m: float | None = None) -> LidarPose:
     """GICP of a deskewed scan (``lidark`` frame, (N,3)) against the static map.
@@ -818,12 +766,21 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
                                               num_neighbors=cfg.num_neighbors, num_threads=cfg.num_threads)
         T = init
         converged = True
-        n_steps = 0
         for i_gate, gate in enumerate(gates):
             voxels = getattr(map_, "_voxels" if i_gate >= n_wide else "_wide_voxels", None)
-            T, ok_, n_ = _align_steps(map_, voxels, src, T, gate)
-            converged = converged and ok_
-            n_steps += n_
+            if voxels is not None:  # VGICP (cfg.refine_registration_type / wide_registration_type)
+                res = small_gicp.align(voxels, src, init_T_target_source=T, max_correspondence_distance=gate,
+                                       num_threads=cfg.num_threads, max_iterations=cfg.max_iterations,
+                                       rotation_epsilon=cfg.rotation_epsilon_rad,
+                                       translation_epsilon=cfg.translation_epsilon_m)
+            else:
+                res = small_gicp.align(map_._cloud, src, map_._tree, init_T_target_source=T,
+                                       registration_type=cfg.registration_type, max_correspondence_distance=gate,
+                                       num_threads=cfg.num_threads, max_iterations=cfg.max_iterations,
+                                       rotation_epsilon=cfg.rotation_epsilon_rad,
+                                       translation_epsilon=cfg.translation_epsilon_m)
+            T = np.asarray(res.T_target_source, np.float64)
+            converged = converged and bool(res.converged)
         src_pts = np.asarray(src.points())[:, :3]
     else:
         import open3d as o3d
@@ -875,8 +832,6 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
         reasons.append(f"degenerate geometry (information eigenvalue ratio {ratio:.1e})")
     if jump_deg > cfg.max_jump_deg or jump_m > cfg.max_jump_m:
         reasons.append(f"moved {jump_deg:.1f} deg / {jump_m:.2f} m from the initial guess")
-    if map_.backend == "small_gicp":
-        diag["gicp_steps"] = n_steps
     diag.update({"inliers": int(inl.sum()), "inliers_final_gate": int(fin.sum()), "jump_deg": jump_deg,
                  "jump_m": jump_m, "information_ratio": ratio, "backend": map_.backend})
     return LidarPose(t_k, T, info, not reasons, "; ".join(reasons), fitness, rmse, int(scan_xyz.shape[0]),
