@@ -74,7 +74,12 @@ Pipeline of :func:`extract_edges`:
    their noise, from each pixel's range spread) and meet between the two rings' rays, a crease
    point is added there (floor-wall, wall-ceiling and box-top corners, which make no step for
    Canny; simulator spinning32 1 s, sampling rule, coverage office 0.596 -> 0.676, lab 0.519
-   -> 0.601 at unchanged precision).  A depth edge placed in the gap between two rings is dropped
+   -> 0.601 at unchanged precision).  No chord and no crease crosses a log-depth jump between
+   two rows; the near end of a jump is on its surface (a box top seen in two rings, +0.02 lab).
+   With ``ring_crease_cols`` the same lines along the rings (``ring_crease_cols`` columns each
+   side, the middle pixel on the chord) give crease candidates between two columns, kept where
+   the side planes meet between them and placed there, like ring crossings (a vertical box
+   corner whose faces look alike to the LiDAR).  A depth edge placed in the gap between two rings is dropped
    when its near surface recedes across the rings by more than ``ring_gap_depth_max_step``
    (relative range step per ring; a box top seen at grazing incidence: where it ends in the gap
    is unknown, and half a gap on its plane was 10-25 cm off) or its slope is unknown (first and
@@ -882,7 +887,8 @@ def _bridge_rows(uv: np.ndarray, pos: np.ndarray, etype: np.ndarray, direction: 
 
 
 def _column_creases(X: np.ndarray, ok: np.ndarray, se: np.ndarray, min_angle_deg: float = 30.0,
-                    max_reach: float = 2.5, max_skew_rel: float = 0.01, min_sigmas: float = 3.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                    max_reach: float = 2.5, max_skew_rel: float = 0.01, min_sigmas: float = 3.0, k: int = 1,
+                    step: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Creases between two consecutive rings of a ring image, from the lines of each column.
 
     ``X`` (H,W,3) the pixels' 3D centres (LiDAR frame, metres), ``ok`` (H,W) usable pixels.
@@ -894,14 +900,38 @@ def _column_creases(X: np.ndarray, ok: np.ndarray, se: np.ndarray, min_angle_deg
     there (a floor-wall, wall-ceiling or box-top corner sampled 1.3-1.5 deg apart: placed by
     the lines to well under a ring gap, where Canny sees no step).  The turning angle must be
     a maximum along the column, and exceed ``min_sigmas`` times its noise: ``se`` (H,W) the
-    standard error of each pixel's range (m) over the length of each chord.  Returns ``(v, u, point (K,3), angle (K,) radians)`` with v the
+    standard error of each pixel's range (m) over the length of each chord.  ``k``: the chords
+    span k rows (rows v - k, v and v + 1, v + 1 + k; the transposed image with k > 1 finds the
+    creases along a ring, whose plane pixels lie on a conic, nearly a line over a few columns).
+    ``step`` (H - 1, W) bool: a depth jump between rows v and v + 1 (no chord, and no crease,
+    across one).
+    Returns ``(v, u, point (K,3), angle (K,) radians)`` with v the
     upper row of the pair.
     """
     H, W = ok.shape
-    if H < 4:
+    if H < 2 * k + 2:
         return (np.empty(0, np.int64), np.empty(0, np.int64), np.empty((0, 3)), np.empty(0))
-    A, B, C, D = X[:-3], X[1:-2], X[2:-1], X[3:]
-    good = ok[:-3] & ok[1:-2] & ok[2:-1] & ok[3:]
+    sl = (slice(0, H - 1 - 2 * k), slice(k, H - 1 - k), slice(k + 1, H - k), slice(2 * k + 1, H))
+    A, B, C, D = (X[q] for q in sl)
+    good = ok[sl[0]] & ok[sl[1]] & ok[sl[2]] & ok[sl[3]]
+    s2 = se * se
+    if step is not None:
+        n = H - 1 - 2 * k
+        for j in range(2 * k + 1):
+            good &= ~step[j:j + n]
+    if k > 1:
+        # every pixel of each chord usable, and the chord's middle pixel on its line (one surface)
+        n = H - 1 - 2 * k
+        for j in range(1, k):
+            good &= ok[j:j + n] & ok[k + 1 + j:k + 1 + j + n]
+        h = k // 2
+        for (P0, P1, o) in ((A, B, h), (C, D, k + 1 + h)):
+            M = X[o:o + n]
+            t = P1 - P0
+            t = t / np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-12)
+            q = M - P0
+            off = np.linalg.norm(q - np.einsum("...k,...k", q, t)[..., None] * t, axis=-1)
+            good &= off <= min_sigmas * np.sqrt(3.0 * s2[o:o + n] + 1e-8) + 0.002 * np.linalg.norm(M, axis=-1)
     d1 = B - A                      # along the upper surface, towards the gap
     d2 = C - D                      # along the lower surface, towards the gap
     w0 = B - C
@@ -920,8 +950,8 @@ def _column_creases(X: np.ndarray, ok: np.ndarray, se: np.ndarray, min_angle_deg
     pt = 0.5 * (P + Q)
     rng = np.linalg.norm(pt, axis=-1)
     good &= np.isfinite(turn) & (den > 1e-12 * a_ * c_) & (turn > np.deg2rad(min_angle_deg))
-    s2 = se * se
-    noise = np.sqrt((s2[:-3] + s2[1:-2]) / np.maximum(a_, 1e-18)) + np.sqrt((s2[2:-1] + s2[3:]) / np.maximum(c_, 1e-18))
+    noise = np.sqrt((s2[sl[0]] + s2[sl[1]]) / np.maximum(a_, 1e-18)) + \
+        np.sqrt((s2[sl[2]] + s2[sl[3]]) / np.maximum(c_, 1e-18))
     good &= turn > min_sigmas * noise
     good &= (sa >= 0) & (sb >= 0) & (sa <= max_reach) & (sb <= max_reach)
     good &= np.linalg.norm(P - Q, axis=-1) <= max_skew_rel * rng
@@ -935,7 +965,7 @@ def _column_creases(X: np.ndarray, ok: np.ndarray, se: np.ndarray, min_angle_deg
     dn = np.concatenate([score[1:], np.zeros((1, W))], 0)
     good &= (score >= up) & (score > dn)
     vv, uu = np.nonzero(good)
-    return vv + 1, uu, pt[vv, uu], turn[vv, uu]
+    return vv + k, uu, pt[vv, uu], turn[vv, uu]
 
 
 def _thin(pos: np.ndarray, spacing: float) -> np.ndarray:
@@ -976,8 +1006,9 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   ring_refl_share: float = 0.5, ring_mixed_share: float = 0.25,
                   ring_window_aspect: float = 0.4, ring_line_cols: int | None = 0,
                   ring_priority_rows: int | None = 1, ring_column_creases: bool = True,
-                  ring_crease_deg: float = 30.0, ring_crease_sigmas: float = 3.0,
-                  ring_gap_depth_max_step: float | None = 0.05, bridge_pair_gaps: float | None = 2.0,
+                  ring_crease_deg: float = 45.0, ring_crease_sigmas: float = 3.0,
+                  ring_gap_depth_max_step: float | None = 0.03, bridge_pair_gaps: float | None = 2.0,
+                  ring_crease_cols: int | None = 3,
                   bridge_pair_cos: float = 0.7,
                   bridge_cross_gaps: float = 5.0, bridge_cross_cos: float = 0.97,
                   spacing_m: float | None = None) -> EdgeResult:
@@ -1337,37 +1368,69 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                             np.full(ys_r.size, REFLECTIVITY_EDGE, np.int8)])
     strength = np.concatenate([d_strength[ys_d, xs_d], c_strength[ys_c, xs_c] if ys_c.size else [],
                                r_contrast[ys_r, xs_r]]).astype(np.float32)
-    n_col_creases = 0
+    n_col_creases = n_ring_creases = 0
     if ring_img and ring_column_creases:
-        # creases between two rings (no step for Canny): the intersection of each column's lines
+        # creases between two rings (no step for Canny): the intersection of each column's lines;
+        # with ring_crease_cols, also creases between two columns of a ring (its lines over
+        # ring_crease_cols columns each side), placed like ring crossings
         X_img = cen.reshape(H, W, 3)
-        jmp = is_jump | (~observed)
-        usable = observed & ~jmp
-        cv_, cu_, cpt, cang = _column_creases(X_img, usable, range_se, ring_crease_deg,
-                                              min_sigmas=ring_crease_sigmas)
+        # a log-depth jump between two rows of a column (beyond the slope on both sides, as above)
+        Lc = np.where(valid, logd, np.nan)
+        dL = np.abs(np.diff(Lc, axis=0))
+        sl_up = np.concatenate([np.zeros((1, W)), dL[:-1]], 0)
+        sl_dn = np.concatenate([dL[1:], np.zeros((1, W))], 0)
+        vstep = ~((dL - np.fmax(np.nan_to_num(sl_up), np.nan_to_num(sl_dn))) <= step)   # NaN: a step
+        usable = observed
         taken = np.zeros(npx, bool)
         taken[flat] = True
-        # one point per pixel: the upper pixel of the pair, else the lower one
-        f_up = cv_ * W + cu_
-        f_dn = f_up + W
-        use_up = ~taken[f_up]
-        use_dn = ~use_up & ~taken[f_dn]
-        keep_c = (use_up | use_dn) & ~near_border.ravel()[f_up] & ~near_border.ravel()[f_dn]
-        cy_ = np.where(use_up, cv_, cv_ + 1)[keep_c]
-        cpt = cpt[keep_c]
-        n_col_creases = int(cpt.shape[0])
-        if n_col_creases:
-            uv = np.concatenate([uv, np.stack([cu_[keep_c], cy_], 1).astype(np.int64)])
-            pos = np.concatenate([pos, cpt])
-            r_c = np.linalg.norm(cpt, axis=1)
+        border_f = near_border.ravel()
+        groups = [("col", _column_creases(X_img, usable, range_se, ring_crease_deg, min_sigmas=ring_crease_sigmas,
+                                          step=vstep))]
+        if ring_crease_cols:
+            rr_, rc_, rpt, rang = _column_creases(X_img.transpose(1, 0, 2), usable.T, range_se.T, ring_crease_deg,
+                                                  min_sigmas=ring_crease_sigmas, k=int(ring_crease_cols))
+            groups.append(("ring", (rc_, rr_, rpt, rang)))
+        for kind, (gv, gu, gpt, gang) in groups:
+            # one point per free pixel: the first pixel of the pair (upper / left), else the second
+            f_a = gv * W + gu
+            f_b = f_a + (W if kind == "col" else 1)
+            use_a = ~taken[f_a]
+            keep_g = (use_a | ~taken[f_b]) & ~border_f[f_a] & ~border_f[f_b]
+            fsel = np.where(use_a, f_a, f_b)[keep_g]
+            gpt = gpt[keep_g]
+            gang = gang[keep_g]
+            if kind == "ring" and fsel.size:
+                # placed by the side planes' intersection (7 rings by ~12 columns each: the lines of
+                # a few columns are too noisy), kept only where the planes meet between the columns
+                fo = np.where(use_a, f_b, f_a)[keep_g]
+                ce, co = cen[fsel], cen[fo]
+                be = ce / np.maximum(np.linalg.norm(ce, axis=1), 1e-9)[:, None]
+                bo = co / np.maximum(np.linalg.norm(co, axis=1), 1e-9)[:, None]
+                uv_e = np.stack([fsel % W, fsel // W], 1).astype(np.int64)
+                uv_o = np.stack([fo % W, fo // W], 1).astype(np.int64)
+                gh_r = (plane_half, int(np.ceil(plane_half * max(1.0, re / ra))))
+                gpt, on_r = _place_in_gaps(ce, be, bo, uv_e, uv_o, cen, cnt, depth_flat.reshape(H, W), gh_r,
+                                           gap_rel_tol, depth_tol_m, (ra, re))
+                fsel, gpt, gang = fsel[on_r], gpt[on_r], gang[on_r]
+            ng = int(gpt.shape[0])
+            if not ng:
+                continue
+            taken[fsel] = True
+            if kind == "col":
+                n_col_creases = ng
+            else:
+                n_ring_creases = ng
+            uv = np.concatenate([uv, np.stack([fsel % W, fsel // W], 1).astype(np.int64)])
+            pos = np.concatenate([pos, gpt])
+            r_c = np.linalg.norm(gpt, axis=1)
             rng_e = np.concatenate([rng_e, r_c])
             localisation = np.concatenate([localisation, 0.5 * fine * r_c])
-            etype = np.concatenate([etype, np.full(n_col_creases, DEPTH_EDGE, np.int8)])
-            strength = np.concatenate([strength, cang[keep_c].astype(np.float32)])
-            on_crease = np.concatenate([on_crease, np.ones(n_col_creases, bool)])
+            etype = np.concatenate([etype, np.full(ng, DEPTH_EDGE, np.int8)])
+            strength = np.concatenate([strength, gang.astype(np.float32)])
+            on_crease = np.concatenate([on_crease, np.ones(ng, bool)])
             if ring_crossings:
-                cross = np.concatenate([cross, np.zeros(n_col_creases, bool)])
-                side_code = np.concatenate([side_code, np.zeros(n_col_creases, np.int8)])
+                cross = np.concatenate([cross, np.full(ng, kind == "ring")])
+                side_code = np.concatenate([side_code, np.full(ng, 3 if kind == "ring" else 0, np.int8)])
     pix_rad = float(max(model.resolution_rad))
     cross_k = None
     tm["lift"] = time.perf_counter() - t
@@ -1472,7 +1535,8 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   ring_gap_depth_max_step=ring_gap_depth_max_step, gap_depth_dropped=int(drop_gap.sum()),
                   bridge_pair_gaps=bridge_pair_gaps, bridge_pair_cos=bridge_pair_cos,
                   ring_crease_sigmas=ring_crease_sigmas,
-                  column_crease_points=n_col_creases,
+                  column_crease_points=n_col_creases, ring_crease_cols=ring_crease_cols,
+                  ring_crease_points=n_ring_creases,
                   bridged_points=n_bridged, creases_placed=int(on_crease.sum()), n_points=int(xyz.shape[0]))
     return EdgeResult(edges=edges, model=model, depth=depth_img, reflectivity=refl_img, observed=observed,
                       depth_edges=d_edges | c_edges, reflectivity_edges=r_edges, reflectivity_edges_raw=r_raw,
