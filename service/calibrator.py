@@ -798,8 +798,8 @@ def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
     job = start_motion_stage(recording, cfg, iv.t1_ns)
     t_job = time.perf_counter() - t
     try:
-        # the static cloud here; its edges in the helper after its share of contrast maximisation (this
-        # process has the more to do before the localisation: the interval, the plan, both maps)
+        # the static cloud here; its edges in the helper after its share of contrast maximisation, or here
+        # after this process's share if that ends first (whichever is free first)
         ej = start_static_edges(recording, iv, cfg.workers)
         for name in ("registration_refine", "registration_wide"):
             if getattr(cfg, name) not in ("GICP", "VGICP"):
@@ -822,7 +822,8 @@ def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
     t = time.perf_counter()
     motion_error = None
     try:
-        plan, motions, track, R_abs, mi = finish_motion_stage(job, prog)
+        # the edges here after this process's share of contrast maximisation if the helper has not begun them
+        plan, motions, track, R_abs, mi = finish_motion_stage(job, prog, meanwhile=ej.take_here)
     except CalibrationError as exc:  # raised after the static stage's own error, as when that ran first
         motion_error = exc
     except BaseException:

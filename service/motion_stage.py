@@ -162,9 +162,11 @@ def start_motion_stage(rec: Recording, cfg, t_static_end: int) -> MotionJob:
     return MotionJob(rec, cfg, plan, m0, m1, cmax_cfg, runs, futs)
 
 
-def finish_motion_stage(job: MotionJob, progress: Callable[[float, str], None]):
+def finish_motion_stage(job: MotionJob, progress: Callable[[float, str], None],
+                        meanwhile: Callable[[], None] | None = None):
     """Solve the first run here, collect the helper's (or solve them here), build the track;
-    returns what :func:`run_motion_stage` returns."""
+    returns what :func:`run_motion_stage` returns.  ``meanwhile()`` is called between this process's
+    run and collecting the helper's (other work for this process while the helper may still solve)."""
     from .cmax import ContrastMaximizer
     from .registration import RotationTrack
 
@@ -177,6 +179,8 @@ def finish_motion_stage(job: MotionJob, progress: Callable[[float, str], None]):
 
     results = _solve_run(cm, [(rec.events(t0, t1), t_k, t0, t1) for t_k, t0, t1 in job.runs[0]], step) \
         if job.runs else []
+    if meanwhile is not None:
+        meanwhile()
     done = len(results)
     for c, run in enumerate(job.runs[1:], start=1):
         got = _collect(job.futs[c - 1]) if c - 1 < len(job.futs) else None

@@ -30,7 +30,7 @@ import threading
 from concurrent.futures import Future, ProcessPoolExecutor
 
 __all__ = ["helpers", "warm_up", "helper_state", "run_split", "helper_cpu_s", "shutdown", "single_threaded_blas",
-           "blas_threads"]
+           "blas_threads", "Claim", "run_claimed"]
 
 _lock = threading.Lock()
 _helpers: list[ProcessPoolExecutor] = []
@@ -220,6 +220,46 @@ def result(ex: ProcessPoolExecutor, fut: Future | None):
     except BrokenProcessPool as exc:
         _drop(ex)
         raise HelperLost(str(exc)) from None
+
+
+class Claim:
+    """A token that this process and a helper race for, once (a file created exclusively): a task
+    sent to the helper can be taken back and done here if the helper has not started it, even
+    when it is already in the helper's queue (where ``Future.cancel`` no longer works).  Picklable
+    (a path); :meth:`release` removes the file."""
+
+    def __init__(self):
+        import os
+        import tempfile
+        import uuid
+
+        self.path = os.path.join(tempfile.gettempdir(), f"evlcal-claim-{os.getpid()}-{uuid.uuid4().hex}")
+
+    def take(self) -> bool:
+        """True for the first caller (in any process); False after.  Where the file cannot be made
+        at all both sides get True (the task then runs twice, with the same result)."""
+        import os
+
+        try:
+            os.close(os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        except FileExistsError:
+            return False
+        except OSError:
+            return True
+        return True
+
+    def release(self, *_args) -> None:
+        import os
+
+        try:
+            os.unlink(self.path)
+        except OSError:
+            pass
+
+
+def run_claimed(claim: Claim, fn, *args):
+    """In a helper: ``fn(*args)`` if ``claim`` is still free, else None (this process took it)."""
+    return fn(*args) if claim.take() else None
 
 
 class HelperLost(RuntimeError):

@@ -451,34 +451,69 @@ def accumulate_static_cloud(rec: Recording, interval: StaticInterval | tuple[int
 
 class EdgesJob:
     """The static stage's edges under way (:func:`start_static_edges`): ``interval``, the static
-    cloud ``cloud`` (here already) and the edge extraction (in the helper process, or here)."""
+    cloud ``cloud`` (here already) and the edge extraction, done by whichever process is free for
+    it first: the helper after the work it was given before, or this process (:meth:`take_here`)."""
 
-    def __init__(self, interval: StaticInterval, cloud: StaticCloud, ex=None, fut=None):
-        self.interval, self.cloud, self._ex, self._fut = interval, cloud, ex, fut
+    def __init__(self, interval: StaticInterval, cloud: StaticCloud, ex=None, fut=None, claim=None):
+        self.interval, self.cloud, self._ex, self._fut, self._claim = interval, cloud, ex, fut, claim
+        self._res = self._exc = None
+        self.where = None  # "here" or "helper" once known
+        self._helper_done = False
+        if fut is not None and claim is not None:
+            fut.add_done_callback(self._done)
+
+    def _done(self, _fut) -> None:
+        """The helper has run (or skipped, or lost) the task: its claim file is no longer needed."""
+        self._helper_done = True
+        self._claim.release()
+
+    def _extract_here(self) -> None:
+        from .edges import extract_edges
+
+        c = self.cloud
+        try:
+            self._res = extract_edges(c.xyz, c.reflectivity, c.lidar)
+        except Exception as exc:  # noqa: BLE001 - raised by result(), after the caller's own work
+            self._exc = exc
+        self.where = "here"
+
+    def take_here(self) -> None:
+        """Extract the edges here now unless the helper has started on them (it then skips them):
+        for this process's free time, e.g. after its own share of contrast maximisation while the
+        helper still solves its share."""
+        if self._res is not None or self._exc is not None or self._helper_done:
+            return
+        if self._fut is None or self._claim is None or self._claim.take():
+            self._extract_here()
 
     def result(self):
         """The :class:`~evlcal.service.edges.StaticEdges` (what ``edges.static_edges(rec, found=interval)``
         gives); extracted here when there is no helper or it was lost.  Errors of the extraction itself
         (``EdgeError``) are raised here."""
         from . import parallel
-        from .edges import StaticEdges, extract_edges
+        from .edges import StaticEdges
 
-        res = None
-        if self._fut is not None:
-            try:
-                res = parallel.result(self._ex, self._fut)
-            except parallel.HelperLost:
-                res = None
-            self._fut = None
-        if res is None:
-            c = self.cloud
-            res = extract_edges(c.xyz, c.reflectivity, c.lidar)
-        return StaticEdges(self.interval, self.cloud, res)
+        if self._res is None and self._exc is None:
+            res = None
+            if self._fut is not None:
+                try:
+                    res = parallel.result(self._ex, self._fut)
+                except parallel.HelperLost:
+                    res = None
+            if res is None:
+                self._extract_here()
+            else:
+                self._res, self.where = res, "helper"
+        if self._exc is not None:
+            raise self._exc
+        return StaticEdges(self.interval, self.cloud, self._res)
 
     def cancel(self) -> None:
         """Drop the helper's extraction when it has not started."""
         if self._fut is not None:
             self._fut.cancel()
+            if self._claim is not None:
+                self._claim.take()  # a queued task then skips it
 
 
 def start_static_edges(rec: Recording, interval: StaticInterval, workers: int = 1, *,
@@ -486,13 +521,12 @@ def start_static_edges(rec: Recording, interval: StaticInterval, workers: int = 
     """Accumulate the static cloud P_s of ``interval`` here and send the edge extraction
     (:func:`evlcal.service.edges.extract_edges`, default parameters) to the helper process when
     ``workers`` > 1 (:mod:`.parallel`): it runs there after the work sent before (the motion
-    stage's contrast maximisation), while this process solves its own share.  The result is that
-    of :func:`evlcal.service.edges.static_edges` with ``found=interval`` (the same function on the
-    same points, wherever it runs).
+    stage's contrast maximisation) unless this process takes it back first (:meth:`EdgesJob.take_here`,
+    when it is free before the helper).  The result is that of :func:`evlcal.service.edges.static_edges`
+    with ``found=interval`` (the same function on the same points, wherever it runs).
 
-    Office 3 s + 4 s (696 k static points): the extraction took 0.34-0.41 s CPU of this process,
-    which has more to do before the localisation than the helper (the static interval, the windows'
-    plan, both maps); sending the points costs ~4 ms (10 MB), the result ~3 MB."""
+    Office 3 s + 4 s (696 k static points): the extraction takes 0.34-0.41 s CPU; sending the points
+    costs ~4 ms (10 MB), the result ~3 MB."""
     from . import parallel
     from .edges import extract_edges
 
@@ -500,5 +534,9 @@ def start_static_edges(rec: Recording, interval: StaticInterval, workers: int = 
     exs = parallel.helpers(1) if int(workers) > 1 else []
     if not exs:
         return EdgesJob(interval, cloud)
-    fut = parallel.submit(exs[0], extract_edges, cloud.xyz, cloud.reflectivity, cloud.lidar)
-    return EdgesJob(interval, cloud, exs[0] if fut is not None else None, fut)
+    claim = parallel.Claim()
+    fut = parallel.submit(exs[0], parallel.run_claimed, claim, extract_edges, cloud.xyz, cloud.reflectivity,
+                          cloud.lidar)
+    if fut is None:
+        return EdgesJob(interval, cloud)
+    return EdgesJob(interval, cloud, exs[0], fut, claim)

@@ -230,10 +230,17 @@ def test_simulator_static_interval_is_found(sim_office):
 @pytest.mark.e2e
 def test_edges_extracted_in_the_helper_are_the_static_stage_edges(sim_office):
     """start_static_edges: the static cloud here, its edges in the helper process (workers 2) or here
-    (workers 1); either way the edges of edges.static_edges on the found interval, and they lie on the
-    simulator's true edges (most edge points within 2 cm of a true edge segment)."""
+    (workers 1, or workers 2 when this process takes them back before the helper is free); either way
+    the edges of edges.static_edges on the found interval, and they lie on the simulator's true edges
+    (most edge points within 2 cm of a true edge segment)."""
     from edge_scene import min_segment_distance
 
+    import glob
+    import os
+    import tempfile
+    import time
+
+    from evlcal.service import parallel
     from evlcal.service.edges import static_edges
     from evlcal.service.static_stage import start_static_edges
 
@@ -244,6 +251,27 @@ def test_edges_extracted_in_the_helper_are_the_static_stage_edges(sim_office):
         se = start_static_edges(sim.recording, iv, workers).result()
         assert se.interval == iv and len(se.cloud) == len(ref.cloud)
         np.testing.assert_array_equal(se.result.edges.positions, ref.result.edges.positions)
+    exs = parallel.helpers(1)
+    assert exs, "no helper process could be started"
+    # whichever process is free first extracts them: the helper busy (a task queued before) -> here ...
+    busy = exs[0].submit(time.sleep, 1.0)
+    ej = start_static_edges(sim.recording, iv, 2)
+    ej.take_here()
+    assert ej.where == "here" and not busy.done()
+    np.testing.assert_array_equal(ej.result().result.edges.positions, ref.result.edges.positions)
+    # ... the helper free -> there (this process then does not take them)
+    ej = start_static_edges(sim.recording, iv, 2)
+    exs[0].submit(int, 0).result()  # the helper's queue has drained: it has extracted them
+    ej.take_here()
+    se2 = ej.result()
+    assert ej.where == "helper"
+    np.testing.assert_array_equal(se2.result.edges.positions, ref.result.edges.positions)
+    mine = os.path.join(tempfile.gettempdir(), f"evlcal-claim-{os.getpid()}-*")
+    for _ in range(50):  # the claims are released once the helper's tasks have run (a callback, just after)
+        if not glob.glob(mine):
+            break
+        time.sleep(0.02)
+    assert not glob.glob(mine)
     types = np.array(sim.truth.edge_types)
     segs = np.asarray(sim.truth.edges)[np.isin(types, ["depth", "reflectivity"])]  # LiDAR frame, LiDAR-visible
     d, _ = min_segment_distance(se.result.edges.positions, segs)
