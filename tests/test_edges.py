@@ -240,6 +240,29 @@ def test_spinning_ring_crossings_place_edges_that_cross_the_rings_to_a_column(sp
     assert not off.params["ring_crossing_points"]
 
 
+def test_spinning_column_creases_place_the_horizontal_corners_between_the_rings(spinning):
+    """The analytic room's horizontal corners (floor-wall, ceiling-wall) make no step for Canny in
+    a ring image, and the rings sample them 1.3 deg apart: the lines of each column's pixels on
+    the two walls meet at the corner.  Measured with / without ``ring_column_creases``: the
+    corners' length within 2 cm of a point 0.86 / 0.70, the cloud's points within 2 cm of a true
+    segment 0.80 / 0.78."""
+    xyz, refl, info, sc, res = spinning
+    off = extract_edges(xyz, refl, info, ring_column_creases=False)
+    t = sc.segments[:, 1] - sc.segments[:, 0]
+    horiz = (sc.kinds == "crease") & (np.abs(t[:, 2]) < 0.1 * np.linalg.norm(t, axis=1))
+    samp, _ = sample_segments(sc.segments[horiz], 0.01)
+    u, v, ok = res.model.project(samp)
+    samp = samp[ok & (v > 0) & (v < res.model.height - 1)]
+    assert len(samp) > 1000
+    cov = {name: float(np.mean(nearest_point_distance(samp, r.edges.positions) < 0.02))
+           for name, r in (("on", res), ("off", off))}
+    assert cov["on"] >= 0.8 and cov["on"] >= cov["off"] + 0.1, cov
+    prec = {name: float(np.mean(min_segment_distance(r.edges.positions, sc.segments)[0] < 0.02))
+            for name, r in (("on", res), ("off", off))}
+    assert prec["on"] >= prec["off"] - 0.01, prec
+    assert res.params["column_crease_points"] > 200 and not off.params["column_crease_points"]
+
+
 # ---------------------------------------------------------------- image model -------
 
 def test_image_model_choice_and_density_derived_resolution(avia):
@@ -522,10 +545,18 @@ def _sim_scores(sim, res, lidar, static_s=1.0, sampling=False):
 # half a column; crossings bridged up to 5 ring gaps; the line projection along the same column
 # only; the depth-priority window +-1 ring), measured:
 #   spinning32 office 0.715 / 0.398 | 0.912 / 0.596,   lab 0.676 / 0.369 | 0.852 / 0.519
-# (Avia unchanged).  The issue's targets (90 % / 70 %) are NOT met at 1 s (only the Avia lab
-# precision is), under either rule; the Avia meets them with a 3 s static stage (test below).
+# (Avia unchanged).  2026-12-14, column creases (the lines of a column's rows v-1, v and v+1, v+2
+# meet between two rings: floor-wall, wall-ceiling and box-top corners, no Canny step), steep
+# in-gap depth edges and those of the first / last ring dropped, crossing pairs bridged, creases
+# between two columns of a ring (side planes), measured:
+#   spinning32 office 0.754 / 0.535 | 0.922 / 0.698,   lab 0.740 / 0.487 | 0.901 / 0.632
+# (Avia bit-identical; 3 s static: office 0 0.763 / 0.541 | 0.921 / 0.694, office 1 0.783 / 0.569 |
+# 0.939 / 0.722, lab 0 0.750 / 0.484 | 0.899 / 0.633, lab 1 0.739 / 0.474 | 0.906 / 0.635).  The
+# issue's targets (90 % / 70 %) are NOT met by the spinning32 at 1 s: precision is met under the
+# sampling rule, coverage is not (0.70 / 0.63); under the issue's own rule neither is.  The Avia
+# meets them with a 3 s static stage (test below).
 _FLOORS = {"avia": {"issue": (0.87, 0.58), "sampling": (0.87, 0.58)},
-           "spinning32": {"issue": (0.66, 0.35), "sampling": (0.83, 0.50)}}
+           "spinning32": {"issue": (0.72, 0.47), "sampling": (0.89, 0.61)}}
 
 
 @pytest.mark.e2e
