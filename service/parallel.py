@@ -98,18 +98,15 @@ def _init_helper() -> None:
 # BLAS threads
 # ---------------------------------------------------------------------------------------
 
-_blas: list | None = None          # [(get, set), ...] of the OpenBLAS libraries loaded here
 _blas_depth = 0
-_blas_saved: list = []
+_blas_saved: dict = {}
 
 
-def _blas_controls() -> list:
-    """``[(get_num_threads, set_num_threads), ...]`` (ctypes) of every OpenBLAS library loaded in
-    this process (numpy's; scipy's when loaded), found through ``/proc/self/maps`` (Linux; ``[]``
-    elsewhere or when none exports the calls)."""
-    global _blas
-    if _blas is not None:
-        return _blas
+def _blas_controls() -> dict:
+    """``{path: (get_num_threads, set_num_threads)}`` (ctypes) of every OpenBLAS library loaded in
+    this process (numpy's; scipy's when loaded), found through ``/proc/self/maps`` (Linux; ``{}``
+    elsewhere or when none exports the calls).  Looked up on every call (~1 ms): a library loaded since
+    (scipy's) is found too."""
     import ctypes
 
     import numpy  # noqa: F401 - loads numpy's OpenBLAS
@@ -123,7 +120,7 @@ def _blas_controls() -> list:
                     paths.append(parts[5].strip())
     except OSError:
         pass
-    found = []
+    found = {}
     for path in paths:
         try:
             lib = ctypes.CDLL(path)
@@ -136,24 +133,25 @@ def _blas_controls() -> list:
                 if get is not None and put is not None:
                     get.restype, get.argtypes = ctypes.c_int, []
                     put.restype, put.argtypes = None, [ctypes.c_int]
-                    found.append((get, put))
+                    found[path] = (get, put)
                     break
             else:
                 continue
             break
-    _blas = found
     return found
 
 
 def blas_threads() -> list[int]:
     """The thread count of every OpenBLAS library loaded in this process (``[]``: none found)."""
-    return [int(get()) for get, _ in _blas_controls()]
+    return [int(get()) for get, _ in _blas_controls().values()]
 
 
 def _set_blas_threads(n) -> None:
-    ctl = _blas_controls()
-    for (_, put), k in zip(ctl, n if isinstance(n, list) else [n] * len(ctl)):
-        put(int(k))
+    """``n`` threads for every OpenBLAS library, or ``n`` a dict ``{path: threads}`` for those named."""
+    for path, (_, put) in _blas_controls().items():
+        k = n.get(path) if isinstance(n, dict) else n
+        if k is not None:
+            put(int(k))
 
 
 class single_threaded_blas(contextlib.ContextDecorator):
@@ -162,11 +160,10 @@ class single_threaded_blas(contextlib.ContextDecorator):
     the two cores instead of four spinning BLAS threads (module doc); results do not change."""
 
     def __enter__(self):
-        global _blas, _blas_depth, _blas_saved
+        global _blas_depth, _blas_saved
         with _lock:
             if _blas_depth == 0:
-                _blas = None  # look again: a library loaded since (scipy's) is found too
-                _blas_saved = blas_threads()
+                _blas_saved = {path: int(get()) for path, (get, _) in _blas_controls().items()}
                 _set_blas_threads(1)
             _blas_depth += 1
         return self
@@ -176,7 +173,7 @@ class single_threaded_blas(contextlib.ContextDecorator):
         with _lock:
             _blas_depth -= 1
             if _blas_depth == 0:
-                _set_blas_threads(list(_blas_saved))
+                _set_blas_threads(dict(_blas_saved))
         return False
 
 
