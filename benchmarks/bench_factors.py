@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/bench_factors.py
 
 Measures (synthetic line scene of tests/factor_scene.py, start 2 deg / 5 cm off):
-* linearising one PointToEdgeFactor of N rows (robust Cauchy, Scalar reweighting);
+* linearising one PointToEdgeFactor of N rows (robust Cauchy, Scalar reweighting; N = 80 is a
+  window of the calibrator's 3 px rounds, ~3850 rows over 48 windows) and one HandEyeFactor;
 * a batch solve (Levenberg-Marquardt + Marginals + observability) for K windows;
 * iSAM2: mean time to add one window (update + 3 relinearisation updates).
 """
@@ -41,7 +42,7 @@ def _best(f, repeat=5):
 
 def bench_linearize():
     rng = np.random.default_rng(0)
-    for n in (500, 2000, 10000):
+    for n in (80, 500, 2000, 10000):
         pc = np.c_[rng.uniform(-2, 2, (n, 2)), rng.uniform(1, 8, n)]
         X = gtsam.Pose3.Expmap(0.3 * rng.normal(size=6))
         L = gtsam.Pose3.Expmap(0.3 * rng.normal(size=6))
@@ -53,6 +54,18 @@ def bench_linearize():
         v.insert(lidar_key(0), L)
         t = _best(lambda: [f.factor.linearize(v) for _ in range(20)]) / 20
         print(f"point_to_edge linearize N={n}: {t * 1e3:.3f} ms")
+    from evlcal.factors import HandEyeFactor, rotation_key
+
+    X = gtsam.Pose3.Expmap(0.3 * rng.normal(size=6))
+    L = gtsam.Pose3.Expmap(0.3 * rng.normal(size=6))
+    R = gtsam.Rot3.Expmap(0.3 * rng.normal(size=3))
+    f = HandEyeFactor(X_KEY, lidar_key(0), rotation_key(0), sigma_rad=2e-3)
+    v = gtsam.Values()
+    v.insert(X_KEY, X)
+    v.insert(lidar_key(0), L)
+    v.insert(rotation_key(0), R)
+    t = _best(lambda: [f.factor.linearize(v) for _ in range(200)]) / 200
+    print(f"hand_eye linearize: {t * 1e3:.3f} ms")
 
 
 def bench_solve():
@@ -65,6 +78,7 @@ def bench_solve():
         npts = sum(len(w.points) for w in scene.windows)
         t = time.perf_counter()
         sol = g.solve(X0)
+        _ = sol.observability  # Marginals + observability are computed on first read: timed as before
         dt = time.perf_counter() - t
         er, et, _ = pose_error(scene.X, sol.X)
         print(f"batch solve K={k} windows, {npts} rows: {dt * 1e3:.0f} ms ({sol.iterations} LM iterations, "
