@@ -80,8 +80,9 @@ class WindowState:
 
 def associate_windows(states, edges, occluders, K, cam, X, gate, m, use_holdout, lag_px=0.0, dark_px=0.0):
     """Point-to-edge association of every localised window (fitted ones, or the held-out
-    ones with ``use_holdout``) at extrinsic ``X``; ``gate`` px, ``m`` nearest event pixels.
-    Returns {window index: association.Association}."""
+    ones with ``use_holdout``) at extrinsic ``X``; ``gate`` px, ``m`` nearest event pixels;
+    ``occluders`` the z-buffer's cloud (M,3, lidar0; transposed once here for all the windows) or an
+    :class:`~.association.Occluders`.  Returns {window index: association.Association}."""
     out = {}
     cfg = AssociationConfig(m=m, gate_px=gate)
     if occluders is not None and not isinstance(occluders, Occluders):
