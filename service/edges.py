@@ -65,7 +65,12 @@ Pipeline of :func:`extract_edges`:
    ``ring_refl_share`` of the step to its other partner; the point is placed half a column
    towards the partner (on the pixel itself when its reflectivity lies between its two
    neighbours' - the beam straddled the edge, ``ring_mixed_share``), or on the side planes'
-   crease.  The edge's other pixels (partner in the next ring) stay in the gap, half a ring
+   crease; a depth crossing goes ``ring_depth_cross_s`` (0.3) of a column towards its partner,
+   not half: the near pixel's beam returns the foreground once part of its footprint hits it, so
+   the contour lies nearer the near pixel (simulator: median 0.3 of the column, the previous
+   measurement; spinning32 1 s, sampling rule, precision +0.002 lab, with
+   ``bridge_pair_cos`` 0.5 office 0.922 / 0.698 -> 0.920 / 0.703, lab 0.901 / 0.632 -> 0.903 /
+   0.636).  The edge's other pixels (partner in the next ring) stay in the gap, half a ring
    gap from their partner (dropping those next to crossings raised the simulator precision
    only with a line projection across columns, and made a lab calibration worse).
    **Column creases** (``ring_column_creases``, ring images only): all rings fire at a column's
@@ -111,7 +116,7 @@ Pipeline of :func:`extract_edges`:
    the same side (and, for reflectivity, have the same sign) are linked within
    ``bridge_pair_gaps`` ring gaps when the directions agree to acos ``bridge_pair_cos`` (the PCA
    directions of crossings are tilted by the edge's in-gap pixels; spinning32 1 s, sampling
-   rule, coverage +0.009-0.010, precision -0.004-0.005).  (Simulator, spinning32 1 s, seed 0, precision /
+   rule, coverage +0.009-0.010, precision -0.004-0.005 at 0.7; 0.5 adds +0.004 coverage).  (Simulator, spinning32 1 s, seed 0, precision /
    coverage under the issue's tolerance: office 0.649 / 0.315 -> 0.724 / 0.390, lab 0.594 /
    0.269 -> 0.678 / 0.343 with ring crossings.)  The cloud is thinned on a voxel grid of
    ``spacing_m`` (one kept point per voxel, the one nearest the voxel's centroid) to an
@@ -1008,8 +1013,8 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   ring_priority_rows: int | None = 1, ring_column_creases: bool = True,
                   ring_crease_deg: float = 45.0, ring_crease_sigmas: float = 3.0,
                   ring_gap_depth_max_step: float | None = 0.03, bridge_pair_gaps: float | None = 2.0,
-                  ring_crease_cols: int | None = 3,
-                  bridge_pair_cos: float = 0.7,
+                  ring_crease_cols: int | None = 3, ring_depth_cross_s: float = 0.3,
+                  bridge_pair_cos: float = 0.5,
                   bridge_cross_gaps: float = 5.0, bridge_cross_cos: float = 0.97,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
@@ -1337,6 +1342,8 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         side_code = np.where(cross, side_code, 0).astype(np.int8)
         mid |= cross
         s_mid[ys_d.size + ys_c.size:][r_mixed] = 0.0
+        if ring_depth_cross_s != 0.5:
+            s_mid[:ys_d.size] = np.where(cross[:ys_d.size], ring_depth_cross_s, 0.5)
     on_crease = np.zeros(pos.shape[0], bool)
     ra, re = model.resolution_rad
     test = (p_ok if crease_check else mid).copy()
