@@ -548,15 +548,16 @@ def _sim_scores(sim, res, lidar, static_s=1.0, sampling=False):
 # (Avia unchanged).  2026-12-14, column creases (the lines of a column's rows v-1, v and v+1, v+2
 # meet between two rings: floor-wall, wall-ceiling and box-top corners, no Canny step), steep
 # in-gap depth edges and those of the first / last ring dropped, crossing pairs bridged, creases
-# between two columns of a ring (side planes), measured:
-#   spinning32 office 0.754 / 0.535 | 0.922 / 0.698,   lab 0.740 / 0.487 | 0.901 / 0.632
-# (Avia bit-identical; 3 s static: office 0 0.763 / 0.541 | 0.921 / 0.694, office 1 0.783 / 0.569 |
-# 0.939 / 0.722, lab 0 0.750 / 0.484 | 0.899 / 0.633, lab 1 0.739 / 0.474 | 0.906 / 0.635).  The
-# issue's targets (90 % / 70 %) are NOT met by the spinning32 at 1 s: precision is met under the
-# sampling rule, coverage is not (0.70 / 0.63); under the issue's own rule neither is.  The Avia
+# between two columns of a ring (side planes), depth crossings 0.3 of a column out, measured:
+#   spinning32 office 0.753 / 0.543 | 0.920 / 0.703,   lab 0.743 / 0.492 | 0.903 / 0.636
+# (Avia bit-identical; 3 s static: office 0 0.761 / 0.547 | 0.918 / 0.698, office 1 0.782 / 0.570 |
+# 0.938 / 0.723, lab 0 0.752 / 0.488 | 0.900 / 0.637, lab 1 0.738 / 0.475 | 0.905 / 0.636).  The
+# issue's targets (90 % / 70 %) are NOT met by the spinning32 at 1 s: under the sampling rule the
+# office meets both, the lab its precision only (coverage 0.64); under the issue's own rule
+# neither preset meets either.  The Avia
 # meets them with a 3 s static stage (test below).
 _FLOORS = {"avia": {"issue": (0.87, 0.58), "sampling": (0.87, 0.58)},
-           "spinning32": {"issue": (0.72, 0.47), "sampling": (0.89, 0.61)}}
+           "spinning32": {"issue": (0.73, 0.48), "sampling": (0.89, 0.62)}}
 
 
 @pytest.mark.e2e
