@@ -1093,17 +1093,19 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
     cnt = np.bincount(pf, minlength=npx).astype(np.float64)
     observed_flat = cnt > 0
     c = np.maximum(cnt, 1.0)
-    depth_flat = (np.bincount(pf, weights=rs[fg], minlength=npx) / c).astype(np.float32)
+    rsf = rs[fg]
+    r_mean = np.bincount(pf, weights=rsf, minlength=npx) / c
+    depth_flat = r_mean.astype(np.float32)
     refl_flat = (np.bincount(pf, weights=refl[sf], minlength=npx) / c).astype(np.float32)
     cen = np.stack([np.bincount(pf, weights=xyz[sf, k], minlength=npx) for k in range(3)], 1) / c[:, None]
     uf, vf = u[sf], v[sf]
     range_se = None
     if model.kind == "spherical" and ring_column_creases:
         # standard error of each pixel's mean range (m): the noise of the column creases' lines
-        r_mean = np.bincount(pf, weights=rs[fg], minlength=npx) / c
-        r_var = np.bincount(pf, weights=(rs[fg] - r_mean[pf]) ** 2, minlength=npx) / c
+        rf64 = rsf.astype(np.float64)
+        r_var = np.maximum(np.bincount(pf, weights=rf64 * rf64, minlength=npx) / c - r_mean * r_mean, 0.0)
         range_se = np.sqrt(r_var / c).reshape(H, W)
-    del u, v, r, pix, rs, sel, fg, reach
+    del u, v, r, pix, rs, rsf, sel, fg, reach
     observed = observed_flat.reshape(H, W)
     tm["aggregate"] = time.perf_counter() - t
 
