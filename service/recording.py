@@ -380,7 +380,7 @@ class Recording:
             t += window_ns
 
     def event_counts(self, bin_ns: int, t0: int | None = None, t1: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Event count per time bin: ``(bin_start_ns, counts)``.  Reads only indices."""
+        """Event count per time bin: ``(bin_start_ns, counts)``.  Reads at most the event times."""
         if not self.event_count:
             return np.empty(0, np.int64), np.empty(0, np.int64)
         lo, hi = self._event_time_bounds()
@@ -389,9 +389,36 @@ class Recording:
         if bin_ns <= 0:
             raise RecordingError(f"bin_ns must be positive, got {bin_ns}")
         edges = np.arange(start, stop + bin_ns, bin_ns, dtype=np.int64)
-        # one lookup per bin edge, not per event; the last bin ends at ``stop`` (events at t >= t1 are not counted)
-        idx = np.array([self._event_index(int(e)) for e in np.minimum(edges, stop)], np.int64)
+        # the last bin ends at ``stop`` (events at t >= t1 are not counted)
+        idx = self._event_indices(np.minimum(edges, stop))
         return edges[:-1], np.diff(idx)
+
+    _TIMES_CHUNK = 1 << 21  # events whose times _event_indices reads at a time (16 MB)
+    _LOOKUPS_MAX = 512  # up to this many times, one lookup each (as fast as reading the times there)
+
+    def _event_indices(self, ts: np.ndarray) -> np.ndarray:
+        """``_event_index`` of each of the ascending times ``ts`` (ns): the event times between
+        the first and the last are read in chunks of ``_TIMES_CHUNK`` and searched, instead of one
+        lookup (one file read) per time.  Office 3 s + 4 s native file, 14 000 edges of 0.5 ms
+        bins: 0.16 -> 0.04 s (700 edges of 10 ms: 0.03 s either way)."""
+        ts = np.asarray(ts, np.int64)
+        if ts.shape[0] <= self._LOOKUPS_MAX:
+            return np.array([self._event_index(int(t)) for t in ts], np.int64)
+        out = np.empty(ts.shape[0], np.int64)
+        i0, i1 = self._event_index(int(ts[0])), self._event_index(int(ts[-1]))
+        j, pos = 0, i0  # ts[:j] are done; the rest lie at index >= pos
+        while pos < i1 and j < ts.shape[0]:
+            t = self._read_event_times(pos, min(i1, pos + self._TIMES_CHUNK))
+            k = np.searchsorted(t, ts[j:], side="left")
+            n = int(np.searchsorted(k, t.shape[0], side="left"))  # k ascends: those inside this chunk
+            out[j:j + n] = pos + k[:n]
+            j, pos = j + n, pos + t.shape[0]
+        out[j:] = i1
+        return out
+
+    def _read_event_times(self, i0: int, i1: int) -> np.ndarray:
+        """Times (int64 ns) of the events ``[i0, i1)``; readers may read the time column alone."""
+        return np.asarray(self._read_events(i0, i1).t, np.int64)
 
     def points(self, t0: int | None = None, t1: int | None = None) -> LidarPoints:
         """LiDAR points whose own timestamp lies in ``[t0, t1)``."""

@@ -146,6 +146,26 @@ def test_iter_events_and_event_counts(mem, native_file):
             np.testing.assert_array_equal(starts, mem_starts)
 
 
+def test_event_counts_read_the_times_in_chunks(mem, native_file, monkeypatch):
+    """Many bins (more than the one-lookup-per-edge limit) are counted from the event times read
+    in chunks: the same counts as a histogram of the times whatever the chunk size, including
+    chunks smaller than a bin and bins straddling chunk joins."""
+    from evlcal.service.recording import Recording
+
+    t = mem.all_events.t
+    with NativeRecording(native_file) as rec:
+        for chunk in (997, 10_000, 1 << 21):
+            monkeypatch.setattr(Recording, "_TIMES_CHUNK", chunk)
+            for bin_ns, t0, t1 in ((100_000, None, None), (37_000, int(t[0]) - 5 * 10**6, int(t[0]) + 10**8)):
+                starts, counts = rec.event_counts(bin_ns, t0, t1)
+                assert len(counts) > Recording._LOOKUPS_MAX
+                ref, _ = np.histogram(t, bins=np.append(starts, starts[-1] + bin_ns))
+                if t1 is not None:  # the last bin ends at t1
+                    ref[-1] = np.count_nonzero((t >= starts[-1]) & (t < t1))
+                np.testing.assert_array_equal(counts, ref)
+                np.testing.assert_array_equal(mem.event_counts(bin_ns, t0, t1)[1], counts)
+
+
 def test_ms_index_at_chunk_boundaries(tmp_path, monkeypatch):
     """Chunks split exactly on, just before and just after ms edges, duplicates across chunk joins, and an
     index built in several passes (small build step) must all give the searchsorted ground truth."""

@@ -246,6 +246,9 @@ class NativeRecording(Recording):
     def _read_events(self, i0: int, i1: int) -> EventArray:
         return EventArray(*(self._ev[k][i0:i1] for k in ("x", "y", "t", "p")))
 
+    def _read_event_times(self, i0: int, i1: int) -> np.ndarray:
+        return np.asarray(self._ev["t"][i0:i1], np.int64)
+
     def _read_points(self, i0: int, i1: int) -> LidarPoints:
         return LidarPoints(self._pt["xyz"][i0:i1], self._pt["reflectivity"][i0:i1], self._pt["t"][i0:i1],
                            self._pt["scan"][i0:i1])
