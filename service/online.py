@@ -83,6 +83,7 @@ from .calibrator import CalibrateParams, nominal_extrinsic
 from .estimation import (WindowState, associate_windows, json_safe, omega_information, pivot_from_motion,
                          rotation_angle_deg)
 from .errors import CalibrationError, EvlcalError
+from .parallel import single_threaded_blas
 from .recording import Recording
 
 __all__ = ["ESTIMATE_SCHEMA", "OnlineParams", "OnlineEstimator", "preload"]
@@ -896,6 +897,7 @@ class OnlineEstimator:
         })
 
     # ------------------------------------------------------------------ driver
+    @single_threaded_blas()  # numpy's BLAS threads only spin on these small products (parallel.py); same results
     def step(self, rec: Recording, *, final: bool = False) -> list[dict]:
         """Advance with the buffered ``rec`` (a snapshot); returns the new estimate documents
         (at most one per step, about the newest window integrated).  ``final``: no more data

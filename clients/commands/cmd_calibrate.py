@@ -116,8 +116,11 @@ def run(args) -> int:
     else:
         if args.recording is None:
             raise CalibrationError("calibrate needs an INPUT recording (or --remote RIG)")
-        from evlcal.service.calibrator import calibrate
+        from evlcal.service import parallel
+        from evlcal.service.calibrator import CalibrateParams, calibrate
 
+        # the helper process starts (~0.5 s of Python start-up) while the recording is opened
+        parallel.warm_up(max(0, int(CalibrateParams.from_dict(params).workers) - 1))
         rec = open_from_args(args)
         bar = _Bar("calibrate", not args.quiet)
         try:
