@@ -99,7 +99,8 @@ class _Timeline:
     processes' CPU time sampled from /proc every ``dt`` s (Linux)."""
 
     # (module, attribute) of the functions whose calls become spans; "Class.method" for methods
-    TARGETS = [("static_stage", "find_static_interval"), ("edges", "static_edges"),
+    TARGETS = [("static_stage", "find_static_interval"), ("static_stage", "start_static_edges"),
+               ("static_stage", "EdgesJob.result"),
                ("calibrator", "start_motion_stage"), ("calibrator", "finish_motion_stage"),
                ("registration", "StaticMap.__init__"), ("calibrator", "_localise"),
                ("calibrator", "_solve_round"), ("calibrator", "_AssociationShare.__call__"),
