@@ -9,8 +9,9 @@ against the simulator's truth.  The goal is a factor <= 1.0 on
 
     .venv/bin/python benchmarks/bench_calibrate.py [--static 3 --motion 4] [--append] [--timeline]
 
-``--timeline`` also prints wall-clock spans of the calibrator's stages (this process) with the
-CPU that this process and the helper used inside each, and a strip chart of both processes' CPU
+Each run also times a fixed single-threaded workload first (the speed probe), since this machine's
+speed varies from minute to minute.  ``--timeline`` also prints wall-clock spans of the calibrator's
+stages (this process) with the CPU that this process and the helper used inside each, and a strip chart of both processes' CPU
 use per 0.25 s (sampled from /proc every 20 ms): which one is busy when.  The wrappers and the
 sampler cost a few ms.
 """
@@ -55,6 +56,7 @@ def main() -> None:
         write_native(path, sim.recording)
         out = Path(d) / "result.json"
         tl = _Timeline() if args.timeline else None
+        probe_s = _speed_probe()
         load = os.getloadavg()[0]
         c0, w0, h0 = time.process_time(), time.perf_counter(), helper_cpu_s()
         if tl is not None:
@@ -73,7 +75,7 @@ def main() -> None:
         f"from the nominal; exit {rc}, status {doc['status']}",
         f"wall {wall:.1f} s -> real-time factor {wall / length_s:.2f}; CPU {cpu + cpu_h:.1f} s = this process "
         f"{cpu:.1f} + helper {cpu_h:.1f} (CPU / length {(cpu + cpu_h) / length_s:.2f}); 1-min load average at the "
-        f"start {load:.1f}, at the end {load_end:.1f}",
+        f"start {load:.1f}, at the end {load_end:.1f}; speed probe {probe_s:.2f} s (see _speed_probe)",
         "stages (s, wall): " + ", ".join(f"{k[:-2] if k.endswith('_s') else k} {v:.1f}" for k, v in tm.items())
         + (" (relocalisation is part of estimation)" if "relocalisation_s" in tm else ""),
         "starts run: " + ", ".join(f"{s_['start']} ({s_.get('rounds', '?')} rounds)" for s_ in doc["diagnostics"]["starts"])
@@ -92,6 +94,18 @@ def main() -> None:
         with res.open("a") as f:
             f.write(f"\n## evlcal calibrate, whole (benchmarks/bench_calibrate.py) — {stamp}; 2 cores, 24 GiB, "
                     f"Debian 12, Python {platform.python_version()}\n\n```\n{text}\n```\n")
+
+
+def _speed_probe() -> float:
+    """Seconds of a fixed single-threaded workload (a 20 M-step Python loop), run just before the
+    calibration: this machine's speed varies by up to 1.6x from minute to minute with no load of
+    its own (2026-12-14: 1.31-2.15 s), so a wall time is only comparable with one taken at a
+    similar probe (or back to back)."""
+    t = time.perf_counter()
+    s = 0
+    for i in range(20_000_000):
+        s += i
+    return time.perf_counter() - t
 
 
 class _Timeline:
