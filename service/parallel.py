@@ -87,7 +87,12 @@ def _noop() -> int:
 
 
 def _init_helper() -> None:
-    """A helper's start: one BLAS thread (see the module doc)."""
+    """A helper's start: one BLAS thread (see the module doc), also for the OpenBLAS libraries its
+    tasks load later (OpenCV's wheel bundles one of its own, which otherwise starts with a thread per
+    core): OpenBLAS reads ``OPENBLAS_NUM_THREADS`` when it is loaded."""
+    import os
+
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
     try:
         _set_blas_threads(1)
     except Exception:  # noqa: BLE001 - a failing initializer would break the helper; it runs as it is

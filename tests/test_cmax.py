@@ -236,6 +236,8 @@ def test_one_blas_thread_in_the_calibration_gives_the_same_window(cam):
     assert a.converged and _rel_err(a.omega, sim.omega_at(T_K)) < 0.02
     exs = parallel.helpers(1)
     if exs:
+        # also the OpenBLAS that OpenCV's wheel bundles, loaded by a task after the helper started
+        exs[0].submit(exec, "import cv2").result()
         assert set(exs[0].submit(parallel.blas_threads).result()) == {1}
 
 
