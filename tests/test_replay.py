@@ -205,7 +205,10 @@ def test_simulator_recording_through_a_router_process_served_equals_offline(tmp_
         rig = Rig(session, "sim", timeout=5.0)
         rig.wait_for_service(20)
         watch = rig.watch(timeout=5.0)
-        rp = subprocess.run(EVLCAL + ["replay", str(tmp_path / "sim.h5"), "--rig", "sim", "--rate", "0.5", "--quiet",
+        # at 0.25x real time: at 0.5x the online worker published only one estimate in 7 of 8 runs on
+        # 2026-12-14 (f5a0c19's code too: the machine ran slower that day); 3-4 at 0.25x.  Its latency at
+        # real time is benchmarks/bench_online.py's business
+        rp = subprocess.run(EVLCAL + ["replay", str(tmp_path / "sim.h5"), "--rig", "sim", "--rate", "0.25", "--quiet",
                                       "--config", str(cli_cfg)], capture_output=True, text=True, timeout=120, env=_env())
         assert rp.returncode == 0, rp.stderr
         assert json.loads(rp.stdout.strip().splitlines()[-1])["accepted"] is True
