@@ -9,8 +9,8 @@ against the simulator's truth.  The goal is a factor <= 1.0 on
 
     .venv/bin/python benchmarks/bench_calibrate.py [--static 3 --motion 4] [--append] [--timeline]
 
-Each run also times a fixed single-threaded workload first (the speed probe), since this machine's
-speed varies from minute to minute.  ``--timeline`` also prints wall-clock spans of the calibrator's
+Each run also times a fixed single-threaded workload first (the speed probe, a hint of this
+machine's speed, which varies from minute to minute).  ``--timeline`` also prints wall-clock spans of the calibrator's
 stages (this process) with the CPU that this process and the helper used inside each, and a strip chart of both processes' CPU
 use per 0.25 s (sampled from /proc every 20 ms): which one is busy when.  The wrappers and the
 sampler cost a few ms.
@@ -97,10 +97,11 @@ def main() -> None:
 
 
 def _speed_probe() -> float:
-    """Seconds of a fixed single-threaded workload (a 20 M-step Python loop), run just before the
-    calibration: this machine's speed varies by up to 1.6x from minute to minute with no load of
-    its own (2026-12-14: 1.31-2.15 s), so a wall time is only comparable with one taken at a
-    similar probe (or back to back)."""
+    """Seconds of a fixed single-threaded workload (a 20 M-step Python loop in a function), run just
+    before the calibration.  This machine's speed varies from minute to minute with no load of its
+    own; the probe catches only part of it: on 2026-12-14 the same loop at module level (slower: global
+    variables) took 1.31-2.15 s in a slow hour, and this one 0.54-0.64 s while the calibration's wall
+    time still ranged 7.1-8.6 s.  Compare wall times back to back, with the probe as a hint."""
     t = time.perf_counter()
     s = 0
     for i in range(20_000_000):
