@@ -94,9 +94,11 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 def right_jacobian_inverse(phi: np.ndarray) -> np.ndarray:
     """Inverse right Jacobian of SO(3): ``Log(R Exp(d)) = Log(R) + Jr^-1(Log R) d + O(d^2)``."""
-    phi = np.asarray(phi, dtype=np.float64)
-    theta = float(np.linalg.norm(phi))
-    w = skew(phi)
+    e = np.asarray(phi, dtype=np.float64).reshape(3)
+    theta = float(np.sqrt(e @ e))
+    # [e]x written out (skew() is general over rows; the hand-eye callback calls this ~15 times per
+    # window per solve)
+    w = np.array([[0.0, -e[2], e[1]], [e[2], 0.0, -e[0]], [-e[1], e[0], 0.0]])
     if theta < 1e-5:
         coef = 1.0 / 12.0
     else:

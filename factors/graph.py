@@ -90,7 +90,7 @@ from .point_to_edge import (
     point_to_edge_residuals,
     reprojection_stats,
 )
-from .rotation import HandEyeFactor, omega_between_measurement, rotation_between_factor
+from .rotation import HandEyeFactor, _omega_between
 
 __all__ = [
     "X_KEY",
@@ -594,12 +594,9 @@ class _WindowBuilder:
                 dt = (w.t_ns - prev.t_ns) * 1e-9
                 if 0 < dt <= o.max_between_dt_s:
                     # omega_between_measurement on the validated informations, their inverses kept per window
-                    cov = (_omega_covariance(prev) + _omega_covariance(w)) * (dt * dt / 4.0)
-                    info = np.linalg.inv(cov)
-                    meas = gtsam.Rot3.Expmap(0.5 * (prev.omega + w.omega) * dt)
-                    factors.append(gtsam.BetweenFactorRot3(
-                        rotation_key(prev.index), rotation_key(w.index), meas,
-                        gtsam.noiseModel.Gaussian.Information(0.5 * (info + info.T))))
+                    meas, info = _omega_between(prev.omega, w.omega, dt, _omega_covariance(prev), _omega_covariance(w))
+                    factors.append(gtsam.BetweenFactorRot3(rotation_key(prev.index), rotation_key(w.index), meas,
+                                                           gtsam.noiseModel.Gaussian.Information(info)))
         return factors, edge, init
 
 

@@ -60,8 +60,13 @@ def omega_between_measurement(omega_k, omega_k1, dt_s: float, information_k, inf
     dt = float(dt_s)
     if not np.isfinite(dt) or dt <= 0:
         raise FactorInputError(f"dt_s: must be a positive number of seconds, got {dt_s}")
-    cov = (np.linalg.inv(as_information("information_k", information_k, 3))
-           + np.linalg.inv(as_information("information_k1", information_k1, 3))) * (dt * dt / 4.0)
+    return _omega_between(w0, w1, dt, np.linalg.inv(as_information("information_k", information_k, 3)),
+                          np.linalg.inv(as_information("information_k1", information_k1, 3)))
+
+
+def _omega_between(w0: np.ndarray, w1: np.ndarray, dt: float, cov_k: np.ndarray, cov_k1: np.ndarray):
+    """:func:`omega_between_measurement` on checked inputs, from the omegas' 3x3 covariances."""
+    cov = (cov_k + cov_k1) * (dt * dt / 4.0)
     info = np.linalg.inv(cov)
     return gtsam.Rot3.Expmap(0.5 * (w0 + w1) * dt), 0.5 * (info + info.T)
 
@@ -75,24 +80,12 @@ def rotation_between_factor(key_k: int, key_k1: int, measured, information) -> g
 _I3 = np.eye(3)
 
 
-def _jr_inverse(e: np.ndarray) -> np.ndarray:
-    """:func:`right_jacobian_inverse` of one 3-vector, the same arithmetic without its
-    conversions (the hand-eye callback runs ~15 times per window per solve)."""
-    theta = float(np.sqrt(e @ e))
-    w = np.array([[0.0, -e[2], e[1]], [e[2], 0.0, -e[0]], [-e[1], e[0], 0.0]])
-    if theta < 1e-5:
-        coef = 1.0 / 12.0
-    else:
-        coef = 1.0 / theta**2 - (1.0 + np.cos(theta)) / (2.0 * theta * np.sin(theta))
-    return _I3 + 0.5 * w + coef * (w @ w)
-
-
 def _hand_eye(RX: np.ndarray, RL: np.ndarray, RC: np.ndarray, with_jacobian: bool):
     E = RL.T @ RX @ RC @ RX.T
     e = np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(E)), dtype=np.float64).reshape(3)
     if not with_jacobian:
         return e, None
-    Ji = _jr_inverse(e)
+    Ji = right_jacobian_inverse(e)
     HX = np.zeros((3, 6))
     HX[:, :3] = Ji @ RX @ (RC.T - _I3)
     HL = np.zeros((3, 6))

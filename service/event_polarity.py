@@ -32,11 +32,16 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-__all__ = ["edge_polarity", "dark_signs", "LagDarkEstimate", "update_lag_dark"]
+__all__ = ["edge_polarity", "dark_signs", "LagDarkEstimate", "update_lag_dark", "POLARITY_EVENTS"]
+
+
+# the edge pixels' polarity is voted from at most this many events of a window (a sixth of a 3 rad/s
+# window's; the motion stage votes it with the same cap: CmaxConfig.polarity_events)
+POLARITY_EVENTS = 25_000
 
 
 def edge_polarity(camera, config, events, t_k: int, omega, uv: np.ndarray, *, accel=None,
-                  pixel_mask: np.ndarray | None = None, max_events: int | None = 25_000) -> np.ndarray:
+                  pixel_mask: np.ndarray | None = None, max_events: int | None = POLARITY_EVENTS) -> np.ndarray:
     """Mean polarity (M,) in [-1, 1] of the events at the edge pixels ``uv`` (M,2, undistorted
     pixels of the window's sharp image, e.g. :attr:`evlcal.service.cmax.EdgePixels.uv`).
 

@@ -118,6 +118,7 @@ class MotionJob:
 def start_motion_stage(rec: Recording, cfg, t_static_end: int) -> MotionJob:
     """Plan the windows and send the later runs to a helper process (when ``cfg.workers`` > 1)."""
     from .cmax import CmaxConfig
+    from .event_polarity import POLARITY_EVENTS
     from .event_window import plan_windows
 
     if cfg.motion_interval_ns is not None:
@@ -144,12 +145,12 @@ def start_motion_stage(rec: Recording, cfg, t_static_end: int) -> MotionJob:
     # error 1.34 %, curvature shape 1.5 % (median; max 4.5 %) off stride 2's; only its shape is used
     # (estimation.omega_information) and it seeds the Newton steps
     # the edge pixels' polarity (the events' dark-side offset, event_polarity) is voted in the sharp image's
-    # own warp, from at most 25 k of its events: the same values to the last bit as event_polarity.edge_polarity
-    # of the solved windows, which took 0.36 s CPU after the motion stage (60 windows, office 3 s + 4 s)
+    # own warp, from at most POLARITY_EVENTS (25 k) of its events: the same values to the last bit as
+    # event_polarity.edge_polarity of the solved windows, which took 0.36 s CPU after the motion stage (60 windows, office 3 s + 4 s)
     pol = bool(getattr(cfg, "joint", True) and getattr(cfg, "estimate_dark_side", False)
                and getattr(cfg, "estimate_event_lag", False))
     cmax_cfg = CmaxConfig(max_events=fit, image_max_events=int(cfg.cmax_max_events), direct_newton=False,
-                          hessian_stride=4, polarity_events=25_000 if pol else 0)
+                          hessian_stride=4, polarity_events=POLARITY_EVENTS if pol else 0)
     # the windows in _CHAINS contiguous runs, each warm-started along itself (its first window
     # from the coarse initialisation): independent, so a helper process solves the later runs
     # while this one solves the first; the split does not depend on the number of workers
