@@ -84,7 +84,18 @@ Pipeline of :func:`extract_edges`:
    With ``ring_crease_cols`` the same lines along the rings (``ring_crease_cols`` columns each
    side, the middle pixel on the chord) give crease candidates between two columns, kept where
    the side planes meet between them and placed there, like ring crossings (a vertical box
-   corner whose faces look alike to the LiDAR).  A depth edge placed in the gap between two rings is dropped
+   corner whose faces look alike to the LiDAR).  The first and last ring pairs are not taken for
+   a jump by the slope test alone (the slope beyond them is unknown; a ceiling seen at a grazing
+   angle by the top two rings recedes fast: ``ring_end_pairs_open``).  **Single-ring creases**
+   (``ring_single_creases``): where one surface of a crease is seen by one ring only (a ceiling in
+   the top ring, a floor in the bottom one, a box top) and the other by three collinear rows of
+   the column, the corner is taken as square and placed at the foot of the lone pixel on the
+   other surface's line, kept where that lies between the two rings' rays (spinning32 1 s,
+   sampling rule, coverage office 0.706 -> 0.722, lab 0.662 -> 0.683).  A depth crossing whose
+   near surface recedes along the ring (``ring_depth_extrapolate``: a box side seen at a grazing
+   angle) takes its range from the line of the near pixel and the one behind it, extended to the
+   crossing's bearing (the contour is where that surface ends), when the two ranges are within
+   ``ring_extrapolate_rel``.  A depth edge placed in the gap between two rings is dropped
    when its near surface recedes across the rings by more than ``ring_gap_depth_max_step``
    (relative range step per ring; a box top seen at grazing incidence: where it ends in the gap
    is unknown, and half a gap on its plane was 10-25 cm off) or its slope is unknown (first and
@@ -973,6 +984,69 @@ def _column_creases(X: np.ndarray, ok: np.ndarray, se: np.ndarray, min_angle_deg
     return vv + k, uu, pt[vv, uu], turn[vv, uu]
 
 
+def _single_ring_creases(X: np.ndarray, ok: np.ndarray, se: np.ndarray, step: np.ndarray,
+                         min_angle_deg: float = 45.0, min_sigmas: float = 3.0
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Creases between two rings where one of the two surfaces is seen by ONE ring only.
+
+    ``X`` (H,W,3) the pixels' 3D centres (LiDAR frame, metres), ``ok`` (H,W) usable pixels, ``se``
+    (H,W) the standard error of each pixel's range (m), ``step`` (H - 1, W) a log-depth jump
+    between rows v and v + 1.  :func:`_column_creases` needs two rows on each side; here the line
+    of rows v + 1, v + 2, v + 3 of a column (collinear within ``min_sigmas`` times their noise, no
+    step between them nor to row v) meets a row v with no usable row above it (the first ring, a
+    step or no data: a ceiling seen by the top ring only, a box top seen by one ring), or,
+    mirrored, the line of rows v, v - 1, v - 2 meets a lone row v + 1.  Where the lone pixel lies
+    off that line by more than ``min_angle_deg`` (and ``min_sigmas`` times the line's noise), the
+    crease is on the line: the corner is taken as square (the lone pixel's surface perpendicular
+    to the line, as walls, ceilings, floors and box faces are), i.e. at the foot of the lone
+    pixel on the line, kept only where that lies between the two rings' rays.
+    Returns ``(v, u, point (K,3), angle (K,) radians)`` with v the upper row of the pair.
+    """
+    H, W = ok.shape
+    empty = (np.empty(0, np.int64), np.empty(0, np.int64), np.empty((0, 3)), np.empty(0))
+    if H < 4:
+        return empty
+    s2 = se * se
+    n = H - 3
+    out = []
+    for lone_up in (True, False):
+        # rows of the lone pixel L, the line's end next to the gap A, its middle M and far end B
+        if lone_up:
+            iL, iA, iM, iB = 0, 1, 2, 3                    # lone row v = 0 .. H - 4
+            beyond = np.concatenate([np.ones((1, W), bool), ~ok[:n - 1] | step[:n - 1]], 0)
+            v_up = np.arange(n)
+            st = step[0:n] | step[1:n + 1] | step[2:n + 2]
+        else:
+            iL, iA, iM, iB = 3, 2, 1, 0                    # lone row v + 1 = 3 .. H - 1
+            beyond = np.concatenate([~ok[4:] | step[3:], np.ones((1, W), bool)], 0)
+            v_up = np.arange(2, H - 1)
+            st = step[0:n] | step[1:n + 1] | step[2:n + 2]
+        L, A, M, B = (X[k:k + n] for k in (iL, iA, iM, iB))
+        good = ok[iL:iL + n] & ok[iA:iA + n] & ok[iM:iM + n] & ok[iB:iB + n] & ~st & beyond
+        sL, sA, sM, sB = (s2[k:k + n] for k in (iL, iA, iM, iB))
+        d = A - B
+        dn = np.linalg.norm(d, axis=-1)
+        dh = d / np.maximum(dn, 1e-12)[..., None]
+        q = M - B
+        off = np.linalg.norm(q - np.einsum("...k,...k", q, dh)[..., None] * dh, axis=-1)
+        good &= off <= min_sigmas * np.sqrt(sM + 0.5 * (sA + sB) + 1e-8) + 0.002 * np.linalg.norm(M, axis=-1)
+        e = L - A
+        en = np.linalg.norm(e, axis=-1)
+        lam = np.einsum("...k,...k", e, dh)
+        with np.errstate(invalid="ignore"):
+            turn = np.arccos(np.clip(lam / np.maximum(en, 1e-12), -1.0, 1.0))
+        noise = np.sqrt((sA + sB) / np.maximum(dn * dn, 1e-18)) + np.sqrt((sA + sL) / np.maximum(en * en, 1e-18))
+        good &= (dn > 0) & (en > 0) & (turn > np.deg2rad(min_angle_deg)) & (turn > min_sigmas * noise) & (lam > 0)
+        pt = A + np.maximum(lam, 0.0)[..., None] * dh
+        # between the two rings' rays (A's and L's)
+        bA = A / np.maximum(np.linalg.norm(A, axis=-1, keepdims=True), 1e-12)
+        bL = L / np.maximum(np.linalg.norm(L, axis=-1, keepdims=True), 1e-12)
+        nrm = np.cross(bA, bL)
+        good &= (np.einsum("...k,...k", np.cross(bA, pt), nrm) >= 0) & (np.einsum("...k,...k", np.cross(pt, bL), nrm) >= 0)
+        vv, uu = np.nonzero(good)
+        out.append((v_up[vv], uu, pt[vv, uu], turn[vv, uu]))
+    return tuple(np.concatenate([o[i] for o in out]) for i in range(4))
+
 def _thin(pos: np.ndarray, spacing: float) -> np.ndarray:
     """Indices of one point per voxel of ``spacing`` m: the one nearest the voxel centroid."""
     if pos.shape[0] == 0:
@@ -1014,7 +1088,9 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   ring_crease_deg: float = 45.0, ring_crease_sigmas: float = 3.0,
                   ring_gap_depth_max_step: float | None = 0.03, bridge_pair_gaps: float | None = 2.0,
                   ring_crease_cols: int | None = 3, ring_depth_cross_s: float = 0.3,
-                  bridge_pair_cos: float = 0.5,
+                  bridge_pair_cos: float = 0.5, ring_depth_extrapolate: bool = True,
+                  ring_extrapolate_rel: float = 0.15, ring_end_pairs_open: bool = True,
+                  ring_single_creases: bool = True,
                   bridge_cross_gaps: float = 5.0, bridge_cross_cos: float = 0.97,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
@@ -1360,6 +1436,39 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         pos[ti[use]] = new_pos[use]
         on_crease[ti] = crease_t
         rng_e = np.linalg.norm(pos, axis=1)
+    if ring_img and ring_crossings and ring_depth_extrapolate and ys_d.size:
+        # a depth crossing whose near surface recedes along the ring (a side face seen at a grazing
+        # angle): the contour is where that surface ends, so its range follows the surface's line
+        # along the ring (the near pixel and the one behind it), not the near pixel's range
+        nd = ys_d.size
+        ex = np.flatnonzero(cross[:nd] & ~on_crease[:nd])
+        if ex.size:
+            yb = ys_d[ex]
+            xb = xs_d[ex] - (px[ex] - xs_d[ex])          # the pixel behind, away from the partner
+            inb = (xb >= 0) & (xb < W)
+            xbc = np.clip(xb, 0, W - 1)
+            fb = yb * W + xbc
+            Xp, Xq = cen[flat[ex]], cen[fb]
+            rp = depth_flat[flat[ex]]
+            rq = depth_flat[fb]
+            okx = inb & observed_flat[fb] & (np.abs(rq - rp) <= ring_extrapolate_rel * rp)
+            dvec = Xp - Xq
+            b_s = pos[ex] / np.maximum(np.linalg.norm(pos[ex], axis=1), 1e-9)[:, None]
+            # closest approach of the ray t b_s and the line Xp + lam dvec
+            a11 = np.ones(ex.size)
+            a12 = -np.einsum("ij,ij->i", b_s, dvec)
+            a22 = np.einsum("ij,ij->i", dvec, dvec)
+            r1 = np.einsum("ij,ij->i", b_s, Xp)
+            r2 = -np.einsum("ij,ij->i", dvec, Xp)
+            det = a11 * a22 - a12 * a12
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tt = (r1 * a22 - a12 * r2) / det
+                lam = (a11 * r2 - a12 * r1) / det
+            okx &= np.isfinite(tt) & (det > 1e-12 * np.maximum(a22, 1e-18)) & (lam >= 0) & (lam <= 1.5) & (tt > 0)
+            okx &= np.abs(tt - rp) <= ring_extrapolate_rel * rp
+            sel_x = ex[okx]
+            pos[sel_x] = b_s[okx] * tt[okx, None]
+            rng_e = np.linalg.norm(pos, axis=1)
     localisation = 0.5 * np.where(mid & ~on_crease, gap, fine) * rng_e
     drop_gap = np.zeros(pos.shape[0], bool)
     if ring_img and ring_gap_depth_max_step is not None and ys_d.size:
@@ -1377,7 +1486,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                             np.full(ys_r.size, REFLECTIVITY_EDGE, np.int8)])
     strength = np.concatenate([d_strength[ys_d, xs_d], c_strength[ys_c, xs_c] if ys_c.size else [],
                                r_contrast[ys_r, xs_r]]).astype(np.float32)
-    n_col_creases = n_ring_creases = 0
+    n_col_creases = n_ring_creases = n_single_creases = 0
     if ring_img and ring_column_creases:
         # creases between two rings (no step for Canny): the intersection of each column's lines;
         # with ring_crease_cols, also creases between two columns of a ring (its lines over
@@ -1388,6 +1497,11 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         dL = np.abs(np.diff(Lc, axis=0))
         sl_up = np.concatenate([np.zeros((1, W)), dL[:-1]], 0)
         sl_dn = np.concatenate([dL[1:], np.zeros((1, W))], 0)
+        if ring_end_pairs_open:
+            # the first and last ring pairs: the slope beyond them is unknown (a ceiling seen at a
+            # grazing angle by the top two rings recedes fast) - not a step by that test alone
+            sl_up[0] = np.where(np.isfinite(dL[0]), dL[0], sl_up[0])
+            sl_dn[-1] = np.where(np.isfinite(dL[-1]), dL[-1], sl_dn[-1])
         vstep = ~((dL - np.fmax(np.nan_to_num(sl_up), np.nan_to_num(sl_dn))) <= step)   # NaN: a step
         usable = observed
         taken = np.zeros(npx, bool)
@@ -1395,6 +1509,9 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         border_f = near_border.ravel()
         groups = [("col", _column_creases(X_img, usable, range_se, ring_crease_deg, min_sigmas=ring_crease_sigmas,
                                           step=vstep))]
+        if ring_single_creases:
+            groups.append(("col1", _single_ring_creases(X_img, usable, range_se, vstep, ring_crease_deg,
+                                                        ring_crease_sigmas)))
         if ring_crease_cols:
             rr_, rc_, rpt, rang = _column_creases(X_img.transpose(1, 0, 2), usable.T, range_se.T, ring_crease_deg,
                                                   min_sigmas=ring_crease_sigmas, k=int(ring_crease_cols))
@@ -1402,7 +1519,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         for kind, (gv, gu, gpt, gang) in groups:
             # one point per free pixel: the first pixel of the pair (upper / left), else the second
             f_a = gv * W + gu
-            f_b = f_a + (W if kind == "col" else 1)
+            f_b = f_a + (1 if kind == "ring" else W)
             use_a = ~taken[f_a]
             keep_g = (use_a | ~taken[f_b]) & ~border_f[f_a] & ~border_f[f_b]
             fsel = np.where(use_a, f_a, f_b)[keep_g]
@@ -1425,7 +1542,9 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
             if not ng:
                 continue
             taken[fsel] = True
-            if kind == "col":
+            if kind == "col1":
+                n_single_creases = ng
+            elif kind == "col":
                 n_col_creases = ng
             else:
                 n_ring_creases = ng
