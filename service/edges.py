@@ -95,7 +95,12 @@ Pipeline of :func:`extract_edges`:
    near surface recedes along the ring (``ring_depth_extrapolate``: a box side seen at a grazing
    angle) takes its range from the line of the near pixel and the one behind it, extended to the
    crossing's bearing (the contour is where that surface ends), when the two ranges are within
-   ``ring_extrapolate_rel``.  A depth edge placed in the gap between two rings is dropped
+   ``ring_extrapolate_rel``.  A reflectivity edge in a sampling gap (``ring_refl_chord``) is
+   placed on the chord of its pixel and its partner (one surface's two samples in one column or
+   ring: exact for a plane) where their ranges agree within ``ring_chord_rel`` (1 %), not on the
+   plane of a window behind the pixel, which can straddle the next crease (a skirting above the
+   floor; spinning32 1 s, sampling rule, office 0.926 / 0.722 -> 0.931 / 0.727, lab 0.903 /
+   0.683 -> 0.909 / 0.690; at 2 % and more precision falls).  A depth edge placed in the gap between two rings is dropped
    when its near surface recedes across the rings by more than ``ring_gap_depth_max_step``
    (relative range step per ring; a box top seen at grazing incidence: where it ends in the gap
    is unknown, and half a gap on its plane was 10-25 cm off) or its slope is unknown (first and
@@ -1090,7 +1095,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   ring_crease_cols: int | None = 3, ring_depth_cross_s: float = 0.3,
                   bridge_pair_cos: float = 0.5, ring_depth_extrapolate: bool = True,
                   ring_extrapolate_rel: float = 0.15, ring_end_pairs_open: bool = True,
-                  ring_single_creases: bool = True,
+                  ring_single_creases: bool = True, ring_refl_chord: bool = True, ring_chord_rel: float = 0.01,
                   bridge_cross_gaps: float = 5.0, bridge_cross_cos: float = 0.97,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
@@ -1436,6 +1441,32 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
         pos[ti[use]] = new_pos[use]
         on_crease[ti] = crease_t
         rng_e = np.linalg.norm(pos, axis=1)
+    if ring_img and ring_refl_chord and ys_r.size:
+        # a reflectivity edge in a sampling gap lies on its surface between the edge pixel and its
+        # partner: on a ring image both are one surface's samples in one column (or one ring), so the
+        # edge is on their chord (exact for a plane) - not on a plane fitted to a window behind the
+        # pixel, which straddles the next crease (a skirting's top seen above the floor)
+        r0 = ys_d.size + ys_c.size
+        ri = r0 + np.flatnonzero(mid[r0:] & ~on_crease[r0:])
+        if ri.size:
+            Xe = cen[flat[ri]]
+            Xq = cen[pflat[ri]]
+            de, dq = depth_flat[flat[ri]], depth_flat[pflat[ri]]
+            okc = np.abs(np.log(np.maximum(dq, 1e-6) / np.maximum(de, 1e-6))) <= ring_chord_rel
+            bs = pos[ri] / np.maximum(np.linalg.norm(pos[ri], axis=1), 1e-9)[:, None]
+            dv = Xq - Xe
+            # the ray t bs meets the chord Xe + lam dv (least squares in the plane of the two)
+            a12 = -np.einsum("ij,ij->i", bs, dv)
+            a22 = np.einsum("ij,ij->i", dv, dv)
+            r1 = np.einsum("ij,ij->i", bs, Xe)
+            r2 = -np.einsum("ij,ij->i", dv, Xe)
+            det = a22 - a12 * a12
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tt = (r1 * a22 - a12 * r2) / det
+                lam = (r2 - a12 * r1) / det
+            okc &= np.isfinite(tt) & (det > 1e-9 * np.maximum(a22, 1e-18)) & (lam >= -0.25) & (lam <= 1.25) & (tt > 0)
+            pos[ri[okc]] = bs[okc] * tt[okc, None]
+            rng_e = np.linalg.norm(pos, axis=1)
     if ring_img and ring_crossings and ring_depth_extrapolate and ys_d.size:
         # a depth crossing whose near surface recedes along the ring (a side face seen at a grazing
         # angle): the contour is where that surface ends, so its range follows the surface's line
