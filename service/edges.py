@@ -100,7 +100,14 @@ Pipeline of :func:`extract_edges`:
    ring: exact for a plane) where their ranges agree within ``ring_chord_rel`` (1 %), not on the
    plane of a window behind the pixel, which can straddle the next crease (a skirting above the
    floor; spinning32 1 s, sampling rule, office 0.926 / 0.722 -> 0.931 / 0.727, lab 0.903 /
-   0.683 -> 0.909 / 0.690; at 2 % and more precision falls).  A depth edge placed in the gap between two rings is dropped
+   0.683 -> 0.909 / 0.690; at 2 % and more precision falls).  **Corner pairs**
+   (``ring_corner_pairs``): a vertical corner whose second face is only two or three columns wide
+   (a box side seen at a grazing angle: too narrow for the side planes or the 3-column lines) is
+   the intersection of the lines of two columns each side along the ring, where they turn by more
+   than ``ring_corner_deg`` (60) and ``ring_corner_sigmas`` times their noise, with no log-depth
+   jump between the four columns (spinning32 1 s, sampling rule, office 0.931 / 0.727 -> 0.928 /
+   0.729, lab 0.909 / 0.690 -> 0.906 / 0.705; linked by the ordinary bridges only: as crossings,
+   with the long bridges, lab precision fell to 0.900).  A depth edge placed in the gap between two rings is dropped
    when its near surface recedes across the rings by more than ``ring_gap_depth_max_step``
    (relative range step per ring; a box top seen at grazing incidence: where it ends in the gap
    is unknown, and half a gap on its plane was 10-25 cm off) or its slope is unknown (first and
@@ -1096,6 +1103,8 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   bridge_pair_cos: float = 0.5, ring_depth_extrapolate: bool = True,
                   ring_extrapolate_rel: float = 0.15, ring_end_pairs_open: bool = True,
                   ring_single_creases: bool = True, ring_refl_chord: bool = True, ring_chord_rel: float = 0.01,
+                  ring_corner_pairs: bool = True, ring_corner_deg: float = 60.0,
+                  ring_corner_sigmas: float = 3.0,
                   bridge_cross_gaps: float = 5.0, bridge_cross_cos: float = 0.97,
                   spacing_m: float | None = None) -> EdgeResult:
     """Extract the edge cloud P_e from a static cloud (see the module doc).
@@ -1517,7 +1526,7 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                             np.full(ys_r.size, REFLECTIVITY_EDGE, np.int8)])
     strength = np.concatenate([d_strength[ys_d, xs_d], c_strength[ys_c, xs_c] if ys_c.size else [],
                                r_contrast[ys_r, xs_r]]).astype(np.float32)
-    n_col_creases = n_ring_creases = n_single_creases = 0
+    n_col_creases = n_ring_creases = n_single_creases = n_corner_pairs = 0
     if ring_img and ring_column_creases:
         # creases between two rings (no step for Canny): the intersection of each column's lines;
         # with ring_crease_cols, also creases between two columns of a ring (its lines over
@@ -1547,10 +1556,21 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
             rr_, rc_, rpt, rang = _column_creases(X_img.transpose(1, 0, 2), usable.T, range_se.T, ring_crease_deg,
                                                   min_sigmas=ring_crease_sigmas, k=int(ring_crease_cols))
             groups.append(("ring", (rc_, rr_, rpt, rang)))
+        if ring_corner_pairs:
+            # a corner between two columns whose faces turn sharply (a box side seen at a grazing
+            # angle, two or three columns wide): the lines of two columns each side, their own
+            # intersection (no log-depth jump between any two of the four columns)
+            dH = np.abs(np.diff(Lc, axis=1))
+            sl_l = np.concatenate([np.zeros((H, 1)), dH[:, :-1]], 1)
+            sl_r = np.concatenate([dH[:, 1:], np.zeros((H, 1))], 1)
+            hstep = ~((dH - np.fmax(np.nan_to_num(sl_l), np.nan_to_num(sl_r))) <= step)
+            cr_, cc_, cpt, cang = _column_creases(X_img.transpose(1, 0, 2), usable.T, range_se.T,
+                                                  ring_corner_deg, min_sigmas=ring_corner_sigmas, k=1, step=hstep.T)
+            groups.append(("ring1", (cc_, cr_, cpt, cang)))
         for kind, (gv, gu, gpt, gang) in groups:
             # one point per free pixel: the first pixel of the pair (upper / left), else the second
             f_a = gv * W + gu
-            f_b = f_a + (1 if kind == "ring" else W)
+            f_b = f_a + (1 if kind in ("ring", "ring1") else W)
             use_a = ~taken[f_a]
             keep_g = (use_a | ~taken[f_b]) & ~border_f[f_a] & ~border_f[f_b]
             fsel = np.where(use_a, f_a, f_b)[keep_g]
@@ -1573,7 +1593,9 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
             if not ng:
                 continue
             taken[fsel] = True
-            if kind == "col1":
+            if kind == "ring1":
+                n_corner_pairs = ng
+            elif kind == "col1":
                 n_single_creases = ng
             elif kind == "col":
                 n_col_creases = ng
@@ -1695,7 +1717,12 @@ def extract_edges(xyz: np.ndarray, reflectivity: np.ndarray, lidar: LidarInfo | 
                   bridge_pair_gaps=bridge_pair_gaps, bridge_pair_cos=bridge_pair_cos,
                   ring_crease_sigmas=ring_crease_sigmas,
                   column_crease_points=n_col_creases, ring_crease_cols=ring_crease_cols,
-                  ring_crease_points=n_ring_creases,
+                  ring_crease_points=n_ring_creases, ring_end_pairs_open=ring_end_pairs_open,
+                  ring_single_creases=ring_single_creases, single_crease_points=n_single_creases,
+                  ring_corner_pairs=ring_corner_pairs, ring_corner_deg=ring_corner_deg,
+                  ring_corner_sigmas=ring_corner_sigmas, corner_pair_points=n_corner_pairs,
+                  ring_depth_extrapolate=ring_depth_extrapolate, ring_extrapolate_rel=ring_extrapolate_rel,
+                  ring_refl_chord=ring_refl_chord, ring_chord_rel=ring_chord_rel,
                   bridged_points=n_bridged, creases_placed=int(on_crease.sum()), n_points=int(xyz.shape[0]))
     return EdgeResult(edges=edges, model=model, depth=depth_img, reflectivity=refl_img, observed=observed,
                       depth_edges=d_edges | c_edges, reflectivity_edges=r_edges, reflectivity_edges_raw=r_raw,

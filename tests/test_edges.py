@@ -184,9 +184,11 @@ def test_spinning_creases_crossed_along_a_ring_are_the_intersection_of_their_wal
     """The room's vertical corners (creases) seen by the spinning LiDAR: with the side-plane
     test on every edge point (or, with ``ring_crossings``, on every ring crossing) the points
     are where the two walls meet (measured 0.92 within 2 cm; 0.84 with the test on every point
-    but no ring crossings), without either on the pixel beside the corner (0.11)."""
+    but no ring crossings), without either (and without the corner pairs, which place these
+    corners too) mostly on the pixel beside the corner (0.11 when this test was written; 0.29 at
+    the 2026-12-14 session start and now)."""
     xyz, refl, info, sc, res = spinning
-    off = extract_edges(xyz, refl, info, crease_check=False, ring_crossings=False)
+    off = extract_edges(xyz, refl, info, crease_check=False, ring_crossings=False, ring_corner_pairs=False)
     share = {}
     for name, r in (("on", res), ("off", off)):
         d, near = min_segment_distance(r.edges.positions, sc.segments)
@@ -238,6 +240,34 @@ def test_spinning_ring_crossings_place_edges_that_cross_the_rings_to_a_column(sp
     assert score["on"][2] >= 0.95, score
     assert res.params["ring_image"] and res.params["ring_crossing_points"] > 100
     assert not off.params["ring_crossing_points"]
+
+
+def test_spinning_corner_pairs_place_vertical_corners_from_the_lines_along_the_ring(spinning):
+    """A vertical corner crossed along a ring: the lines of two columns on each face meet between
+    two columns (``ring_corner_pairs``).  Analytic room, side-plane test and ring crossings off,
+    measured with / without the corner pairs: the vertical corners' points within 2 cm 0.48 / 0.28,
+    their length within 2 cm 0.61 / 0.28; with every other mechanism on, length 0.88 / 0.83 and the
+    cloud's points within 2 cm 0.82 / 0.80."""
+    xyz, refl, info, sc, res = spinning
+    base = dict(crease_check=False, ring_crossings=False)
+    runs = {"on": extract_edges(xyz, refl, info, **base), "off": extract_edges(xyz, refl, info, ring_corner_pairs=False,
+                                                                              **base),
+            "all_on": res, "all_off": extract_edges(xyz, refl, info, ring_corner_pairs=False)}
+    vert = (sc.kinds == "crease") & _vertical(sc.segments)
+    samp, _ = sample_segments(sc.segments[vert], 0.01)
+    u, v, ok = res.model.project(samp)
+    samp = samp[ok & (v > 0) & (v < res.model.height - 1)]
+    assert len(samp) > 500
+    share, cov, prec = {}, {}, {}
+    for name, r in runs.items():
+        d, near = min_segment_distance(r.edges.positions, sc.segments)
+        corner = vert[near]
+        share[name] = float(np.mean(d[corner] < 0.02))
+        cov[name] = float(np.mean(nearest_point_distance(samp, r.edges.positions) < 0.02))
+        prec[name] = float(np.mean(d < 0.02))
+    assert share["on"] >= share["off"] + 0.1 and cov["on"] >= cov["off"] + 0.2, (share, cov)
+    assert cov["all_on"] >= cov["all_off"] + 0.02 and prec["all_on"] >= prec["all_off"], (cov, prec)
+    assert runs["on"].params["corner_pair_points"] >= 10 and not runs["off"].params["corner_pair_points"]
 
 
 def test_spinning_column_creases_place_the_horizontal_corners_between_the_rings(spinning):
