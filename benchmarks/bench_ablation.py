@@ -196,7 +196,7 @@ def motions_at_true_omega(rec, motions, truth, cmax_cfg):
         acc = None
         if mo.accel is not None:
             acc = (np.asarray(truth.omega_at(int(mo.t_k) + 1_000_000)) - np.asarray(truth.omega_at(int(mo.t_k) - 1_000_000))) / 2e-3
-        n_in = len(cm._usable(ev))
+        n_in = len(cm.usable(ev))
         stride = max(1, math.ceil(n_in / cmax_cfg.image_max_events)) if cmax_cfg.image_max_events else 1
         sharp = cm.objective(ev, int(mo.t_k), stride=stride, accel=acc).image(w)
         out.append(replace(mo, omega=w, accel=acc, edges=cm.edge_pixels(sharp)))

@@ -527,11 +527,17 @@ class WindowObjective:
                 w4[0] -= w4[2]
         img = self._img
         img.fill(0.0)
-        for c in range(self._nc):
-            base, w4 = self._base[c], self._w4[c]
+        self._splat(img, zip(self._base, self._w4))
+        return img.reshape(Hp, Wp)[2:-2, 2:-2].astype(self.dtype)
+
+    def _splat(self, img: np.ndarray, chunks) -> None:
+        """Add each chunk's bilinear votes into the flat padded image ``img`` (Hp * Wp, in place):
+        ``chunks`` yields ``(base, w4)``, the events' top-left pixel index (L,) and their four corner
+        weights (4, L), summed chunk by chunk, corner by corner, event by event (the order fixes the
+        image to the last bit)."""
+        for base, w4 in chunks:
             for j, o in enumerate(self._offsets):
                 np.add.at(img[o:], base, w4[j])
-        return img.reshape(Hp, Wp)[2:-2, 2:-2].astype(self.dtype)
 
     def _blur(self, img, dst=None):
         if dst is None:
@@ -554,10 +560,7 @@ class WindowObjective:
         nc = max(1, -(-m // 32768))
         L = max(1, -(-m // nc))
         img = np.zeros(Hp * Wp, np.float64)
-        for c in range(nc):
-            b, w = base[c * L:(c + 1) * L], w4[:, c * L:(c + 1) * L]
-            for j, o in enumerate(self._offsets):
-                np.add.at(img[o:], b, w[j])
+        self._splat(img, ((base[c * L:(c + 1) * L], w4[:, c * L:(c + 1) * L]) for c in range(nc)))
         return img.reshape(Hp, Wp)[2:-2, 2:-2].astype(self.dtype)
 
     # -- public --------------------------------------------------------------------------
@@ -733,7 +736,7 @@ class ContrastMaximizer:
         ``Exp(omega tau) Exp(accel tau^2 / 2) ~ Exp(omega tau + accel tau^2 / 2)`` (the rotation
         of a linearly varying angular velocity, to first order in ``|omega| |accel| tau^3``).
         """
-        events = self._usable(events)
+        events = self.usable(events)
         cam = self.camera
         if stride > 1:
             events = events[::stride]
@@ -751,10 +754,6 @@ class ContrastMaximizer:
 
     def usable(self, events: EventArray) -> EventArray:
         """The events contrast maximisation uses: inside the sensor and not at a masked (hot) pixel."""
-        return self._usable(events)
-
-    def _usable(self, events: EventArray) -> EventArray:
-        """Events inside the sensor and not at a masked (hot) pixel."""
         cam = self.camera
         ok = events.in_sensor(cam.width, cam.height)
         if self._drop is not None:
@@ -911,7 +910,7 @@ class ContrastMaximizer:
         cfg = self.config
         t0 = int(events.t[0]) if t0 is None and len(events) else (int(t_k) if t0 is None else int(t0))
         t1 = int(events.t[-1]) + 1 if t1 is None and len(events) else (int(t_k) if t1 is None else int(t1))
-        events = self._usable(events)
+        events = self.usable(events)
         n_in = len(events)
         if n_in < 200:
             return WindowMotion(int(t_k), t0, t1, np.full(3, np.nan), float("nan"), np.full((3, 3), np.nan),
@@ -1000,7 +999,7 @@ class ContrastMaximizer:
 
     def images(self, events: EventArray, t_k: int, omega, accel=None) -> tuple[np.ndarray, np.ndarray]:
         """(blurred image at omega = 0, sharp image at ``omega``): smoothed, canvas-sized float32."""
-        n_in = len(self._usable(events))
+        n_in = len(self.usable(events))
         stride = max(1, math.ceil(n_in / self.config.max_events))
         blurred = self.objective(events, t_k, stride=stride).image(np.zeros(3))
         return blurred, self.objective(events, t_k, stride=stride, accel=accel).image(np.asarray(omega, np.float64))
