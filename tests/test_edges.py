@@ -581,13 +581,20 @@ def _sim_scores(sim, res, lidar, static_s=1.0, sampling=False):
 # between two columns of a ring (side planes), depth crossings 0.3 of a column out, measured:
 #   spinning32 office 0.753 / 0.543 | 0.920 / 0.703,   lab 0.743 / 0.492 | 0.903 / 0.636
 # (Avia bit-identical; 3 s static: office 0 0.761 / 0.547 | 0.918 / 0.698, office 1 0.782 / 0.570 |
-# 0.938 / 0.723, lab 0 0.752 / 0.488 | 0.900 / 0.637, lab 1 0.738 / 0.475 | 0.905 / 0.636).  The
-# issue's targets (90 % / 70 %) are NOT met by the spinning32 at 1 s: under the sampling rule the
-# office meets both, the lab its precision only (coverage 0.64); under the issue's own rule
-# neither preset meets either.  The Avia
-# meets them with a 3 s static stage (test below).
+# 0.938 / 0.723, lab 0 0.752 / 0.488 | 0.900 / 0.637, lab 1 0.738 / 0.475 | 0.905 / 0.636).
+# 2026-12-14 (later), the first / last ring pairs not a jump by the slope test alone, single-ring
+# creases (a surface seen by one ring: square corner on the other surface's column line), depth
+# crossings' range along a receding near surface, in-gap reflectivity edges on their pixels'
+# chord, corner pairs (two columns' lines each side along a ring), measured:
+#   spinning32 office 0.764 / 0.566 | 0.928 / 0.729,   lab 0.750 / 0.551 | 0.906 / 0.705
+# (Avia bit-identical; seeds 1-3, 1 s, office / lab: sampling rule 0.942 / 0.743, 0.920 / 0.703;
+# 0.920 / 0.739, 0.928 / 0.735; 0.943 / 0.768, 0.927 / 0.738 - min 0.920 / 0.703, was 0.903 /
+# 0.631; 3 s office 0 0.777 / 0.577 | 0.929 / 0.734, office 1 0.793 / 0.604 | 0.946 / 0.750).  Under
+# the sampling rule the spinning32 now meets the issue's targets (90 % / 70 %) at 1 s in both
+# presets - the floors below assert them; under the issue's own rule (2 cm: a ring gap is 6-15 cm
+# at 2.5-6 m) neither preset meets either.  The Avia meets them with a 3 s static stage (test below).
 _FLOORS = {"avia": {"issue": (0.87, 0.58), "sampling": (0.87, 0.58)},
-           "spinning32": {"issue": (0.73, 0.48), "sampling": (0.89, 0.62)}}
+           "spinning32": {"issue": (0.74, 0.54), "sampling": (0.90, 0.70)}}
 
 
 @pytest.mark.e2e
@@ -610,7 +617,8 @@ def test_simulator_avia_3s_static_stage_meets_the_issue_targets(scene, sim_dir):
     """Issue 4: >= 90 % of the edge points within 2 cm (or 1.5 footprints) of a true edge,
     >= 70 % of the visible true edge length covered - Avia, 3 s static stage (720 k points).
     Measured 2026-12-13, seed 0: office 0.905 / 0.724, lab 0.927 / 0.769 (the same under the
-    sampling rule of :func:`_sim_scores`).  The spinning32 does not meet them (see _FLOORS)."""
+    sampling rule of :func:`_sim_scores`).  The spinning32 meets them under the sampling rule only
+    (see _FLOORS)."""
     sim, cloud, _ = _sim_static(scene, "avia", sim_dir, static_s=3.0)
     res = extract_edges(cloud.xyz, cloud.reflectivity, cloud.lidar)
     for sampling in (False, True):
