@@ -648,3 +648,31 @@ def test_simulator_depth_priority_removes_first_echo_edges(sim_dir, lidar, most_
         counts[rule] = int(np.sum(on_echo & (d > np.maximum(0.02, 1.5 * div * np.linalg.norm(r.positions, axis=1)))))
     assert counts[True] <= most_on, counts
     assert counts[False] >= least_off, counts
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("scene", ["office", "lab"])
+def test_simulator_spinning_ring_image_placements_pay_their_way(scene, sim_dir):
+    """Each of the later ring-image placements against the simulator's truth (spinning32, 1 s,
+    seed 0, sampling rule), measured with / without, office | lab:
+
+    * single-ring creases (a ceiling, floor or box top seen by one ring): coverage 0.729 / 0.713 |
+      0.705 / 0.684;
+    * in-gap reflectivity edges on their pixels' chord: precision 0.928 / 0.923 | 0.906 / 0.902;
+    * depth crossings' range along the receding near surface: precision 0.928 / 0.922 | 0.906 / 0.901.
+    """
+    sim, cloud, _ = _sim_static(scene, "spinning32", sim_dir)
+
+    def scores(**kw):
+        res = extract_edges(cloud.xyz, cloud.reflectivity, cloud.lidar, **kw)
+        return _sim_scores(sim, res, "spinning32", sampling=True), res
+
+    (p_on, c_on), res = scores()
+    assert res.params["single_crease_points"] > 30
+    (p, c), off = scores(ring_single_creases=False)
+    assert not off.params["single_crease_points"]
+    assert c_on >= c + 0.01, (c_on, c)
+    (p, c), _ = scores(ring_refl_chord=False)
+    assert p_on > p, (p_on, p)
+    (p, c), _ = scores(ring_depth_extrapolate=False)
+    assert p_on > p, (p_on, p)
