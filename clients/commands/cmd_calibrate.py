@@ -56,17 +56,23 @@ def summary_lines(doc: dict) -> list[str]:
 
 
 class _Bar:
-    """tqdm bar on stderr fed by the engine's ``progress(fraction, message)``."""
+    """tqdm bar on stderr fed by the engine's ``progress(fraction, message)``; nothing (and no tqdm
+    import, ~0.06 s) when disabled (``--quiet``)."""
 
     def __init__(self, desc: str, enabled: bool):
+        self.bar = None
+        self.last = ""
+        if not enabled:
+            return
         from tqdm import tqdm
 
         # the stage message goes where tqdm puts {desc}: after the bar, so the bar does not move
-        self.bar = tqdm(total=1000, desc="", file=sys.stderr, disable=not enabled, leave=True,
+        self.bar = tqdm(total=1000, desc="", file=sys.stderr, leave=True,
                         bar_format=desc + ": {percentage:3.0f}%|{bar}| {elapsed} {desc}")
-        self.last = ""
 
     def __call__(self, fraction: float, message: str) -> None:
+        if self.bar is None:
+            return
         self.bar.n = int(round(1000 * fraction))
         if message != self.last:
             self.bar.set_description_str(message, refresh=False)
@@ -74,7 +80,8 @@ class _Bar:
         self.bar.refresh()
 
     def close(self) -> None:
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _write_json(path: Path, doc: dict) -> None:
