@@ -56,6 +56,32 @@ def _remote_run(camera, cmax_cfg, items) -> list:
     return _solve_run(ContrastMaximizer(camera, cmax_cfg), items)
 
 
+def _native_path(rec: Recording) -> str | None:
+    """The file of ``rec`` when it is a native file read as it is (not a cropped or wrapped view): a
+    helper then reads the windows' events itself."""
+    from .io.native import NativeRecording
+
+    return str(rec.path) if type(rec) is NativeRecording else None
+
+
+def _remote_run_native(path: str, camera, cmax_cfg, windows) -> list:
+    """:func:`_remote_run` on the events of ``windows`` ``(t_k, t0, t1)`` read here from the native
+    file ``path`` (the same reads as the calling process's :meth:`Recording.events`); None when the
+    file cannot be opened here (then the calling process solves the run, as without a helper)."""
+    from .errors import EvlcalError
+    from .io.native import NativeRecording
+
+    try:
+        rec = NativeRecording(path, camera=camera)
+    except (OSError, EvlcalError):
+        return None
+    try:
+        items = [(rec.events(t0, t1), t_k, t0, t1) for t_k, t0, t1 in windows]
+    finally:
+        rec.close()
+    return _remote_run(camera, cmax_cfg, items)
+
+
 def _submit_runs(rec: Recording, cmax_cfg, runs: list, workers: int) -> list:
     """Send the runs to a helper process; ``[(executor, future), ...]`` ([] without a helper)."""
     from . import parallel
@@ -64,9 +90,14 @@ def _submit_runs(rec: Recording, cmax_cfg, runs: list, workers: int) -> list:
     if not exs:
         return []
     out = []
+    path = _native_path(rec)
     for run in runs:
-        items = [(rec.events(t0, t1), t_k, t0, t1) for t_k, t0, t1 in run]
-        f = parallel.submit(exs[0], _remote_run, rec.camera, cmax_cfg, items)
+        if path is not None:  # the helper reads the events (office 3 s + 4 s: 0.12 s of h5 reads and
+            # pipe writes of this process before its own share of the windows)
+            f = parallel.submit(exs[0], _remote_run_native, path, rec.camera, cmax_cfg, run)
+        else:
+            f = parallel.submit(exs[0], _remote_run, rec.camera, cmax_cfg,
+                                [(rec.events(t0, t1), t_k, t0, t1) for t_k, t0, t1 in run])
         if f is None:
             break
         out.append((exs[0], f))

@@ -423,3 +423,35 @@ def test_angular_velocity_on_simulator_presets(simulated):
     assert len(err) >= 0.8 * len(res) and len(res) >= 25
     assert np.median(err) < 0.02
     assert np.percentile(err, 95) < 0.06
+
+
+@pytest.mark.e2e
+def test_helper_reads_a_native_files_events_itself_with_the_same_motion_stage(sim_office_file):
+    """The motion stage on a native file: the helper process reads its windows' events from the file
+    (nothing but the window times goes through the pipe) and the omegas, edge pixels and polarities
+    are those of the stage run in this process alone (workers 1); a file the helper cannot open
+    leaves its run to this process, with the same result."""
+    from evlcal.service import motion_stage
+    from evlcal.service.calibrator import CalibrateParams
+    from evlcal.service.io import open_recording
+    from evlcal.service.static_stage import find_static_interval
+
+    path, _truth = sim_office_file
+    rec = open_recording(path)
+    assert motion_stage._native_path(rec) == str(path)
+    t1 = find_static_interval(rec).t1_ns
+
+    def stage(workers):
+        job = motion_stage.start_motion_stage(rec, CalibrateParams(workers=workers), t1)
+        return job, motion_stage.finish_motion_stage(job, lambda f, m: None)[1]
+
+    _, alone = stage(1)
+    job, shared = stage(2)
+    assert job.futs, "no helper process took the later run"
+    assert len(shared) == len(alone) > 10
+    for a, b in zip(alone, shared):
+        assert a.t_k == b.t_k
+        np.testing.assert_array_equal(a.omega, b.omega)
+        np.testing.assert_array_equal(a.edges.uv, b.edges.uv)
+        np.testing.assert_array_equal(a.edges.polarity, b.edges.polarity)
+    assert motion_stage._remote_run_native(str(path) + ".missing", rec.camera, job.cmax_cfg, job.runs[1]) is None
