@@ -522,11 +522,12 @@ def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool):
     return sol, n_rows
 
 
-def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns, t_ref, progress, i_start, n_starts,
+def _refine(lidar, smap, states, track, edges, occ, K, cam, X, cfg, half_ns, t_ref, progress, i_start, n_starts,
             X_deskew=None, rough=False, timings=None, share=None):
     """The outer loop from one start: associate (gate shrinking), solve, re-deskew, until X settles.
 
-    ``X_deskew``: the extrinsic the states' scans were deskewed with (default ``X``);
+    ``lidar``: the recording's :class:`~evlcal.service.registration.LidarWindows` (the windows'
+    points for the re-deskews).  ``X_deskew``: the extrinsic the states' scans were deskewed with (default ``X``);
     ``rough``: their poses are the first quick pass (wide gate, coarse voxels), so deskew/GICP
     is redone after round ``cfg.rough_rounds`` whatever it moved (sooner when X moved more
     than ``cfg.rough_keep_deg`` / ``cfg.rough_keep_m``).  ``timings`` accumulates
@@ -579,7 +580,7 @@ def _refine(recording, smap, states, track, edges, occ, K, cam, X, cfg, half_ns,
                 # the poses are refined ones, from those (cfg.refine_from_gicp); and when X moved
                 # little since, to first order (no GICP: cfg.redeskew_linear_deg / _m)
                 linear = not rough_left and dd <= cfg.redeskew_linear_deg and dm <= cfg.redeskew_linear_m
-                _localise(recording, smap, states, track, X, half_ns, t_ref, redo_all=False,
+                _localise(lidar, smap, states, track, X, half_ns, t_ref, redo_all=False,
                           passes_initial="refine" if dd <= 5.0 else "all", workers=max(1, int(cfg.workers)),
                           from_gicp=bool(cfg.refine_from_gicp) and not rough_left and dd <= 5.0,
                           shift_from=X_deskew if linear else None)
@@ -687,7 +688,7 @@ def _score(c) -> tuple[float, float]:
     return (float(hc) if np.isfinite(hc) else np.inf), (float(hp) if np.isfinite(hp) else np.inf)
 
 
-def _restarts_while_doubtful(tried, recording, smap, states, track, edges, occ, K, cam, cfg, half_ns, t_ref,
+def _restarts_while_doubtful(tried, lidar, smap, states, track, edges, occ, K, cam, cfg, half_ns, t_ref,
                              progress, gate_final, timings, share=None):
     """Step 5b: while the best start so far is doubtful (held-out PPRE above
     ``cfg.doubt_holdout_ppre_px``), at most ``cfg.doubt_restarts`` further starts from the best
@@ -710,11 +711,11 @@ def _restarts_while_doubtful(tried, recording, smap, states, track, edges, occ, 
         X_b = np.asarray(best["X"], np.float64).copy()
         t_l = time.perf_counter()
         st = [replace(s_) for s_ in states]
-        _localise(recording, smap, st, track, X_b, half_ns, t_ref, workers=max(1, int(cfg.workers)))
+        _localise(lidar, smap, st, track, X_b, half_ns, t_ref, workers=max(1, int(cfg.workers)))
         timings["relocalisation_s"] = timings.get("relocalisation_s", 0.0) + time.perf_counter() - t_l
         cfg_r = replace(cfg, event_lag_px=float(best["lag"]))
         try:
-            X_fin, sol_i, rounds_i, lag_i = _refine(recording, smap, st, track, edges, occ, K, cam, X_b, cfg_r, half_ns,
+            X_fin, sol_i, rounds_i, lag_i = _refine(lidar, smap, st, track, edges, occ, K, cam, X_b, cfg_r, half_ns,
                                                     t_ref, progress, 0, 1, X_deskew=X_b, rough=False, timings=timings,
                                                     share=share)
         except CalibrationError:
@@ -766,6 +767,8 @@ class Prepared:
     motion_interval: tuple
     timings: dict
     diag: dict
+    # the LiDAR windows' points, read once for every pass and every calibration from this preparation
+    lidar_windows: object = None  # registration.LidarWindows
 
 
 def _check_recording(recording: Recording) -> None:
@@ -780,7 +783,7 @@ def _check_recording(recording: Recording) -> None:
 def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
             progress: ProgressFn | None = None) -> Prepared:
     """Stages 1-2 (static stage, edges, map, contrast maximisation) for :func:`calibrate`'s ``prepared=``."""
-    from .registration import RegistrationConfig, StaticMap, map_points, share_map
+    from .registration import LidarWindows, RegistrationConfig, StaticMap, map_points, share_map
     from .static_stage import find_static_interval, start_static_edges
 
     from . import parallel
@@ -846,7 +849,8 @@ def prepare(recording: Recording, params: CalibrateParams | dict | None = None,
     diag["motion_stage"] = {"plan": plan.to_dict(), "windows_converged": len(motions),
                             "windows_planned": len(plan.windows)}
     key = {k: getattr(cfg, k) for k in _PREPARED_KEYS}
-    return Prepared(key, se, edges, smap, occ, plan, motions, track, R_abs, mi, timings, diag)
+    return Prepared(key, se, edges, smap, occ, plan, motions, track, R_abs, mi, timings, diag,
+                    LidarWindows(recording))
 
 
 @single_threaded_blas()  # (see prepare)
@@ -868,6 +872,12 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
             diff = sorted(k for k in want if want[k] != prepared.key[k])
             raise CalibrationError(f"prepared data was made with other parameters ({', '.join(diff)})")
     se, edges, smap, occ = prepared.static, prepared.edges, prepared.smap, prepared.occluders
+    # every deskew/GICP pass below reads the windows through it (each window read once)
+    lidar = prepared.lidar_windows
+    if lidar is None:
+        from .registration import LidarWindows
+
+        lidar = LidarWindows(recording)
     motions, track, R_abs = prepared.motions, prepared.track, prepared.R_abs
     timings = dict(prepared.timings)
     diag: dict = {k: dict(v) for k, v in prepared.diag.items()}
@@ -895,10 +905,10 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     t_ref = prepared.motion_interval[0]
     rough = bool(cfg.motion_rotation)
     if rough:
-        _localise(recording, smap, states, track, X0, half_ns, t_ref, passes="wide",
+        _localise(lidar, smap, states, track, X0, half_ns, t_ref, passes="wide",
                   scan_voxel_m=_ROUGH_VOXEL_M if cfg.joint else _ROUGH_VOXEL_FIXED_M, workers=max(1, int(cfg.workers)))
     else:
-        _localise(recording, smap, states, track, X0, half_ns, t_ref, workers=max(1, int(cfg.workers)))
+        _localise(lidar, smap, states, track, X0, half_ns, t_ref, workers=max(1, int(cfg.workers)))
     progress(0.6, "LiDAR scans deskewed and registered")
 
     # 4. rotation from the motion ---------------------------------------------------
@@ -952,7 +962,7 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
                 continue
         st = [replace(s_) for s_ in states]
         try:
-            X_fin, sol_i, rounds_i, lag_i = _refine(recording, smap, st, track, edges, occ, K, cam, X_init, cfg, half_ns,
+            X_fin, sol_i, rounds_i, lag_i = _refine(lidar, smap, st, track, edges, occ, K, cam, X_init, cfg, half_ns,
                                              t_ref, progress, i_start, n_starts, X_deskew=X0, rough=rough,
                                              timings=timings, share=share)
         except CalibrationError as exc:  # this start found nothing to fit; another one may
@@ -964,7 +974,7 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     diag["starts_skipped"] = skipped
     if not tried:
         raise CalibrationError("; ".join(f"start {e['start']}: {e['error']}" for e in start_errors))
-    tried = _restarts_while_doubtful(tried, recording, smap, states, track, edges, occ, K, cam, cfg, half_ns, t_ref,
+    tried = _restarts_while_doubtful(tried, lidar, smap, states, track, edges, occ, K, cam, cfg, half_ns, t_ref,
                                      progress, gate_final, timings, share=share)
     diag["start_errors"] = start_errors
     diag["starts"] = [{"start": c_["start"], "holdout_cost": c_["holdout"][0], "holdout_ppre_px": c_["holdout"][1],

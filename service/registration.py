@@ -86,6 +86,7 @@ __all__ = [
     "so3_exp",
     "RotationTrack",
     "deskew",
+    "LidarWindows",
     "window_points",
     "register_scan",
     "localise_window",
@@ -428,10 +429,33 @@ def _deskew_on_grid(track: RotationTrack, t_k: int, t: np.ndarray, xyz: np.ndarr
     return out
 
 
-def window_points(recording: Recording, t_k: int, half_window_ns: int, config: RegistrationConfig
+class LidarWindows:
+    """A recording's window points (:func:`window_points`), each window read once.
+
+    Every deskew/GICP pass of a calibration (the rough one, the refine, the first-order shifts, the
+    restarts; and every trial of a robustness run) reads the same windows: office 3 s + 4 s from a
+    native file, 60 windows, 0.12 s per pass.  Pass it wherever a recording is taken for the windows
+    (:func:`localise_windows`, :func:`shift_for_deskew`).  The points are kept in memory (~0.6 MB a
+    24 k-point window) and shared, so callers must not write into them (none here does)."""
+
+    def __init__(self, recording: Recording):
+        self.recording = recording
+        self._memo: dict = {}
+
+    def window_points(self, t_k: int, half_window_ns: int, config: RegistrationConfig) -> tuple[LidarPoints, int]:
+        key = (int(t_k), int(half_window_ns), int(config.max_half_window_ns), int(config.min_points))
+        got = self._memo.get(key)
+        if got is None:
+            got = self._memo[key] = window_points(self.recording, t_k, half_window_ns, config)
+        return got
+
+
+def window_points(recording: Recording | LidarWindows, t_k: int, half_window_ns: int, config: RegistrationConfig
                   ) -> tuple[LidarPoints, int]:
     """Finite points of ``[t_k - h, t_k + h)``, widening ``h`` (doubling) up to
     ``config.max_half_window_ns`` until ``config.min_points`` are found.  Returns (points, h used)."""
+    if isinstance(recording, LidarWindows):
+        return recording.window_points(t_k, half_window_ns, config)
     h = int(max(1, half_window_ns))
     while True:
         pts = recording.points(t_k - h, t_k + h)

@@ -416,3 +416,35 @@ def test_cluster_labels_partition_the_points_by_cell():
         S_ref = np.zeros((G, 6))
         np.add.at(S_ref, ref, V)
         np.testing.assert_allclose(S[pairs[:, 0]], S_ref[pairs[:, 1]], atol=1e-12)
+
+
+def test_lidar_windows_read_each_window_once_and_give_the_recordings_points(office_windows):
+    """LidarWindows (the calibrator's passes share it): the same windows and half widths as
+    window_points on the recording itself, each window read from the recording once however many
+    passes ask, and the poses of a pass through it identical."""
+    from evlcal.service.registration import LidarWindows, localise_windows, window_points
+
+    rec, smap, track, times, t_static_end, truth = office_windows
+    reads = []
+
+    class Counting:  # the recording, counting its point reads
+        def points(self, t0, t1):
+            reads.append((t0, t1))
+            return rec.points(t0, t1)
+
+    lw = LidarWindows(Counting())
+    h = 50_000_000
+    for _ in range(3):
+        for t in times[:5]:
+            got, h_got = window_points(lw, int(t), h, smap.config)
+            ref, h_ref = window_points(rec, int(t), h, smap.config)
+            assert h_got == h_ref and len(got) == len(ref) > 0
+            np.testing.assert_array_equal(got.xyz, ref.xyz)
+            np.testing.assert_array_equal(got.t, ref.t)
+    assert len(reads) == 5
+    X = truth.T_lidar_camera
+    a = localise_windows(rec, smap, times[:6], h, track, X, t_static_end=t_static_end, passes="wide", scan_voxel_m=0.2)
+    b = localise_windows(lw, smap, times[:6], h, track, X, t_static_end=t_static_end, passes="wide", scan_voxel_m=0.2)
+    for pa, pb in zip(a, b):
+        np.testing.assert_array_equal(pa.T_lidar0_lidark, pb.T_lidar0_lidark)
+    assert len(reads) == 6  # the sixth window only
