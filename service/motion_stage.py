@@ -56,14 +56,6 @@ def _remote_run(camera, cmax_cfg, items) -> list:
     return _solve_run(ContrastMaximizer(camera, cmax_cfg), items)
 
 
-def _native_path(rec: Recording) -> str | None:
-    """The file of ``rec`` when it is a native file read as it is (not a cropped or wrapped view): a
-    helper then reads the windows' events itself."""
-    from .io.native import NativeRecording
-
-    return str(rec.path) if type(rec) is NativeRecording else None
-
-
 def _remote_run_native(path: str, camera, cmax_cfg, windows) -> list:
     """:func:`_remote_run` on the events of ``windows`` ``(t_k, t0, t1)`` read here from the native
     file ``path`` (the same reads as the calling process's :meth:`Recording.events`); None when the
@@ -89,8 +81,10 @@ def _submit_runs(rec: Recording, cmax_cfg, runs: list, workers: int) -> list:
     exs = parallel.helpers(1) if workers > 1 and runs else []
     if not exs:
         return []
+    from .io.native import native_path
+
     out = []
-    path = _native_path(rec)
+    path = native_path(rec)  # a native file: the helper reads the events itself
     for run in runs:
         if path is not None:  # the helper reads the events (office 3 s + 4 s: 0.12 s of h5 reads and
             # pipe writes of this process before its own share of the windows)

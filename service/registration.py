@@ -439,7 +439,10 @@ class LidarWindows:
     24 k-point window) and shared, so callers must not write into them (none here does)."""
 
     def __init__(self, recording: Recording):
+        from .io.native import native_path
+
         self.recording = recording
+        self.path = native_path(recording)  # a helper reads the windows from this file itself
         self._memo: dict = {}
 
     def window_points(self, t_k: int, half_window_ns: int, config: RegistrationConfig) -> tuple[LidarPoints, int]:
@@ -957,11 +960,14 @@ def localise_windows(recording: Recording, map_: StaticMap, times_ns, half_windo
         # localised (and whatever the number of workers, so the poses do not depend on it)
         reach = int(max(half_window_ns, map_.config.max_half_window_ns))
         track._ensure_grid(int(min(times.min(), t_ref)) - reach, int(times.max()) + reach)
-    windows = [window_points(recording, int(t), half_window_ns, map_.config) for t in times]
     how_given = passes if passes_initial is None else passes_initial
     given = [i for i in range(times.size) if initial is not None and initial[i] is not None]
     use_helper = int(workers) > 1 and map_.backend == "small_gicp"
-    ctx = _PassContext(map_, track, X, deskew_points, scan_voxel_m, t_ref)
+    ctx = _PassContext(map_, track, X, deskew_points, scan_voxel_m, t_ref, recording, half_window_ns)
+    if use_helper and ctx.path is not None:  # each process reads the windows it works on (_WINDOW)
+        windows = [(_WINDOW, None)] * times.size
+    else:
+        windows = [window_points(recording, int(t), half_window_ns, map_.config) for t in times]
     done: dict[int, LidarPose] = {}
     if given:
         tasks = [(int(times[i]), windows[i][0], windows[i][1], np.asarray(initial[i], np.float64), how_given)
@@ -1023,17 +1029,11 @@ def shift_for_deskew(recording: Recording, map_: StaticMap, poses: list, half_wi
     if times and track.times_ns.size > 1:  # the same grid as localise_windows grows
         reach = int(max(half_window_ns, cfg.max_half_window_ns))
         track._ensure_grid(min(times) - reach, max(times) + reach)
-    tasks = []
-    for pose in poses:
-        pts = None
-        if pose.ok:
-            pts, _h = window_points(recording, int(pose.t_k), half_window_ns, cfg)
-            n = len(pts)
-            if n > max_points:
-                pts = pts[np.linspace(0, n - 1, max_points).astype(np.int64)]
-        tasks.append((pose, pts, X_old))
-    ctx = _PassContext(map_, track, X_new, True, None, 0)
-    if int(workers) > 1 and map_.backend == "small_gicp" and len(tasks) > 1:
+    ctx = _PassContext(map_, track, X_new, True, None, 0, recording, half_window_ns, max_points)
+    shared = int(workers) > 1 and map_.backend == "small_gicp" and len(poses) > 1
+    lazy = shared and ctx.path is not None  # each process reads the windows it works on (_WINDOW)
+    tasks = [(pose, (_WINDOW if lazy else ctx.shift_points(pose.t_k)) if pose.ok else None, X_old) for pose in poses]
+    if shared:
         return parallel.run_split(tasks, ctx.shift, _RemoteShift(ctx.send()), workers)
     return [ctx.shift(t) for t in tasks]
 
@@ -1065,17 +1065,51 @@ def _shift_one(map_: StaticMap, pose: LidarPose, pts: LidarPoints | None, track:
     return _replace(pose, T_lidar0_lidark=T_new, diagnostics=diag)
 
 
-class _PassContext:
-    """What every window of one :func:`localise_windows` call shares; the per-window and
-    per-chain work, here or (by :meth:`send`, once per helper) in a helper process."""
+_WINDOW = "window"
+"""In a task instead of a window's points: the process running the task reads them (its own
+:class:`LidarWindows` of the native file), so they do not go through the pipe."""
 
-    def __init__(self, map_, track, X, deskew_points, scan_voxel_m, t_ref):
+
+def _window_source(recording) -> str | None:
+    """The native file a helper can read ``recording``'s windows from (a :class:`LidarWindows` or a
+    native recording), else None."""
+    from .io.native import native_path
+
+    return recording.path if isinstance(recording, LidarWindows) else native_path(recording)
+
+
+class _PassContext:
+    """What every window of one :func:`localise_windows` (or :func:`shift_for_deskew`) call shares;
+    the per-window and per-chain work, here or (by :meth:`send`, once per helper) in a helper
+    process.  ``windows``: the recording (or :class:`LidarWindows`) whose windows of half width
+    ``half_ns`` the tasks marked :data:`_WINDOW` read; ``shift_max_points``: the points a first-order
+    shift uses."""
+
+    def __init__(self, map_, track, X, deskew_points, scan_voxel_m, t_ref, windows=None, half_ns=0,
+                 shift_max_points=4000):
         self.map_, self.track, self.X = map_, track, X
         self.deskew_points, self.scan_voxel_m, self.t_ref = deskew_points, scan_voxel_m, int(t_ref)
+        self.windows, self.half_ns, self.shift_max_points = windows, int(half_ns), int(shift_max_points)
+        self.path = None if windows is None else _window_source(windows)
         self._key = None
+
+    def _window(self, t_k: int):
+        if self.windows is None:  # a helper that could not open the file: the caller computes it
+            from .parallel import HelperLost
+
+            raise HelperLost("the helper process cannot read the recording's windows")
+        return window_points(self.windows, int(t_k), self.half_ns, self.map_.config)
+
+    def shift_points(self, t_k: int) -> LidarPoints:
+        """The window's points a first-order shift uses: at most ``shift_max_points``, evenly spaced."""
+        pts, _h = self._window(t_k)
+        n = len(pts)
+        return pts[np.linspace(0, n - 1, self.shift_max_points).astype(np.int64)] if n > self.shift_max_points else pts
 
     def one(self, task) -> LidarPose:
         t_k, pts, h, init, how = task
+        if isinstance(pts, str):  # _WINDOW
+            pts, h = self._window(t_k)
         return _localise_points(self.map_, pts, h, t_k, self.track, self.X, init, self.deskew_points, how,
                                 self.scan_voxel_m)
 
@@ -1098,6 +1132,8 @@ class _PassContext:
     def shift(self, task) -> LidarPose:
         """(pose, its window's points, the old extrinsic): :func:`shift_for_deskew` to ``self.X``."""
         pose, pts, X_old = task
+        if isinstance(pts, str):  # _WINDOW
+            pts = self.shift_points(pose.t_k)
         return _shift_one(self.map_, pose, pts, self.track, X_old, self.X)
 
     def send(self):
@@ -1112,7 +1148,8 @@ class _PassContext:
         for ex in parallel.helpers(1):
             payload = _map_payload(self.map_, ex)
             f = parallel.submit(ex, _remote_context, self._key, self.map_._token, payload, self.track, self.X,
-                                self.deskew_points, self.scan_voxel_m, self.t_ref)
+                                self.deskew_points, self.scan_voxel_m, self.t_ref, self.path, self.half_ns,
+                                self.shift_max_points)
             if f is not None:
                 ex._evlcal_map_token = self.map_._token
         return self._key
@@ -1150,14 +1187,47 @@ def _remote_map(token, payload) -> None:
         st["map"] = (token, StaticMap(payload[0], payload[1]))
 
 
-def _remote_context(key, token, payload, track, X, deskew_points, scan_voxel_m, t_ref) -> None:
+def _remote_context(key, token, payload, track, X, deskew_points, scan_voxel_m, t_ref, path=None, half_ns=0,
+                    shift_max_points=4000) -> None:
     st = parallel_state()
     if payload is not None:
         st["map"] = (token, StaticMap(payload[0], payload[1]))
     if st.get("map", (None,))[0] != token:
         st.pop("ctx", None)
         return
-    st["ctx"] = (key, _PassContext(st["map"][1], track, X, deskew_points, scan_voxel_m, t_ref))
+    st["ctx"] = (key, _PassContext(st["map"][1], track, X, deskew_points, scan_voxel_m, t_ref,
+                                   _helper_windows(path), half_ns, shift_max_points))
+
+
+def _helper_windows(path: str | None) -> "LidarWindows | None":
+    """The helper's :class:`LidarWindows` of the native file ``path``, kept while the file is
+    unchanged (its size and modification time), so every pass of a calibration reads each window
+    once here too; None without a path or when the file cannot be opened."""
+    import os
+
+    from .errors import EvlcalError
+    from .io.native import NativeRecording
+
+    if path is None:
+        return None
+    st = parallel_state()
+    try:
+        s = os.stat(path)
+    except OSError:
+        return None
+    stamp = (path, s.st_size, s.st_mtime_ns)
+    got = st.get("windows")
+    if got is not None and got[0] == stamp:
+        return got[1]
+    if got is not None:
+        got[1].recording.close()
+    try:
+        lw = LidarWindows(NativeRecording(path))
+    except (OSError, EvlcalError):
+        st.pop("windows", None)
+        return None
+    st["windows"] = (stamp, lw)
+    return lw
 
 
 def parallel_state() -> dict:

@@ -434,11 +434,12 @@ def test_helper_reads_a_native_files_events_itself_with_the_same_motion_stage(si
     from evlcal.service import motion_stage
     from evlcal.service.calibrator import CalibrateParams
     from evlcal.service.io import open_recording
+    from evlcal.service.io.native import native_path
     from evlcal.service.static_stage import find_static_interval
 
     path, _truth = sim_office_file
     rec = open_recording(path)
-    assert motion_stage._native_path(rec) == str(path)
+    assert native_path(rec) == str(path)
     t1 = find_static_interval(rec).t1_ns
 
     def stage(workers):

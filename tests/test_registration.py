@@ -448,3 +448,41 @@ def test_lidar_windows_read_each_window_once_and_give_the_recordings_points(offi
     for pa, pb in zip(a, b):
         np.testing.assert_array_equal(pa.T_lidar0_lidark, pb.T_lidar0_lidark)
     assert len(reads) == 6  # the sixth window only
+
+
+def test_helper_reads_its_windows_from_a_native_file_with_the_same_poses(office_windows, sim_office_file):
+    """Through a LidarWindows of a native file the helper process reads the windows it registers
+    itself (only their times go through the pipe): the rough pass, the refine from it and the
+    first-order shift give exactly the poses of this process alone (workers 1); a file the helper
+    cannot open leaves those windows to this process, with the same poses."""
+    from evlcal.service.io import open_recording
+    from evlcal.service.registration import LidarWindows, localise_windows, shift_for_deskew
+
+    _rec, smap, track, times, t_static_end, truth = office_windows
+    lw = LidarWindows(open_recording(sim_office_file[0]))
+    assert lw.path == str(sim_office_file[0])
+    X, h = truth.T_lidar_camera, 50_000_000
+    X_b = X @ gtsam.Pose3(gtsam.Rot3.Expmap([0.004, -0.003, 0.002]), [0.01, -0.01, 0.005]).matrix()
+
+    def passes(workers):
+        rough = localise_windows(lw, smap, times, h, track, X, t_static_end=t_static_end, passes="wide",
+                                 scan_voxel_m=0.2, chains=2, workers=workers)
+        init = [p.T_lidar0_lidark if p.ok else None for p in rough]
+        ref = localise_windows(lw, smap, times, h, track, X, t_static_end=t_static_end, initial=init,
+                               passes_initial="refine", workers=workers)
+        return rough + ref + shift_for_deskew(lw, smap, ref, h, track, X, X_b, workers=workers)
+
+    from evlcal.service import parallel
+
+    one = passes(1)
+    h0 = parallel.helper_cpu_s()
+    two = passes(2)
+    assert parallel.helper_cpu_s() - h0 > 0.1, "the helper process registered no window"
+    lw.path = str(sim_office_file[0]) + ".gone"  # as if the helper could not open the file
+    three = passes(2)
+    assert sum(p.ok for p in one) >= 0.9 * len(one)
+    for a, b, c in zip(one, two, three):
+        assert a.ok == b.ok == c.ok and a.t_k == b.t_k == c.t_k
+        np.testing.assert_array_equal(a.T_lidar0_lidark, b.T_lidar0_lidark)
+        np.testing.assert_array_equal(a.information, b.information)
+        np.testing.assert_array_equal(a.T_lidar0_lidark, c.T_lidar0_lidark)

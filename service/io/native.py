@@ -18,7 +18,7 @@ from ..camera import CameraModel
 from ..errors import ReaderError
 from ..recording import EventArray, LidarInfo, LidarPoints, Recording, RecordingReport, ScanTable
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "NativeWriter", "NativeRecording", "write_native", "is_native"]
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "NativeWriter", "NativeRecording", "write_native", "is_native", "native_path"]
 
 FORMAT_NAME = "evlcal-native"
 FORMAT_VERSION = 1
@@ -252,3 +252,10 @@ class NativeRecording(Recording):
     def _read_points(self, i0: int, i1: int) -> LidarPoints:
         return LidarPoints(self._pt["xyz"][i0:i1], self._pt["reflectivity"][i0:i1], self._pt["t"][i0:i1],
                            self._pt["scan"][i0:i1])
+
+
+def native_path(recording) -> str | None:
+    """The file of ``recording`` when it is a native file read as it is (a :class:`NativeRecording`,
+    not a cropped or wrapped view of one), else None: another process can then read the same data
+    from the file itself (the helper processes of :mod:`evlcal.service.parallel`)."""
+    return str(recording.path) if type(recording) is NativeRecording else None
