@@ -108,11 +108,7 @@ class RegistrationConfig:
     registration_type: str = "GICP"  # small_gicp: "GICP" | "PLANE_ICP" | "VGICP" | "ICP"
     map_voxel_m: float = 0.05
     scan_voxel_m: float = 0.05
-    num_neighbors: int = 20  # the map's point covariances
-    # each scan's point covariances (GICP's source term).  14 instead of 20: the calibrator's refine pass
-    # (7 cm scans, VGICP) 15 % cheaper (fewer kNN), its poses as close to the simulator's (office/lab seeds
-    # 0-1, 3 s + 4 s: mean error 2.15-2.35 mm either way; RESULTS, "eighth session")
-    scan_num_neighbors: int = 14
+    num_neighbors: int = 20  # the point covariances of the map and of the scans
     max_correspondence_m: float = 0.3
     max_iterations: int = 40
     refine_correspondence_m: tuple = (0.1,)  # then GICP again with these gates (outlier rejection)
@@ -126,9 +122,10 @@ class RegistrationConfig:
     wide_registration_type: str | None = None
     wide_vgicp_voxel_m: float = 0.3
     # convergence: small_gicp's defaults (0.1 deg, 1 mm) stop far above the noise floor.  4e-5 rad / 0.2 mm
-    # (was 2e-5 / 0.1 mm): the refine pass's ~6.5 iterations 1.2 fewer, its poses within 0.06 mm (median)
-    # of the tighter ones and as close to the truth (RESULTS, "eighth session"); 1e-4 / 0.3 mm had moved
-    # them up to 2.7 mm (fifth session)
+    # (was 2e-5 / 0.1 mm): the refine pass's ~6.5 iterations 1.3 fewer, its poses within 0.06 mm (median)
+    # of the tighter ones and as close to the truth; calibrations level (Avia office/lab, 3 s + 4 s seeds
+    # 0-1 and 1 s + 1.5 s seeds 0-3; RESULTS, "eighth session"); 1e-4 / 0.3 mm had moved the poses up to
+    # 2.7 mm (fifth session)
     rotation_epsilon_rad: float = 4e-5
     translation_epsilon_m: float = 2e-4
     min_points: int = 2000
@@ -797,7 +794,7 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
         import small_gicp
 
         src, _ = small_gicp.preprocess_points(scan_xyz, downsampling_resolution=voxel,
-                                              num_neighbors=cfg.scan_num_neighbors, num_threads=cfg.num_threads)
+                                              num_neighbors=cfg.num_neighbors, num_threads=cfg.num_threads)
         T = init
         converged = True
         for i_gate, gate in enumerate(gates):
@@ -821,7 +818,7 @@ def register_scan(map_: StaticMap, scan_xyz: np.ndarray, init_T_lidar0_lidark: n
 
         reg = o3d.pipelines.registration
         src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan_xyz)).voxel_down_sample(voxel)
-        src.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(cfg.scan_num_neighbors))
+        src.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(cfg.num_neighbors))
         T = init
         for gate in gates:
             res = reg.registration_generalized_icp(
