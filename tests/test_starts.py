@@ -48,11 +48,15 @@ def test_restarts_from_a_doubtful_best_are_scored_and_reach_the_truth(sim_office
         r, t = _err(np.asarray(s["T_lidar_camera"]), G)
         assert r < 0.35 and t < 0.015, (s["start"], r, t)
     r, t = _err(res.T_lidar_camera, G)
-    assert res.status == "ok" and r < 0.35 and t < 0.015, (res.status, r, t)
+    assert r < 0.35 and t < 0.015, (r, t)
+    # still doubtful after the restarts: not `ok`, whatever the covariance says
+    assert res.status == "ill_conditioned" and "held-out PPRE" in res.document["status_reason"], \
+        (res.status, res.document["status_reason"])
 
     # default threshold: the same start converges to a non-doubtful estimate, no restart runs
     res2 = calibrate(rec, dict(init=X0.tolist(), motion_rotation=False, motion_translation=False), prepared=prep)
     d2 = res2.document["diagnostics"]
+    assert res2.status == "ok", res2.document["status_reason"]
     assert [s["start"] for s in d2["starts"]] == ["start"]
     assert d2["doubtful"] is False and res2.document["ppre_holdout_px"] <= CalibrateParams().doubt_holdout_ppre_px
     r, t = _err(res2.T_lidar_camera, G)
