@@ -100,7 +100,7 @@ class CalibrateParams:
     best of those is still doubtful, at most this many further starts from the best
     estimate itself (scans deskewed and registered afresh with it, the event lag started at
     its estimate); the lowest held-out cost wins, and ``diagnostics.doubtful`` says when the
-    winner is still above the threshold.
+    winner is still above the threshold (its status is then ``ill_conditioned`` at best).
     ``gates_px``: the first round's gate (widened up to 4x when it finds no edges), then
     the later rounds'; the last one repeats.  Gates (6, 4, 3, 3) after the first were measured
     to pull both starts 0.2 deg / 1.5 cm away before slowly coming back (office 3 s + 4 s); going
