@@ -122,12 +122,10 @@ class RegistrationConfig:
     wide_registration_type: str | None = None
     wide_vgicp_voxel_m: float = 0.3
     # convergence: small_gicp's defaults (0.1 deg, 1 mm) stop far above the noise floor.  4e-5 rad / 0.2 mm
-    # (was 2e-5 / 0.1 mm): the refine pass's ~6.5 iterations 1.3 fewer, its poses within 0.06 mm (median)
-    # of the tighter ones and as close to the truth; calibrations level (Avia office/lab, 3 s + 4 s seeds
-    # 0-1 and 1 s + 1.5 s seeds 0-3; RESULTS, "eighth session"); 1e-4 / 0.3 mm had moved the poses up to
-    # 2.7 mm (fifth session)
-    rotation_epsilon_rad: float = 4e-5
-    translation_epsilon_m: float = 2e-4
+    # made the refine pass 9 % cheaper with its poses as close to the truth, but moved three tests' recordings
+    # across their thresholds (RESULTS, "eighth session"); 1e-4 / 0.3 mm had moved the poses up to 2.7 mm
+    rotation_epsilon_rad: float = 2e-5
+    translation_epsilon_m: float = 1e-4
     min_points: int = 2000
     max_half_window_ns: int = 100_000_000
     # failure detection
