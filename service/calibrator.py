@@ -1028,9 +1028,9 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
         # still doubtful after the restarts: the fit may sit in a valley of the cost whose width the
         # covariance cannot show (its statistics are between windows; a bias every window shares is not
         # in them).  Measured (RESULTS, "eighth session"): the 32-ring spinning LiDAR, 3 s + 4 s, office 0
-        # `ok` 0.42 deg / 4.9 cm off (NEES 68, held-out PPRE 0.67 px), lab 0 `ok` 0.27 deg / 0.46 cm (NEES 29,
-        # 0.72 px); Avia 1 s + 1.5 s lab 2 `ok` 0.29 deg / 2.7 cm (NEES 23, 0.47 px) with either half of
-        # the registration's eighth-session change; no Avia recording of the tests is `ok` and doubtful
+        # `ok` 0.39 deg / 4.3 cm off (NEES 46, held-out PPRE 0.66 px); with GICP settings tried that session
+        # also lab 0 (0.27 deg / 0.46 cm, NEES 29) and Avia 1 s + 1.5 s lab 2 (0.29 deg / 2.7 cm, NEES 23);
+        # no Avia recording of the tests is `ok` and doubtful
         status = "ill_conditioned"
         reason = (f"held-out PPRE {_score(best)[1]:.2f} px stayed above {cfg.doubt_holdout_ppre_px:g} px through "
                   f"{len(tried)} start(s): the fit may sit in a flat valley of the cost, which the covariance "
