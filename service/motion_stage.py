@@ -58,20 +58,16 @@ def _remote_run(camera, cmax_cfg, items) -> list:
 
 def _remote_run_native(path: str, camera, cmax_cfg, windows) -> list:
     """:func:`_remote_run` on the events of ``windows`` ``(t_k, t0, t1)`` read here from the native
-    file ``path`` (the same reads as the calling process's :meth:`Recording.events`); None when the
-    file cannot be opened here (then the calling process solves the run, as without a helper)."""
-    from .errors import EvlcalError
-    from .io.native import NativeRecording
+    file ``path`` (the same reads as the calling process's :meth:`Recording.events`; the file kept
+    open, :func:`~.io.native.open_kept`); None when the file cannot be opened here (then the calling
+    process solves the run, as without a helper)."""
+    from .io.native import open_kept
+    from .parallel import helper_state
 
-    try:
-        rec = NativeRecording(path, camera=camera)
-    except (OSError, EvlcalError):
+    rec = open_kept(path, helper_state())
+    if rec is None:
         return None
-    try:
-        items = [(rec.events(t0, t1), t_k, t0, t1) for t_k, t0, t1 in windows]
-    finally:
-        rec.close()
-    return _remote_run(camera, cmax_cfg, items)
+    return _remote_run(camera, cmax_cfg, [(rec.events(t0, t1), t_k, t0, t1) for t_k, t0, t1 in windows])
 
 
 def _submit_runs(rec: Recording, cmax_cfg, runs: list, workers: int) -> list:

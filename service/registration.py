@@ -1195,34 +1195,21 @@ def _remote_context(key, token, payload, track, X, deskew_points, scan_voxel_m, 
 
 
 def _helper_windows(path: str | None) -> "LidarWindows | None":
-    """The helper's :class:`LidarWindows` of the native file ``path``, kept while the file is
-    unchanged (its size and modification time), so every pass of a calibration reads each window
-    once here too; None without a path or when the file cannot be opened."""
-    import os
-
-    from .errors import EvlcalError
-    from .io.native import NativeRecording
+    """The helper's :class:`LidarWindows` of the native file ``path`` (kept open,
+    :func:`~.io.native.open_kept`), the same while the file is, so every pass of a calibration reads
+    each window once here too; None without a path or when the file cannot be opened."""
+    from .io.native import open_kept
 
     if path is None:
         return None
     st = parallel_state()
-    try:
-        s = os.stat(path)
-    except OSError:
+    rec = open_kept(path, st)
+    if rec is None:
         return None
-    stamp = (path, s.st_size, s.st_mtime_ns)
     got = st.get("windows")
-    if got is not None and got[0] == stamp:
-        return got[1]
-    if got is not None:
-        got[1].recording.close()
-    try:
-        lw = LidarWindows(NativeRecording(path))
-    except (OSError, EvlcalError):
-        st.pop("windows", None)
-        return None
-    st["windows"] = (stamp, lw)
-    return lw
+    if got is None or got.recording is not rec:
+        got = st["windows"] = LidarWindows(rec)
+    return got
 
 
 def parallel_state() -> dict:

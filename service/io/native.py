@@ -18,7 +18,7 @@ from ..camera import CameraModel
 from ..errors import ReaderError
 from ..recording import EventArray, LidarInfo, LidarPoints, Recording, RecordingReport, ScanTable
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "NativeWriter", "NativeRecording", "write_native", "is_native", "native_path"]
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "NativeWriter", "NativeRecording", "write_native", "is_native", "native_path", "open_kept"]
 
 FORMAT_NAME = "evlcal-native"
 FORMAT_VERSION = 1
@@ -259,3 +259,31 @@ def native_path(recording) -> str | None:
     not a cropped or wrapped view of one), else None: another process can then read the same data
     from the file itself (the helper processes of :mod:`evlcal.service.parallel`)."""
     return str(recording.path) if type(recording) is NativeRecording else None
+
+
+def open_kept(path: str, keep: dict) -> NativeRecording | None:
+    """The native file ``path`` opened once and kept in ``keep`` (a long-lived process's own dict, e.g.
+    a helper's :func:`evlcal.service.parallel.helper_state`) while the file is unchanged (its size and
+    modification time; a changed or different file closes the kept one); None when it cannot be opened.
+    The helper processes read a calibration's events and LiDAR windows through it."""
+    import os
+
+    from ..errors import EvlcalError
+
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    stamp = (str(path), st.st_size, st.st_mtime_ns)
+    got = keep.get("native_file")
+    if got is not None and got[0] == stamp:
+        return got[1]
+    if got is not None:
+        got[1].close()
+        keep.pop("native_file", None)
+    try:
+        rec = NativeRecording(path)
+    except (OSError, EvlcalError):
+        return None
+    keep["native_file"] = (stamp, rec)
+    return rec
