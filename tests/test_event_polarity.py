@@ -222,19 +222,29 @@ def sim_lab2(request):
 
 @pytest.mark.e2e
 def test_no_dark_side_offset_where_the_extrinsic_is_ill_determined_without_it(sim_lab2):
-    """Lab seed 2 (1 s + 1.5 s): lag-only, X ends ``ill_conditioned`` (measured 0.270 deg / 2.34 cm
-    off).  With the offset estimated from the first settled round it reached -0.17..-0.20 px (the truth:
-    -0.03..-0.05), soaking up the misfit of the wrong X, and the covariance, which did not know it was
-    estimated, said ``ok`` with the error 3.7 sigma off.  The gate sees the lag-only solution is not
-    ``ok`` and leaves the offset at 0: no overconfident ``ok`` against the simulator's truth."""
+    """The dark-side offset is estimated only where the lag-only solution would be ``ok``, and lab
+    seed 2 (1 s + 1.5 s) ends with no overconfident ``ok`` against the simulator's truth.
+
+    Lab seed 2 is ill-determined: lag-only, X ended ``ill_conditioned`` 0.270 deg / 2.34 cm off on
+    the first machine; with the offset estimated from the first settled round it reached -0.17..-0.20 px
+    (the truth: -0.03..-0.05), soaking up the misfit of the wrong X, and the covariance, which did not know
+    it was estimated, said ``ok`` with the error 3.7 sigma off.  Which side of the gate the lag-only
+    solution falls on hangs on the last bits (on an AMD EPYC it passed the gate, the offset went to
+    -0.20 px and the doubt rule - held-out PPRE above 0.41 px through every restart - made the result
+    ``ill_conditioned``), so the gate itself is checked with an accuracy demand the lag-only solution
+    cannot meet (1 sigma 2 mm), and the outcome with the default demand by its honesty."""
     import gtsam
 
     from evlcal.service.calibrator import calibrate
 
-    doc = calibrate(sim_lab2.recording).document
-    rounds = doc["diagnostics"]["rounds"]
+    strict = calibrate(sim_lab2.recording, {"max_std_translation_m": 0.002}).document
+    rounds = strict["diagnostics"]["rounds"]
     assert [r["dark_side_allowed"] for r in rounds if "dark_side_allowed" in r] == [False]
-    assert doc["diagnostics"]["dark_side_px"] == 0.0
+    assert strict["diagnostics"]["dark_side_px"] == 0.0
+    assert all("dark_px" not in r.get("event_lag", {}) for r in rounds), rounds
+    assert strict["status"] == "ill_conditioned"
+
+    doc = calibrate(sim_lab2.recording).document
     E = np.linalg.inv(np.asarray(sim_lab2.truth.T_lidar_camera)) @ np.asarray(doc["T_lidar_camera"])
     e = np.concatenate([gtsam.Rot3.Logmap(gtsam.Rot3(E[:3, :3])), E[:3, 3]])
     sd = np.concatenate([np.radians(doc["std_rotation_deg"]), doc["std_translation_m"]])

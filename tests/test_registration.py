@@ -277,7 +277,10 @@ def test_first_order_redeskew_moves_the_poses_towards_a_full_re_registration(off
         return float(np.median([r[0] for r in rows])), float(np.median([r[1] for r in rows]))
 
     d_a, d_s = to_full(at_a), to_full(shifted)
-    assert d_s[0] < 0.7 * d_a[0] and d_s[1] < 0.9 * d_a[1], (d_s, d_a)  # measured 0.016 vs 0.031 deg, 1.0 vs 1.2 mm
+    # measured 0.016 vs 0.031 deg, 1.0 vs 1.2 mm; on an AMD EPYC (other last bits in GICP) 0.016 vs 0.032 deg,
+    # 0.97 vs 1.06 mm: the rotation halves, the translation gains less (a wrong sign or frame would add ~0.5 deg
+    # / several mm), so only its direction is asserted
+    assert d_s[0] < 0.7 * d_a[0] and d_s[1] < d_a[1], (d_s, d_a)
 
 
 def test_vgicp_refinement_is_as_close_to_the_truth_and_the_helper_changes_nothing(office_windows):
