@@ -299,45 +299,14 @@ class RotationTrack:
 
     def rotate_relative(self, t_k: int, t_ns, vectors: np.ndarray) -> np.ndarray:
         """``R_camk_camt u`` (N,3) for each time in ``t_ns`` and vector (row) of ``vectors``:
-        :meth:`relative` applied to vectors without forming N rotation matrices (the
-        same rotations to rounding: per point Rodrigues' formula on the vector for the
-        step fraction, then one matrix per grid step).  For the deskew of many points."""
+        :meth:`relative` applied to vectors without forming N rotation matrices (the same
+        rotations to rounding; along a track of several samples the grid path of the deskew,
+        :func:`_deskew_on_grid` with the identity for the extrinsic)."""
         t = np.asarray(t_ns, np.int64).reshape(-1)
         u = np.asarray(vectors, np.float64).reshape(-1, 3)
         if self.times_ns.size == 1 or t.size == 0:
             return np.einsum("nij,nj->ni", self.relative(t_k, t), u)
-        self._ensure_grid(int(min(t_k, t.min())), int(max(t_k, t.max())))
-        Rk = self.absolute(np.array([t_k]))[0]
-        i = np.clip((t - self._grid_t0) // self.step_ns, 0, self._grid_R.shape[0] - 2)
-        i0, i1 = int(i.min()), int(i.max())
-        j = i - i0
-        d = (t - (self._grid_t0 + i * self.step_ns)).astype(np.float64) * 1e-9  # s into the step
-        # the angular velocity at the middle of [t_i, t] (as :meth:`absolute`), linear within the
-        # step between the spline's values at its ends (off by ~omega'' step^2 / 8: 1e-7 rad of
-        # rotation at 1000 rad/s^3), evaluated per grid step touched, not per point
-        ends = self.omega_at(self._grid_t0 + self.step_ns * np.arange(i0, i1 + 2, dtype=np.int64))
-        slope = np.diff(ends, axis=0) * (0.5 / (self.step_ns * 1e-9))
-        phi = (ends[j] + slope[j] * d[:, None]) * d[:, None]
-        v = _rodrigues_apply(phi, u)
-        M = Rk.T[None] @ self._grid_R[i0:i1 + 1]  # one matrix per grid step touched
-        return np.einsum("nij,nj->ni", M[j], v)
-
-
-def _rodrigues_apply(phi: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """``Exp(phi_i) u_i`` (N,3) for rotation vectors ``phi`` (N,3) and vectors ``u`` (N,3)."""
-    th2 = np.einsum("ni,ni->n", phi, phi)
-    small = th2 < 1e-6
-    th = np.sqrt(np.where(small, 1.0, th2))
-    # series below 1e-3 rad (error ~th^6), closed forms above (as so3_exp)
-    a = np.where(small, 1.0 - th2 / 6.0 + th2 * th2 / 120.0, np.sin(th) / th)
-    b = np.where(small, 0.5 - th2 / 24.0 + th2 * th2 / 720.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
-    c1 = _cross_rows(phi, u)
-    c2 = _cross_rows(phi, c1)
-    c1 *= a[:, None]
-    c2 *= b[:, None]
-    c1 += c2
-    c1 += u
-    return c1
+        return _deskew_on_grid(self, int(t_k), t, u, np.eye(3), np.zeros(3))
 
 
 def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -369,16 +338,19 @@ def deskew(points: LidarPoints, t_k: int, omega, T_lidar_camera: np.ndarray) -> 
 def _deskew_on_grid(track: RotationTrack, t_k: int, t: np.ndarray, xyz: np.ndarray, R_x: np.ndarray,
                     t_x: np.ndarray) -> np.ndarray:
     """:func:`deskew` along a track of >= 2 samples: ``R_X R_camk_camt R_X^T (p - t_X) + t_X``
-    (N,3) for the points ``xyz`` (N,3, ``lidar`` at their times ``t`` ns), the rotations of
-    :meth:`RotationTrack.rotate_relative` (the same grid, the same midpoint angular velocity
-    within a step) carried into the LiDAR frame once per grid step instead of per point:
-    ``R_X Exp(phi) R_X^T = Exp(R_X phi)``.  The step fraction ``Exp(phi) w`` is Rodrigues'
-    formula with its coefficients' series to ``|phi|^4`` (``|phi|`` = |omega| x at most one
-    1 ms step: 3e-3 rad at 3 rad/s, where the series' error is ~1e-14 relative), the closed
-    form above 0.02 rad.  Arrays of coordinates rather than of points (rows x, y, z), and the
+    (N,3) for the points ``xyz`` (N,3, ``lidar`` at their times ``t`` ns).  The rotation from
+    ``t`` to ``t_k`` is the track's grid rotation to the start of ``t``'s 1 ms step (as
+    :meth:`RotationTrack.absolute`) times ``Exp(phi)`` for the rest of the step, ``phi`` from
+    the angular velocity at the middle of that rest - linear within the step between the
+    spline's values at its ends (off by ~omega'' step^2 / 8: 1e-7 rad of rotation at
+    1000 rad/s^3), evaluated per grid step touched, not per point - and both are carried into
+    the LiDAR frame once per grid step instead of per point: ``R_X Exp(phi) R_X^T = Exp(R_X phi)``.
+    The step fraction ``Exp(phi) w`` is Rodrigues' formula with its coefficients' series to
+    ``|phi|^4`` (``|phi|`` = |omega| x at most one 1 ms step: 3e-3 rad at 3 rad/s, where the
+    series' error is ~1e-14 relative), the closed form above 0.02 rad.  Arrays of coordinates rather than of points (rows x, y, z), and the
     per-step values spread by ``np.repeat`` when the times are sorted (a LiDAR window's are).
-    Agrees with ``rotate_relative`` to ~1e-14 m (office 3 s + 4 s, 60 windows of 24 k points)
-    at ~2.3 instead of ~4.9 ms a window."""
+    At ~2.3 ms a window of 24 k points (office 3 s + 4 s; per-point Rodrigues on rows took ~4.9).
+    :meth:`RotationTrack.rotate_relative` is this with ``R_X = I``, ``t_X = 0``."""
     n = t.size
     track._ensure_grid(int(min(t_k, t.min())), int(max(t_k, t.max())))
     Rk = track.absolute(np.array([t_k]))[0]

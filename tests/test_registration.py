@@ -370,7 +370,7 @@ def test_deskew_along_a_track_undoes_the_rotation_independently_computed(rate):
     """deskew along a RotationTrack of several samples (the per-grid-step path) against GTSAM's own
     rotation for a constant angular velocity (every sample the same omega, so the rotation from
     t_j to t_k is exactly Exp(omega (t_k - t_j)) about the camera centre), points in time order
-    and shuffled; and the same as the track's rotate_relative applied per point."""
+    and shuffled; and the same as the track's rotations as matrices (``relative``, one Exp per point)."""
     from evlcal.service.registration import RotationTrack
 
     rng = np.random.default_rng(5)
@@ -395,8 +395,10 @@ def test_deskew_along_a_track_undoes_the_rotation_independently_computed(rate):
     perm = rng.permutation(n)
     np.testing.assert_allclose(deskew(pts[perm], t_k, track, X), exact[perm], atol=1e-9)
     R_x, t_x = X[:3, :3], X[:3, 3]
-    ref = track.rotate_relative(t_k, pts.t, (P32 - t_x) @ R_x) @ R_x.T + t_x
+    ref = np.einsum("nij,nj->ni", track.relative(t_k, pts.t), (P32 - t_x) @ R_x) @ R_x.T + t_x
     np.testing.assert_allclose(out, ref, atol=1e-12)
+    np.testing.assert_allclose(track.rotate_relative(t_k, pts.t, P32), np.einsum("nij,nj->ni", track.relative(
+        t_k, pts.t), P32), atol=1e-12)
 
 
 def test_cluster_labels_partition_the_points_by_cell():
