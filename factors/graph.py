@@ -62,8 +62,12 @@ with the default Cauchy loss and 5 % gross outliers it is 3.6 over 8 seeds: the 
 weights of the inliers (< 1) make Marginals conservative.  Neither accounts for errors the
 model does not know (association bias, correlated residuals).  :func:`clustered_covariance`
 gives the window-clustered sandwich instead (measured: with a 2 px bias shared within each
-of 12 windows, Marginals' mean NEES is 70, the clustered one 10); a bias common to all
-windows needs a floor that only the calibrator can set.
+of 12 windows, Marginals' mean NEES is 70, the clustered one 10).  Every window matches the
+same static edge points, so an error of an edge point is shared ACROSS windows: with
+``edge_clusters`` it is two-way clustered, by windows and by edge clusters (measured: each edge
+point 1 cm off in 12 windows, mean NEES 206 window-clustered, 7.3 two-way;
+tests/test_covariance_twoway.py).  A bias common to all edge clusters needs a factor that only
+the calibrator can set (:mod:`evlcal.service.covariance`).
 
 The paper's pipeline as a baseline: windows with ``lidar_information=None`` (L_k held at
 the GICP pose) and ``omega=None`` (no rotation factors) leave edge factors on X alone.
@@ -104,12 +108,16 @@ __all__ = [
     "WeakDirection",
     "CalibrationGraph",
     "IncrementalCalibrationGraph",
+    "ScoreInfluences",
     "clustered_covariance",
     "describe_direction",
+    "edge_cluster_labels",
     "evaluate_windows",
     "freeze_factor",
+    "multiway_covariance",
     "observability_report",
     "pose_prior_factor",
+    "score_influences",
     "x_information",
 ]
 
@@ -492,18 +500,30 @@ def evaluate_windows(windows, T_lidar_camera, intrinsics, lidar_poses=None,
     return out
 
 
-def clustered_covariance(solution: GraphSolution, small_sample: bool = True) -> np.ndarray:
-    """Window-clustered (sandwich) covariance of X, robust to residuals correlated within a window.
+@dataclass
+class ScoreInfluences:
+    """Each observation's share of the estimate of X at a solution (:func:`score_influences`).
 
-    With ``H = sum_f A_f^T A_f`` the whitened Gauss-Newton Hessian of all variables at the
-    solution (robust weights included) and ``s_k = sum_{f in window k} A_f^T b_f`` the
-    score of window k's factors (edge rows, pose prior, hand-eye, between to it):
-    ``Cov = [H^-1 (sum_k s_k s_k^T) H^-1]_XX``, times ``G / (G - 1)`` for G windows when
-    ``small_sample``.  Priors on X (and freezes) enter H but no cluster.  It replaces the
-    independence assumption of Marginals by independence BETWEEN windows; it needs many
-    windows (G >> 6) to be stable and, like any such estimate, it cannot see a bias common
-    to all windows.  Dense in the number of variables (O(n^3); n = 6 + 9 per window).
-    """
+    With ``H`` the whitened Gauss-Newton Hessian of all variables and ``B = [H^-1]_{X,:}``,
+    an observation with whitened Jacobian row(s) ``A`` and right-hand side ``b`` moves X by
+    ``B A^T b`` to first order: that 6-vector ([rot, trans]) is its influence.
+    ``edge`` (R,6): one per point-to-edge row, ``edge_window`` (R,) its window index and
+    ``edge_points`` (R,3) its edge point (lidar0, m: the same point in every window that
+    matched it); ``other`` (F,6) / ``other_window`` (F,): the windows' other factors (pose
+    prior, hand-eye, between), one per factor.  Priors on X (and freezes) are in H only."""
+
+    edge: np.ndarray
+    edge_window: np.ndarray
+    edge_points: np.ndarray
+    other: np.ndarray
+    other_window: np.ndarray
+
+
+def score_influences(solution: GraphSolution) -> ScoreInfluences:
+    """The :class:`ScoreInfluences` of a solution's graph at its values (robust weights
+    included).  Dense in the number of variables (O(n^3); n = 6 + 9 per window)."""
+    from .point_to_edge import edge_factor_of
+
     if solution.graph is None or solution.values is None or solution.factor_windows is None:
         raise FactorInputError("clustered_covariance: the solution carries no graph/values/factor_windows")
     graph, values = solution.graph, solution.values
@@ -513,7 +533,7 @@ def clustered_covariance(solution: GraphSolution, small_sample: bool = True) -> 
         offset[k] = n
         n += _key_dim(k)
     H = np.zeros((n, n))
-    scores: dict = {}
+    lin = []
     for i in range(graph.size()):
         f = graph.at(i)
         if f is None:
@@ -523,20 +543,113 @@ def clustered_covariance(solution: GraphSolution, small_sample: bool = True) -> 
         H[np.ix_(cols, cols)] += A.T @ A
         w = solution.factor_windows[i] if i < len(solution.factor_windows) else None
         if w is not None:
-            s = scores.setdefault(w, np.zeros(n))
-            s[cols] += A.T @ b
-    G = len(scores)
-    if G < 2:
-        raise FactorInputError(f"clustered_covariance: needs at least 2 windows, got {G}")
+            edge = edge_factor_of(f)
+            lin.append((w, cols, A, b, None if edge is None or edge.n_rows != A.shape[0] else edge.points))
     E = np.zeros((n, 6))
     E[:6, :6] = np.eye(6)
     try:
         BX = np.linalg.solve(H, E)
     except np.linalg.LinAlgError:
         BX = np.linalg.lstsq(H, E, rcond=None)[0]
-    S = np.array([BX.T @ s for s in scores.values()])  # (G, 6)
-    cov = S.T @ S * (G / (G - 1.0) if small_sample else 1.0)
-    return 0.5 * (cov + cov.T)
+    e_inf, e_win, e_pts, o_inf, o_win = [], [], [], [], []
+    for w, cols, A, b, pts in lin:
+        if pts is None:
+            o_inf.append(BX[cols].T @ (A.T @ b))
+            o_win.append(w)
+        else:
+            e_inf.append((A @ BX[cols]) * b[:, None])
+            e_win.append(np.full(A.shape[0], w, np.int64))
+            e_pts.append(pts)
+    cat = (lambda a, shape: np.concatenate(a) if a else np.zeros(shape))
+    return ScoreInfluences(cat(e_inf, (0, 6)), cat(e_win, (0,)).astype(np.int64), cat(e_pts, (0, 3)),
+                           np.array(o_inf).reshape(-1, 6), np.array(o_win, np.int64))
+
+
+def edge_cluster_labels(points: np.ndarray, cell_m: float | None = None) -> np.ndarray:
+    """Edge cluster of each edge point (M,3, lidar0): with ``cell_m`` None the point itself
+    (rows with the same coordinates: one point of the edge cloud), else its cubic cell of
+    ``cell_m`` metres (``floor(P / cell_m)``).  Labels (M,) int64, 0..n_clusters-1."""
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    if cell_m is not None:
+        if not np.isfinite(cell_m) or cell_m <= 0:
+            raise FactorInputError(f"cell_m: must be a positive number, got {cell_m}")
+        P = np.floor(P / float(cell_m))
+    if not P.shape[0]:
+        return np.zeros(0, np.int64)
+    return np.unique(P, axis=0, return_inverse=True)[1].reshape(-1).astype(np.int64)
+
+
+def _cluster_sum(inf: np.ndarray, labels: np.ndarray, small_sample: bool) -> np.ndarray:
+    """``c sum_g (sum_{r in g} inf_r)(...)^T`` over the groups of ``labels``, ``c = G / (G - 1)``."""
+    if not labels.size:
+        return np.zeros((6, 6))
+    _, inv = np.unique(labels, return_inverse=True)
+    inv = inv.reshape(-1)
+    G = int(inv.max()) + 1
+    S = np.zeros((G, 6))
+    np.add.at(S, inv, inf)
+    c = G / (G - 1.0) if small_sample and G > 1 else 1.0
+    return c * (S.T @ S)
+
+
+def multiway_covariance(inf: ScoreInfluences, edge_labels: np.ndarray | None = None,
+                        small_sample: bool = True) -> np.ndarray:
+    """Cluster-robust covariance of X from the influences: window-clustered, and with
+    ``edge_labels`` ((R,) the edge cluster of each edge row) two-way clustered by windows and
+    edge clusters (Cameron, Gelbach & Miller 2011):
+
+        V = V_window + V_edge - V_window&edge,
+
+    each term ``c_G sum_g s_g s_g^T`` over its clusters g (``s_g`` the summed influences,
+    ``c_G = G / (G - 1)`` when ``small_sample``); the windows' other factors are in their
+    window's cluster and alone in the edge dimension (where they cancel).  Negative
+    eigenvalues of V (a finite-sample artefact of the difference) are set to 0."""
+    if inf.other.shape[0]:
+        win = np.concatenate([inf.edge_window, inf.other_window])
+        allinf = np.concatenate([inf.edge, inf.other])
+    else:
+        win, allinf = inf.edge_window, inf.edge
+    if np.unique(win).size < 2:
+        raise FactorInputError(f"clustered_covariance: needs at least 2 windows, got {np.unique(win).size}")
+    V = _cluster_sum(allinf, win, small_sample)
+    if edge_labels is not None:
+        e = np.asarray(edge_labels).reshape(-1).astype(np.int64)
+        if e.shape[0] != inf.edge.shape[0]:
+            raise FactorInputError(f"edge_labels: {e.shape[0]} labels for {inf.edge.shape[0]} edge rows")
+        if e.size:
+            _, e = np.unique(e, return_inverse=True)
+            e = e.reshape(-1)
+            pair = inf.edge_window.astype(np.int64) * (int(e.max()) + 1) + e
+            V = V + _cluster_sum(inf.edge, e, small_sample) - _cluster_sum(inf.edge, pair, small_sample)
+            lam, vec = np.linalg.eigh(0.5 * (V + V.T))
+            V = (vec * np.maximum(lam, 0.0)) @ vec.T
+    return 0.5 * (V + V.T)
+
+
+def clustered_covariance(solution: GraphSolution, small_sample: bool = True, edge_clusters=None) -> np.ndarray:
+    """Cluster-robust (sandwich) covariance of X: by windows, and with ``edge_clusters`` also
+    by edge clusters (two-way, :func:`multiway_covariance`).
+
+    With ``H = sum_f A_f^T A_f`` the whitened Gauss-Newton Hessian of all variables at the
+    solution (robust weights included) and ``s_k = sum_{f in window k} A_f^T b_f`` the
+    score of window k's factors (edge rows, pose prior, hand-eye, between to it):
+    ``Cov = [H^-1 (sum_k s_k s_k^T) H^-1]_XX``, times ``G / (G - 1)`` for G windows when
+    ``small_sample``.  Priors on X (and freezes) enter H but no cluster.  It replaces the
+    independence assumption of Marginals by independence BETWEEN windows; it needs many
+    windows (G >> 6) to be stable and, alone, it cannot see a bias common to all windows.
+
+    ``edge_clusters``: None (windows only), a callable mapping the edge rows' points (R,3,
+    lidar0) to labels (R,) (e.g. ``lambda P: edge_cluster_labels(P, 0.1)``), or the labels
+    themselves.  The same static edge point P_e is matched in many windows, so an error of its
+    placement (or of the event edge it matches, the same physical edge in every window) is
+    shared by those windows' rows: the edge dimension sees it, the window dimension cannot.
+    Dense in the number of variables (O(n^3); n = 6 + 9 per window).
+    """
+    inf = score_influences(solution)
+    labels = None
+    if edge_clusters is not None:
+        labels = edge_clusters(inf.edge_points) if callable(edge_clusters) else edge_clusters
+    return multiway_covariance(inf, labels, small_sample)
 
 
 def _key_dim(key: int) -> int:

@@ -1,0 +1,85 @@
+"""The two-way (windows x edge clusters) covariance of X against the truth of a synthetic scene.
+
+The scene (tests/factor_scene.py) with every edge point misplaced in the static cloud by its own
+fixed offset: the same error enters every window that matches the point, a bias shared across
+windows.  The window-clustered sandwich assumes windows independent and is overconfident; the
+two-way estimate (Cameron, Gelbach & Miller 2011) clusters the rows by edge point as well."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from factor_scene import INTR, make_scene, perturb, pose_error
+
+from evlcal.factors.errors import FactorInputError
+from evlcal.factors.graph import (
+    CalibrationGraph,
+    GraphOptions,
+    Window,
+    clustered_covariance,
+    edge_cluster_labels,
+    multiway_covariance,
+    score_influences,
+)
+
+
+def _misplaced(scene, sigma_m: float, rng):
+    """The scene's windows with each distinct edge point moved by one offset (N(0, sigma_m^2) per
+    axis) shared by every window: the associations were made at the true points."""
+    keys = {}
+    out = []
+    for w in scene.windows:
+        off = np.array([keys.setdefault(p.tobytes(), sigma_m * rng.normal(size=3)) for p in w.points])
+        out.append(Window(w.index, w.t_ns, w.points + off, w.centroids, w.normals, w.lidar_pose,
+                          w.lidar_information, w.omega, w.omega_information))
+    return out
+
+
+def _solve(windows, X0):
+    g = CalibrationGraph(INTR, GraphOptions(sigma_px=0.5, loss="none"))
+    for w in windows:
+        g.add_window(w)
+    return g.solve(X0)
+
+
+def test_two_way_clustering_covers_an_edge_point_bias_that_window_clustering_misses():
+    nees_w, nees_2 = [], []
+    for seed in range(20, 32):
+        rng = np.random.default_rng(seed + 1000)
+        scene = make_scene(seed, n_windows=12, n_lines=25, pts_per_line=10, outlier_frac=0.0)
+        sol = _solve(_misplaced(scene, 0.01, rng), perturb(scene.X, rng, 1.0, 0.02))
+        _, _, xi = pose_error(scene.X, sol.X)
+        cw = clustered_covariance(sol)
+        c2 = clustered_covariance(sol, edge_clusters=edge_cluster_labels)
+        nees_w.append(float(xi @ np.linalg.solve(cw, xi)))
+        nees_2.append(float(xi @ np.linalg.solve(c2, xi)))
+    # measured: mean NEES 206 window-clustered (median 121), 7.3 two-way (median 6.8; chi2(6): 6)
+    assert np.mean(nees_w) > 30.0, nees_w
+    assert 3.0 < np.mean(nees_2) < 12.0, nees_2
+
+
+def test_two_way_equals_window_clustering_without_shared_points():
+    # each edge row its own cluster: V_edge and V_window&edge are the same sum, V = V_window
+    scene = make_scene(5, n_windows=10, n_lines=20, pts_per_line=8, outlier_frac=0.0)
+    sol = _solve(scene.windows, perturb(scene.X, np.random.default_rng(5), 1.0, 0.02))
+    inf = score_influences(sol)
+    cw = multiway_covariance(inf)
+    np.testing.assert_allclose(multiway_covariance(inf, np.arange(inf.edge.shape[0])), cw,
+                               atol=1e-12 * np.abs(cw).max())
+    # the window term is the window-clustered sandwich of the whole graph (the influences add up)
+    np.testing.assert_allclose(clustered_covariance(sol), cw, rtol=1e-9, atol=1e-15)
+    # every edge row's point comes from the windows, in order
+    assert inf.edge_points.shape == (sum(len(w.points) for w in scene.windows), 3)
+    np.testing.assert_array_equal(inf.edge_points, np.concatenate([w.points for w in scene.windows]))
+    with pytest.raises(FactorInputError, match="labels for"):
+        multiway_covariance(inf, np.zeros(3, np.int64))
+
+
+def test_edge_cluster_labels():
+    P = np.array([[0.01, 0.0, 0.0], [0.01, 0.0, 0.0], [0.04, 0.0, 0.0], [0.26, 0.0, 0.0]])
+    lab = edge_cluster_labels(P)
+    assert lab[0] == lab[1] and len(set(lab.tolist())) == 3
+    lab = edge_cluster_labels(P, 0.1)
+    assert lab[0] == lab[1] == lab[2] != lab[3]
+    with pytest.raises(FactorInputError):
+        edge_cluster_labels(P, 0.0)
