@@ -34,7 +34,12 @@ cost of a step does not grow with how far behind the worker was.
    poses; in that step the :class:`~evlcal.factors.graph.IncrementalCalibrationGraph`
    starts there with all warm-up windows at once, associated at 12 px then re-associated
    at 3 px until X stops moving (the batch calibrator's gates: the graph recovers a
-   hand-eye start 1-2.7 deg off); that step (~1 s, 2 s under load) holds its document
+   hand-eye start 1-2.7 deg off), and again from the hand-eye rotation with the given /
+   nominal translation (``warmup_second_start``; the batch calibrator's two starts): the
+   one that fits the warm-up windows better is kept (on 6 windows over a 1 s burst the
+   pivot's batch ended 6.8 cm off where the nominal translation's ended 0.9 cm, and 6
+   windows started AT the truth ended up to 9 cm off: :meth:`OnlineEstimator._warm_up_batch`);
+   that step (~1 s, 2 s under load) holds its document
    back (``warmup_silent``): the next step's estimate, about a window completed just before
    it, is the first published (the held one only if no newer window comes: :meth:`flush`);
 5. each later step: the newest window associated at the current estimate (3 px) and
@@ -56,12 +61,19 @@ cost of a step does not grow with how far behind the worker was.
    quality report, plus the spread of the last ``settle_windows`` estimates about the
    current one; the status is ``warming_up`` until ``ok_windows`` are integrated AND the
    estimate has settled (each of the last ``settle_windows`` estimates within
-   ``settle_nees`` of the current one under that covariance) AND new windows fit it (the
-   predictive PPRE: each new window scored at the current estimate before it is
-   integrated, median of the last 5 at most ``doubt_predictive_ppre_px``): the first
-   estimates were measured 4-8 cm off while the marginal said 0.6-0.8 cm;
-8. a warm-up whose new windows fit at more than ``restart_predictive_ppre_px`` (median of
-   3) is dropped and done again on later windows (:meth:`OnlineEstimator._check_restart`).
+   ``settle_nees`` of the current one under that covariance) AND new windows fit it (each
+   new window is scored at the current estimate before it is integrated: the predictive
+   PPRE, median over the last 5 of those with 10 matches or more, at most
+   ``doubt_predictive_ppre_px``; and their inlier fraction, the matches within
+   ``sigma_px`` over the in-view edge points of the last 5 pooled, at least
+   ``min_inlier_fraction``): the first estimates were measured 4-8 cm off while the
+   marginal said 0.6-0.8 cm;
+8. a warm-up whose new windows fit at more than ``restart_predictive_ppre_px`` (mean |d|
+   over every match of the last 3, pooled), or, until the estimate first settled, match
+   within ``sigma_px`` fewer than ``min_inlier_fraction`` of their in-view edge points
+   (last 3 pooled: a warm-up 0.5-1 m off matched 0-13 points a window, its few windows
+   with 10 matches fitted at 0.7-1.1 px) is dropped and done again on later windows
+   (:meth:`OnlineEstimator._check_restart`).
 
 Frames and units as the calibrator: ``X = T_lidar_camera``, ``L_k = T_lidar0_lidark``,
 ``R_k = R_cam0_camk``, int64 ns, rad inside, covariance [rot(3) rad, trans(3) m], right
@@ -167,6 +179,8 @@ class OnlineParams:
     valley_probe_gain_px: float = 0.02
     doubt_predictive_ppre_px: float = 0.7  # and whenever new windows fit this badly (median of 5, before integration)
     restart_predictive_ppre_px: float = 1.1  # a warm-up this wrong is dropped and done again (see _check_restart)
+    min_inlier_fraction: float = 0.004  # ... or whose new windows match this few of their in-view edge points within sigma_px
+    warmup_second_start: bool = True  # the warm-up batch also from the given/nominal translation; the better fit kept
     gates_px: tuple = (12.0, 3.0)  # warm-up batch gates (12 / 6 / 3 px: one short run ended 4.9 cm off instead of 1.1)
     gate_every: int = 1  # windows integrated per gate step
     ok_windows: int = 20  # with 10-16 windows the x-rotation / y-translation valley held settled estimates 4-5 cm off (NEES 13-23); they left it by 20-25
@@ -243,6 +257,8 @@ class OnlineEstimator:
         self._held = None  # the warm-up batch's document, held back (warmup_silent)
         self._rebuilt = False  # this step rebuilt the graph (its document is held back as the warm-up's)
         self._predictive: deque = deque(maxlen=5)  # PPRE (px) of the last new windows before their integration
+        self._support: deque = deque(maxlen=5)  # (inliers within sigma_px, in-view points, matches, sum |d| px) of every one
+        self._pivot_start = False  # this warm-up's translation start is the rotation pivot
         self.skipped = 0
         self.steps = 0
         self._tried_at = None
@@ -514,7 +530,8 @@ class OnlineEstimator:
             # without the pivot stayed 4.7 cm off): wait for rotation that determines it
             self.error = "warming up: the rotations do not determine the pivot (translation start) yet"
             return False
-        if c is not None and self.p.init is None:
+        self._pivot_start = c is not None and self.p.init is None
+        if self._pivot_start:
             X[:3, 3] = c
             self.diag["motion_translation"] = {"pivot_lidar_m": c.tolist()}
         self.X = X
@@ -558,6 +575,14 @@ class OnlineEstimator:
             # as the gate restarted a good warm-up)
             if a is not None and len(a) >= 10:
                 self._predictive.append(float(np.mean(np.abs(a.residual))))
+            # and from every new window (none left out: a wrong estimate matches few points, and the
+            # windows with fewer than 10 matches are just the ones the PPRE above cannot score): how
+            # many of its in-view edge points match within sigma_px, its matches and their sum |d|
+            if a is not None:
+                in_view = int(a.counts.get("in_view", 0)) - int(a.counts.get("hidden", 0))
+                r = np.abs(a.residual)
+                self._support.append((int(np.count_nonzero(r < float(self.p.sigma_px))), max(in_view, 0),
+                                      int(r.size), float(r.sum())))
         if a is None or len(a) < 10:
             pts, c, n = np.empty((0, 3)), np.empty((0, 2)), np.empty((0, 2))
         else:
@@ -582,15 +607,47 @@ class OnlineEstimator:
         self.X = self.graph.estimate()
         return True
 
+    def _inlier_fraction(self, n: int | None = None) -> float | None:
+        """Support of the current estimate by the last ``n`` (default all kept, 5) new windows:
+        their matches within ``sigma_px`` over their in-view edge points, pooled (None before any)."""
+        last = list(self._support)[-n:] if n else list(self._support)
+        in_view = sum(v[1] for v in last)
+        return None if not last or in_view <= 0 else sum(v[0] for v in last) / in_view
+
+    def _pooled_ppre(self, n: int) -> float | None:
+        """Mean |d| (px) over every match of the last ``n`` new windows (None with fewer than 10)."""
+        last = list(self._support)[-n:]
+        m = sum(v[2] for v in last)
+        return None if m < 10 else sum(v[3] for v in last) / m
+
     def _check_restart(self) -> bool:
         """Drop the graph and warm up again (from the nominal/given start, on new windows) when
-        the new windows do not fit the estimate at all: the median of the last 3 predictive
-        PPREs above ``restart_predictive_ppre_px``.  Measured: a warm-up hand-eye rotation 6 deg
-        off (3-4 pairs over the first second of motion) gave 1.3-5 px, converged runs 0.38-0.9."""
-        if len(self._predictive) < 3 or float(np.median(list(self._predictive)[-3:])) <= self.p.restart_predictive_ppre_px:
+        the new windows do not fit the estimate at all: the last 3 new windows' PPRE (mean |d|
+        over all their matches, pooled: :meth:`_pooled_ppre`) above
+        ``restart_predictive_ppre_px``, or, until the estimate has first settled,
+        the last 3 new windows' inlier fraction (:meth:`_inlier_fraction`) below
+        ``min_inlier_fraction``.  Measured: a warm-up hand-eye rotation 6 deg off (3-4 pairs
+        over the first second of motion) gave 1.3-5 px, converged runs 0.38-0.9; but a wrong
+        warm-up 0.5-1 m off matches only 0-13 points of a window (good ones 10-160), so the
+        PPRE, scored on the windows with 10 matches or more, saw the few that happened to fit
+        (0.7-1.1 px, office 1 s + 5 s: restarted only after 21 windows).  Over 3 windows (133
+        triples of 23 converged runs): inlier fraction 0.0049-0.044 (median 0.021), pooled
+        PPRE <= 0.94 px; the first 3 new windows of 8 wrong warm-ups: 0.0001-0.0056, the two
+        above 0.004 at 0.79 / 1.10 px (restarted a window or two later; docs/service.md).
+        Once settled, a stretch of few inliers (motion along the edges) only makes the
+        estimate doubtful (:meth:`_document`).  The PPRE pooled, not the median of windows with 10
+        matches or more: over the same triples of converged runs the pooled one reached 0.94-1.00
+        px at most, the median 1.125 once (a good second warm-up, 0.2 deg / 0.8 cm, restarted)."""
+        p3 = self._pooled_ppre(3) if len(self._support) >= 3 else None
+        ppre_bad = p3 is not None and p3 > self.p.restart_predictive_ppre_px
+        f3 = self._inlier_fraction(3) if len(self._support) >= 3 else None
+        support_bad = not self._settled and f3 is not None and f3 < float(self.p.min_inlier_fraction)
+        if not (ppre_bad or support_bad):
             return False
         self.diag.setdefault("restarts", []).append(
-            {"windows_integrated": int(self.integrated), "ppre_predictive_px": float(np.median(self._predictive))})
+            {"windows_integrated": int(self.integrated),
+             "ppre_predictive_px": float(np.median(self._predictive)) if self._predictive else None,
+             "ppre_pooled_px": p3, "inlier_fraction": f3, "reason": "ppre" if ppre_bad else "inliers"})
         self.graph = None
         self._held = None  # a held document of the dropped graph is stale
         self.states = []
@@ -603,12 +660,15 @@ class OnlineEstimator:
         self._quality = self._cov_quality = None
         self._recent.clear()
         self._predictive.clear()
+        self._support.clear()
         self._sweep = []
         self._next_sweep = int(self.p.sweep_first or 0)
         self._last_sweep = -10**9
         self._settled = False
-        self.error = "warming up again: the new windows did not fit the estimate (predictive PPRE above " \
-                     f"{self.p.restart_predictive_ppre_px} px)"
+        self.error = ("warming up again: the new windows did not fit the estimate (" +
+                      (f"predictive PPRE above {self.p.restart_predictive_ppre_px} px)" if ppre_bad else
+                       f"{100 * f3:.2f} % of their edge points matched within {self.p.sigma_px} px, below "
+                       f"{100 * self.p.min_inlier_fraction:.2f} %)"))
         return True
 
     def _integrate(self, new: list) -> bool:
@@ -617,7 +677,9 @@ class OnlineEstimator:
         if not added or self._check_restart():
             return False
         inside = [w for w in self.states if w.k in self.graph.windows]
-        doubtful = (len(self._predictive) >= 3 and float(np.median(self._predictive)) > self.p.doubt_predictive_ppre_px
+        f = self._inlier_fraction()
+        doubtful = (((len(self._predictive) >= 3 and float(np.median(self._predictive)) > self.p.doubt_predictive_ppre_px)
+                     or (len(self._support) >= 3 and f is not None and f < float(self.p.min_inlier_fraction)))
                     and self.integrated >= self._last_sweep + len(self.p.sweep_gates_px) + 3)
         if not self._sweep and self.p.sweep_first and (self.integrated >= self._next_sweep or doubtful):
             # every window again: with only the recent windows re-associated at 3 px the estimate
@@ -776,6 +838,36 @@ class OnlineEstimator:
         self._gate_step = len(gates) * max(1, self.p.gate_every)  # the narrowest gate from now on
         return True
 
+    def _warm_up_batch(self, states: list) -> bool:
+        """The warm-up batch (:meth:`_integrate_warmup`) from the hand-eye rotation and the
+        pivot, and (``warmup_second_start``, when the pivot was used) again from the hand-eye
+        rotation with the given/nominal translation, as the batch calibrator's two starts; the
+        one that fits the warm-up windows better (:meth:`_fit_costs`) is kept
+        (``diag["warmup_starts"]``).  Measured on the 6 warm-up windows of office 1 s + 1.5 s
+        seed 0: from the pivot (5.8 cm off) the batch ended 6.8 cm off (fit 0.97 px), from
+        the nominal translation 0.9 cm (0.78 px); on seeds 1-3 the pivot's fitted better and
+        was kept.  ~0.2 s more, once per warm-up."""
+        X_start = self.X.copy()
+        if not self._integrate_warmup(states):
+            return False
+        if not (self.p.warmup_second_start and self._pivot_start):
+            return True
+        first = (self.graph, self.X.copy(), self.integrated, self._gate_step)
+        X2 = X_start.copy()
+        X2[:3, 3] = self.X0[:3, 3]
+        rec = {"starts": ["pivot"]}
+        if self._solve_fresh(states, X2):
+            costs = self._fit_costs(states, [first[1], self.X])
+            rec.update(starts=["pivot", "given"], cost_px=[round(float(c), 4) for c in costs])
+            if costs[1] < costs[0]:
+                rec["kept"] = "given"
+                self.diag["warmup_starts"] = rec
+                return True
+        self.graph, self.X, self.integrated, self._gate_step = first
+        rec["kept"] = "pivot"
+        self.diag["warmup_starts"] = rec
+        return True
+
     def _reassociate(self, recent: list, assoc: dict) -> None:
         for w in recent:
             self._assoc_step[w.k] = self.steps
@@ -843,6 +935,19 @@ class OnlineEstimator:
             settle = float(np.max(np.einsum("ij,ij->i", D, np.linalg.solve(stat, D.T).T)))
         return stat + move, marg, settle
 
+    def _doubt(self) -> str | None:
+        """Why new windows say the estimate is doubtful, or None: the median predictive PPRE of
+        the last 5 above ``doubt_predictive_ppre_px``, or their inlier fraction below
+        ``min_inlier_fraction`` (the edges do not support it)."""
+        if self._predictive and float(np.median(self._predictive)) > self.p.doubt_predictive_ppre_px:
+            return (f"new windows fit badly: predictive PPRE {np.median(self._predictive):.2f} px > "
+                    f"{self.p.doubt_predictive_ppre_px} px (a valley of the cost; the graph is rebuilt)")
+        f = self._inlier_fraction()
+        if f is not None and f < float(self.p.min_inlier_fraction):
+            return (f"new windows hardly match: {100 * f:.2f} % of their edge points within {self.p.sigma_px} px "
+                    f"< {100 * self.p.min_inlier_fraction:.2f} %")
+        return None
+
     def _document(self, s: WindowState, t_seen: float) -> dict:
         import gtsam
 
@@ -857,10 +962,8 @@ class OnlineEstimator:
             reason = (f"not settled: the last {len(self._recent)} estimates differ from this one by up to "
                       f"{np.sqrt(settle):.1f} sigma" if np.isfinite(settle) else
                       f"not settled: {len(self._recent)} of {self.p.settle_windows} estimates to compare")
-        elif self._predictive and float(np.median(self._predictive)) > self.p.doubt_predictive_ppre_px:
-            status = "warming_up"
-            reason = (f"new windows fit badly: predictive PPRE {np.median(self._predictive):.2f} px > "
-                      f"{self.p.doubt_predictive_ppre_px} px (a valley of the cost; the graph is rebuilt)")
+        elif self._doubt() is not None:
+            status, reason = "warming_up", self._doubt()
         elif ill:
             status, reason = "ill_conditioned", "weak directions: " + "; ".join(str(w.get("name", w)) for w in weak)
         else:
@@ -890,6 +993,7 @@ class OnlineEstimator:
             "status_reason": reason,
             "settle_sigma": float(np.sqrt(settle)) if np.isfinite(settle) else None,
             "ppre_predictive_px": float(np.median(self._predictive)) if self._predictive else None,
+            "inlier_fraction_predictive": self._inlier_fraction(),
             "weak_directions": weak,
             "latency_s": dt,
             "compute_s": dt,
@@ -949,7 +1053,7 @@ class OnlineEstimator:
                     warm_start = True
                 else:
                     new = []
-            if self.stage == "integrating" and new and (self._integrate_warmup(new) if warm_start else self._integrate(new)):
+            if self.stage == "integrating" and new and (self._warm_up_batch(new) if warm_start else self._integrate(new)):
                 doc = self._document(new[-1], t_seen)
                 if (warm_start or self._rebuilt) and self.p.warmup_silent:
                     # the warm-up batch step (~1 s, 2 s under load) holds its estimate back: the

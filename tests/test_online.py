@@ -152,20 +152,15 @@ def test_arrivals_give_the_receipt_of_the_last_needed_packet():
     assert a.received_at(10) is None
 
 
-def test_each_step_integrates_the_newest_complete_window(sim_office):
-    """Stepping on 0.2 s more data at a time (a worker slower than the data): every document
-    is about the newest complete window of its step, every other window is left out and
-    counted, the warm-up spans steps (documents from the step that integrates its windows
-    on), and the estimate
-    converges towards the truth from the nominal start."""
-    rec = sim_office.recording
-    X_true = sim_office.truth.T_lidar_camera
+def _step_through(rec, est, step_s: float = 0.2) -> tuple[list, int]:
+    """Step ``est`` on ``step_s`` more data at a time (a worker slower than the data) from 0.3 s
+    after the static second; checks every document on the way: valid, about the newest window
+    whose data is buffered, at most one per step, none while warming up.  Returns the
+    documents and the number of warming-up steps."""
     lo, hi = rec.time_range()
-    est = OnlineEstimator()
-    r_nom, t_nom = _err(est.X0, X_true)
     docs, warm_steps = [], 0
     t = lo + int(1.3e9)
-    while t <= hi + int(0.2e9):
+    while t <= hi + int(step_s * 1e9):
         c = CroppedRecording(rec, None, min(t, hi + 1))
         out = est.step(c)
         end = est._data_end(c)
@@ -178,7 +173,23 @@ def test_each_step_integrates_the_newest_complete_window(sim_office):
             assert d["t_ns"] <= end < d["t_ns"] + est.p.window_spacing_ns, (d["t_ns"], end)
         assert len(out) <= 1
         docs += out
-        t += int(0.2e9)
+        t += int(step_s * 1e9)
+    return docs, warm_steps
+
+
+def test_each_step_integrates_the_newest_complete_window(sim_office):
+    """Stepping on 0.2 s more data at a time: every document is about the newest complete
+    window of its step, every other window is left out and counted, the warm-up spans steps
+    (documents from the step that integrates its windows on).  On this 1.5 s motion only 8
+    windows are integrated, too few for an accuracy claim (6 windows started at the truth end
+    up to 9 cm off on these recordings: benchmarks/RESULTS.md, 2026-12-25): the estimates must
+    not be called ok, and move from the nominal start towards the truth; the accuracy is
+    claimed on 3 s of motion (next test)."""
+    rec = sim_office.recording
+    X_true = sim_office.truth.T_lidar_camera
+    est = OnlineEstimator()
+    r_nom, t_nom = _err(est.X0, X_true)
+    docs, warm_steps = _step_through(rec, est)
     assert warm_steps >= 2 and len(docs) >= 2, (warm_steps, len(docs), est.error)
     integ = [h for h in est.history if h["stage"] == "integrating"]
     # the step integrating the warm-up batch holds its estimate back; the next one publishes
@@ -187,9 +198,27 @@ def test_each_step_integrates_the_newest_complete_window(sim_office):
     assert est.skipped + len(est.states) == n_windows and est.skipped > len(est.states)
     assert docs[-1]["windows_skipped"] == est.skipped
     assert [d["windows_integrated"] for d in docs] == sorted({d["windows_integrated"] for d in docs})
+    assert all(d["status"] == "warming_up" and d["status_reason"] for d in docs)
     r1, t1 = _err(docs[-1]["T_lidar_camera"], X_true)
-    assert r1 < 0.5 and t1 < 0.03, (r1, t1)
+    assert r1 < r_nom and t1 < t_nom, ((r1, t1), (r_nom, t_nom))
+
+
+def test_stepped_estimates_converge_on_a_longer_motion(sim_office_long):
+    """The same stepping on 3 s of motion (16 windows integrated, a rebuild at 10): the
+    estimate converges from the nominal start to within 0.5 deg / 3 cm, and no estimate is
+    called ok that its own covariance does not cover (chi-square 6 DoF, 99.9 %)."""
+    rec = sim_office_long.recording
+    X_true = sim_office_long.truth.T_lidar_camera
+    est = OnlineEstimator()
+    r_nom, t_nom = _err(est.X0, X_true)
+    docs, _ = _step_through(rec, est)
+    assert len(docs) >= 8 and not est.diag.get("restarts"), (len(docs), est.diag.get("restarts"))
+    trail = [(d["windows_integrated"], *np.round(_err(d["T_lidar_camera"], X_true), 4), d["status"],
+              round(_nees(d, X_true), 1)) for d in docs]
+    r1, t1 = _err(docs[-1]["T_lidar_camera"], X_true)
+    assert r1 < 0.5 and t1 < 0.03, trail
     assert r1 < r_nom and t1 < t_nom
+    assert all(_nees(d, X_true) <= 22.5 for d in docs if d["status"] == "ok"), trail
 
 
 @pytest.mark.e2e
@@ -329,9 +358,10 @@ def sim_office_5s(request):
 
 def test_a_wrong_warm_up_is_detected_and_done_again(sim_office_5s, monkeypatch):
     """The first hand-eye rotation is forced 6 deg off (as measured once from 3-4 pairs of the
-    first second of motion): the new windows then fit the estimate at > 1.1 px, the warm-up is
-    dropped and done again on later windows; no estimate in between is called ok, and the
-    estimates of the second warm-up are far closer to the truth."""
+    first second of motion): the new windows then fit the estimate badly or hardly match it
+    (inlier fraction, ``OnlineParams.min_inlier_fraction``), the warm-up is dropped within a
+    few windows and done again on later windows; no estimate in between is called ok, and
+    the estimates of the second warm-up are far closer to the truth."""
     import evlcal.factors.rotation as rotation
 
     rec = sim_office_5s.recording
@@ -360,7 +390,13 @@ def test_a_wrong_warm_up_is_detected_and_done_again(sim_office_5s, monkeypatch):
     assert len(calls) >= 2 and restarted_at is not None, (est.diag, est.error)
     before, after = docs[:restarted_at], docs[restarted_at:]
     assert before and all(d["status"] != "ok" for d in before), [d["status"] for d in before]
-    assert before[-1]["ppre_predictive_px"] > est.p.doubt_predictive_ppre_px
+    # the last estimate of the wrong warm-up already said why: its new windows fit badly, or
+    # hardly match at all (a warm-up 0.5-1 m off matches 0-13 points of a window: the PPRE of
+    # the windows with 10 matches or more saw only the few that happened to fit)
+    f, ppre = before[-1]["inlier_fraction_predictive"], before[-1]["ppre_predictive_px"]
+    assert (f is not None and f < est.p.min_inlier_fraction) or (ppre or 0) > est.p.doubt_predictive_ppre_px, \
+        (f, ppre, before[-1]["status_reason"])
+    assert est.diag["restarts"][0]["windows_integrated"] <= 12, est.diag["restarts"]  # found within 6 new windows
     r_b, t_b = _err(before[-1]["T_lidar_camera"], X_true)
     assert r_b > 2.0 and t_b > 0.1, (r_b, t_b)  # the wrong warm-up really was wrong
     assert after, est.error
