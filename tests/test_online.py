@@ -183,12 +183,15 @@ def test_each_step_integrates_the_newest_complete_window(sim_office):
     (documents from the step that integrates its windows on).  On this 1.5 s motion only 8
     windows are integrated, too few for an accuracy claim (6 windows started at the truth end
     up to 9 cm off on these recordings: benchmarks/RESULTS.md, 2026-12-25): the estimates must
-    not be called ok, and move from the nominal start towards the truth; the accuracy is
-    claimed on 3 s of motion (next test)."""
+    not be called ok, and their rotation (from the motion's hand-eye rotation) moves from the
+    nominal start towards the truth.  Their translation is not claimed: the warm-up's two
+    starts fit its 6 windows about equally (office 0: 0.62 / 0.66 px), and which one wins flips
+    with the last bits (GICP's convergence threshold 2e-5 -> 4e-5 rad: 0.6 -> 6.2 cm; office 2
+    1.5 -> 8.9 cm).  The accuracy is claimed on 3 s of motion (next test)."""
     rec = sim_office.recording
     X_true = sim_office.truth.T_lidar_camera
     est = OnlineEstimator()
-    r_nom, t_nom = _err(est.X0, X_true)
+    r_nom, _t_nom = _err(est.X0, X_true)
     docs, warm_steps = _step_through(rec, est)
     assert warm_steps >= 2 and len(docs) >= 2, (warm_steps, len(docs), est.error)
     integ = [h for h in est.history if h["stage"] == "integrating"]
@@ -199,8 +202,8 @@ def test_each_step_integrates_the_newest_complete_window(sim_office):
     assert docs[-1]["windows_skipped"] == est.skipped
     assert [d["windows_integrated"] for d in docs] == sorted({d["windows_integrated"] for d in docs})
     assert all(d["status"] == "warming_up" and d["status_reason"] for d in docs)
-    r1, t1 = _err(docs[-1]["T_lidar_camera"], X_true)
-    assert r1 < r_nom and t1 < t_nom, ((r1, t1), (r_nom, t_nom))
+    r1, _t1 = _err(docs[-1]["T_lidar_camera"], X_true)
+    assert r1 < r_nom, (r1, r_nom)  # measured 0.25-0.98 deg against 2.56 (seeds 0-3, two GICP thresholds)
 
 
 def test_stepped_estimates_converge_on_a_longer_motion(sim_office_long):
