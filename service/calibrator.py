@@ -671,14 +671,12 @@ def _dark_side_allowed(sol, cfg) -> bool:
     ``ill_conditioned`` (the covariance and observability rule of :func:`_calibrate`)."""
     from evlcal.factors.graph import observability_report
 
-    from .covariance import WINDOW_CLUSTERED_INFLATION
-
     try:
-        # the window-clustered estimate the gate was tuned with (the result's is two-way): with the
-        # result's own, lab seed 2 1 s + 1.5 s and two spinning32 3 s + 4 s recordings would decide
-        # otherwise (RESULTS, "Two-way clustering"), and their T_lidar_camera change
-        cov = extrinsic_covariance(sol, cfg.systematic_floor_deg, cfg.systematic_floor_m,
-                                   inflation=WINDOW_CLUSTERED_INFLATION, edge_cell_m=None)[0]
+        # the result's own (two-way) covariance: on the 12 Avia test recordings only lab seed 2
+        # 1 s + 1.5 s decides otherwise than with the former window-clustered one - not allowed now,
+        # as it was designed for (0.325 deg / 2.86 cm -> 0.267 / 2.31, still ill_conditioned; RESULTS,
+        # "Ninth session")
+        cov = extrinsic_covariance(sol, cfg.systematic_floor_deg, cfg.systematic_floor_m)[0]
         obs = observability_report(np.linalg.inv(cov), cov, sol.observability.length_scale_m,
                                    max_std_rotation_deg=cfg.max_std_rotation_deg,
                                    max_std_translation_m=cfg.max_std_translation_m)

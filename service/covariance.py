@@ -48,19 +48,13 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["CLUSTERED_INFLATION", "EDGE_CLUSTER_CELL_M", "WINDOW_CLUSTERED_INFLATION", "extrinsic_covariance"]
+__all__ = ["CLUSTERED_INFLATION", "EDGE_CLUSTER_CELL_M", "extrinsic_covariance"]
 
 CLUSTERED_INFLATION = 1.8
 """Standard-deviation factor on the two-way clustered covariance (see the module docstring)."""
 
 EDGE_CLUSTER_CELL_M = 0.5
 """Edge cluster: the cubic cell (m, lidar0 frame) of the edge points whose rows are clustered together."""
-
-WINDOW_CLUSTERED_INFLATION = 3.0
-"""The former estimate's factor, on the window-clustered covariance alone (``edge_cell_m=None``):
-the dark-side gate of the calibrator (``_dark_side_allowed``) still decides with that estimate,
-which it was tuned with, so that the calibration results do not change."""
-
 
 def extrinsic_covariance(sol, floor_deg: float, floor_m: float, inflation: float = CLUSTERED_INFLATION,
                          edge_cell_m: float | None = EDGE_CLUSTER_CELL_M
@@ -72,7 +66,7 @@ def extrinsic_covariance(sol, floor_deg: float, floor_m: float, inflation: float
     axis; ``inflation``: standard-deviation factor on the clustered estimate (1 = none; it
     also scales the marginal when the clustered estimate falls back to it).
     ``edge_cell_m``: the edge clusters' cell (m), or None for the window-clustered estimate
-    alone (give it ``inflation=WINDOW_CLUSTERED_INFLATION``).
+    alone (the estimate before 2026-12-25, whose factor was 3.0).
     ``cov_clustered`` is returned as estimated (not inflated); ``note`` says why the clustered
     estimate fell back to the marginal ("" if it did not)."""
     from evlcal.factors.graph import clustered_covariance, edge_cluster_labels
