@@ -34,9 +34,9 @@ Tangent order [rotation(3) rad, translation(3) m], right perturbation ``X * Exp(
   step re-associating at a perturbed X amplifies errors by only 1.1-2.6 per axis: neither
   explains the rest.  On the 32-ring spinning LiDAR (3 s + 4 s, office and lab seeds 0-1) the
   NEES is 8-42 (8-49 with the dark-side gate on the former estimate; window only at 3.0:
-  4-70): their errors lie mostly in rotation about camera x (up to 2.2-6.2 sigma), i.e. a bias common to many edge clusters - presumably the near-horizontal
-  edges, placed only to half a ring gap (not measured) - which no clustering of the edges
-  can see;
+  4-70): their errors lie mostly in rotation about camera x (up to 2.2-6.2 sigma), i.e. a
+  bias common to many edge clusters - presumably the near-horizontal edges, placed only to
+  half a ring gap (not measured) - which no clustering of the edges can see;
 * ``max(., marginal)``: never below the graph's marginal, per direction of the marginal's
   eigenbasis;
 * ``floor`` (``floor_deg`` / ``floor_m`` per axis): what the outer loop itself does not
