@@ -58,6 +58,32 @@ def test_two_way_clustering_covers_an_edge_point_bias_that_window_clustering_mis
     assert 3.0 < np.mean(nees_2) < 12.0, nees_2
 
 
+def _window_sandwich(sol):
+    """The window-clustered sandwich written directly from the graph (the estimate before the
+    two-way one, an independent reference): ``[H^-1 (sum_k s_k s_k^T) H^-1]_XX G / (G - 1)`` with
+    ``s_k`` the summed whitened scores ``A^T b`` of window k's factors."""
+    import gtsam
+
+    from evlcal.factors.graph import X_KEY
+
+    dim = {k: 3 if gtsam.Symbol(k).chr() == ord("r") else 6 for k in sol.values.keys()}
+    keys = [X_KEY] + [k for k in sol.values.keys() if k != X_KEY]
+    off = dict(zip(keys, np.cumsum([0] + [dim[k] for k in keys])[:-1]))
+    n = sum(dim.values())
+    H, scores = np.zeros((n, n)), {}
+    for i in range(sol.graph.size()):
+        f = sol.graph.at(i)
+        A, b = f.linearize(sol.values).jacobian()
+        cols = np.concatenate([np.arange(off[k], off[k] + dim[k]) for k in f.keys()])
+        H[np.ix_(cols, cols)] += A.T @ A
+        w = sol.factor_windows[i] if i < len(sol.factor_windows) else None
+        if w is not None:
+            scores.setdefault(w, np.zeros(n))[cols] += A.T @ b
+    Hinv = np.linalg.inv(H)[:6]
+    S = np.array([Hinv @ s for s in scores.values()])
+    return S.T @ S * len(scores) / (len(scores) - 1.0)
+
+
 def test_two_way_equals_window_clustering_without_shared_points():
     # each edge row its own cluster: V_edge and V_window&edge are the same sum, V = V_window
     scene = make_scene(5, n_windows=10, n_lines=20, pts_per_line=8, outlier_frac=0.0)
@@ -67,6 +93,8 @@ def test_two_way_equals_window_clustering_without_shared_points():
     np.testing.assert_allclose(multiway_covariance(inf, np.arange(inf.edge.shape[0])), cw,
                                atol=1e-12 * np.abs(cw).max())
     # the window term is the window-clustered sandwich of the whole graph (the influences add up)
+    ref = _window_sandwich(sol)
+    np.testing.assert_allclose(cw, ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
     np.testing.assert_allclose(clustered_covariance(sol), cw, rtol=1e-9, atol=1e-15)
     # every edge row's point comes from the windows, in order
     assert inf.edge_points.shape == (sum(len(w.points) for w in scene.windows), 3)
