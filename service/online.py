@@ -846,7 +846,9 @@ class OnlineEstimator:
         (``diag["warmup_starts"]``).  Measured on the 6 warm-up windows of office 1 s + 1.5 s
         seed 0: from the pivot (5.8 cm off) the batch ended 6.8 cm off (fit 0.97 px), from
         the nominal translation 0.9 cm (0.78 px); on seeds 1-3 the pivot's fitted better and
-        was kept.  ~0.2 s more, once per warm-up."""
+        was kept.  The two fits are close on 6 windows, and which one wins can flip with the last
+        bits (GICP's convergence threshold 2e-5 -> 4e-5 rad: office 0 kept the pivot, 6.2 cm off):
+        the warm-up's estimate is `warming_up`, not a result.  ~0.2 s more, once per warm-up."""
         X_start = self.X.copy()
         if not self._integrate_warmup(states):
             return False
