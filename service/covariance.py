@@ -28,8 +28,8 @@ Tangent order [rotation(3) rad, translation(3) m], right perturbation ``X * Exp(
   The value 1.8 is the maximum-likelihood scale over seeds 0-1 of office and lab (Livox Avia) at
   1 s + 1.5 s and 3 s + 4 s (8 calibrations; 1.82, the method-of-moments value, mean NEES 6,
   is 1.70); the window-clustered estimate alone needed 2.63 on the same calibrations (3.0 when
-  it was first fitted, on older code).  Checked on seeds 2-3 (8 calibrations): mean NEES 7.6,
-  the largest 12.1 (window only at 2.6: 7.5, the largest 18.5).  The window scores show no
+  it was first fitted, on older code).  Checked on seeds 2-3 (8 calibrations): mean NEES 7.0
+  (7.6 while the dark-side gate still used the window estimate), the largest 12.1 (window only at 2.6: 7.5, the largest 18.5).  The window scores show no
   correlation between neighbouring windows (lag-1 autocorrelation 0.0-0.14), and one outer-loop
   step re-associating at a perturbed X amplifies errors by only 1.1-2.6 per axis: neither
   explains the rest.  On the 32-ring spinning LiDAR (3 s + 4 s, office and lab seeds 0-1) the
@@ -56,8 +56,8 @@ CLUSTERED_INFLATION = 1.8
 EDGE_CLUSTER_CELL_M = 0.5
 """Edge cluster: the cubic cell (m, lidar0 frame) of the edge points whose rows are clustered together."""
 
-def extrinsic_covariance(sol, floor_deg: float, floor_m: float, inflation: float = CLUSTERED_INFLATION,
-                         edge_cell_m: float | None = EDGE_CLUSTER_CELL_M
+
+def extrinsic_covariance(sol, floor_deg: float, floor_m: float, inflation: float = CLUSTERED_INFLATION
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
     """``(cov, cov_marginal, cov_clustered, note)`` for the extrinsic of a graph solution
     ``sol`` (:class:`evlcal.factors.graph.GraphSolution`): ``cov`` as in the module docstring.
@@ -65,8 +65,6 @@ def extrinsic_covariance(sol, floor_deg: float, floor_m: float, inflation: float
     ``floor_deg`` / ``floor_m``: 1-sigma of the floor added to every rotation / translation
     axis; ``inflation``: standard-deviation factor on the clustered estimate (1 = none; it
     also scales the marginal when the clustered estimate falls back to it).
-    ``edge_cell_m``: the edge clusters' cell (m), or None for the window-clustered estimate
-    alone (the estimate before 2026-12-25, whose factor was 3.0).
     ``cov_clustered`` is returned as estimated (not inflated); ``note`` says why the clustered
     estimate fell back to the marginal ("" if it did not)."""
     from evlcal.factors.graph import clustered_covariance, edge_cluster_labels
@@ -76,8 +74,7 @@ def extrinsic_covariance(sol, floor_deg: float, floor_m: float, inflation: float
     cov_marg = np.asarray(sol.covariance, np.float64)
     note = ""
     try:
-        edges = None if edge_cell_m is None else (lambda P: edge_cluster_labels(P, edge_cell_m))
-        cov_cl = clustered_covariance(sol, edge_clusters=edges)
+        cov_cl = clustered_covariance(sol, edge_clusters=lambda P: edge_cluster_labels(P, EDGE_CLUSTER_CELL_M))
     except Exception as exc:  # noqa: BLE001 - report, fall back to the marginal
         cov_cl = cov_marg
         note = f"clustered covariance unavailable ({exc}); marginal used"

@@ -677,9 +677,7 @@ class OnlineEstimator:
         if not added or self._check_restart():
             return False
         inside = [w for w in self.states if w.k in self.graph.windows]
-        f = self._inlier_fraction()
-        doubtful = (((len(self._predictive) >= 3 and float(np.median(self._predictive)) > self.p.doubt_predictive_ppre_px)
-                     or (len(self._support) >= 3 and f is not None and f < float(self.p.min_inlier_fraction)))
+        doubtful = (self._doubt(min_windows=3) is not None
                     and self.integrated >= self._last_sweep + len(self.p.sweep_gates_px) + 3)
         if not self._sweep and self.p.sweep_first and (self.integrated >= self._next_sweep or doubtful):
             # every window again: with only the recent windows re-associated at 3 px the estimate
@@ -937,15 +935,17 @@ class OnlineEstimator:
             settle = float(np.max(np.einsum("ij,ij->i", D, np.linalg.solve(stat, D.T).T)))
         return stat + move, marg, settle
 
-    def _doubt(self) -> str | None:
+    def _doubt(self, min_windows: int = 0) -> str | None:
         """Why new windows say the estimate is doubtful, or None: the median predictive PPRE of
         the last 5 above ``doubt_predictive_ppre_px``, or their inlier fraction below
-        ``min_inlier_fraction`` (the edges do not support it)."""
-        if self._predictive and float(np.median(self._predictive)) > self.p.doubt_predictive_ppre_px:
+        ``min_inlier_fraction`` (the edges do not support it); each only once it rests on at
+        least ``min_windows`` new windows (the rebuild rule of :meth:`_integrate` asks 3)."""
+        if len(self._predictive) >= max(1, min_windows) and \
+                float(np.median(self._predictive)) > self.p.doubt_predictive_ppre_px:
             return (f"new windows fit badly: predictive PPRE {np.median(self._predictive):.2f} px > "
                     f"{self.p.doubt_predictive_ppre_px} px (a valley of the cost; the graph is rebuilt)")
         f = self._inlier_fraction()
-        if f is not None and f < float(self.p.min_inlier_fraction):
+        if len(self._support) >= min_windows and f is not None and f < float(self.p.min_inlier_fraction):
             return (f"new windows hardly match: {100 * f:.2f} % of their edge points within {self.p.sigma_px} px "
                     f"< {100 * self.p.min_inlier_fraction:.2f} %")
         return None
@@ -964,8 +964,8 @@ class OnlineEstimator:
             reason = (f"not settled: the last {len(self._recent)} estimates differ from this one by up to "
                       f"{np.sqrt(settle):.1f} sigma" if np.isfinite(settle) else
                       f"not settled: {len(self._recent)} of {self.p.settle_windows} estimates to compare")
-        elif self._doubt() is not None:
-            status, reason = "warming_up", self._doubt()
+        elif (doubt := self._doubt()) is not None:
+            status, reason = "warming_up", doubt
         elif ill:
             status, reason = "ill_conditioned", "weak directions: " + "; ".join(str(w.get("name", w)) for w in weak)
         else:
