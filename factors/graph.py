@@ -291,7 +291,12 @@ class GraphSolution:
     """Result of a solve.  ``T_lidar_camera`` 4x4; ``covariance`` 6x6 of X in [rot (rad),
     trans (m)], right perturbation (camera frame); ``lidar_poses`` {k: 4x4 T_lidar0_lidark};
     ``camera_rotations`` {k: 3x3 R_cam0_camk}; ``residuals`` {k: (d px, valid)} at the
-    solution; ``behind_camera`` {k: rows behind the camera}; ``values`` all variables."""
+    solution; ``behind_camera`` {k: rows behind the camera}; ``values`` all variables.
+    ``graph`` the factor graph solved; two lists parallel to its factors (index i is
+    ``graph.at(i)``): ``factor_windows[i]`` the window index of factor i (None for priors on
+    X and freezes, and for factors iSAM2 has removed), ``factor_points[i]`` the edge points
+    of its rows when it is a point-to-edge factor ((n_rows,3) float64, metres, in the lidar0
+    frame: the static cloud's points, row j of the factor is point j), else None."""
 
     X: gtsam.Pose3
     T_lidar_camera: np.ndarray
@@ -311,6 +316,7 @@ class GraphSolution:
     values: gtsam.Values | None = None
     graph: gtsam.NonlinearFactorGraph | None = None
     factor_windows: list | None = None
+    factor_points: list | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready summary of X: pose, covariance, per-axis stds, status ("ok" or
@@ -522,10 +528,10 @@ class ScoreInfluences:
 def score_influences(solution: GraphSolution) -> ScoreInfluences:
     """The :class:`ScoreInfluences` of a solution's graph at its values (robust weights
     included).  Dense in the number of variables (O(n^3); n = 6 + 9 per window)."""
-    from .point_to_edge import edge_factor_of
-
-    if solution.graph is None or solution.values is None or solution.factor_windows is None:
-        raise FactorInputError("clustered_covariance: the solution carries no graph/values/factor_windows")
+    if (solution.graph is None or solution.values is None or solution.factor_windows is None
+            or solution.factor_points is None):
+        raise FactorInputError("clustered_covariance: the solution carries no graph/values/factor_windows/"
+                               "factor_points")
     graph, values = solution.graph, solution.values
     keys = [X_KEY] + [k for k in values.keys() if k != X_KEY]
     offset, n = {}, 0
@@ -543,8 +549,8 @@ def score_influences(solution: GraphSolution) -> ScoreInfluences:
         H[np.ix_(cols, cols)] += A.T @ A
         w = solution.factor_windows[i] if i < len(solution.factor_windows) else None
         if w is not None:
-            edge = edge_factor_of(f)
-            lin.append((w, cols, A, b, None if edge is None or edge.n_rows != A.shape[0] else edge.points))
+            pts = solution.factor_points[i] if i < len(solution.factor_points) else None
+            lin.append((w, cols, A, b, None if pts is None or pts.shape[0] != A.shape[0] else pts))
     E = np.zeros((n, 6))
     E[:6, :6] = np.eye(6)
     try:
@@ -752,7 +758,9 @@ class CalibrationGraph:
 
     def build(self, initial_X, freeze: str | None = None, x_prior=None):
         """``(graph, initial values, {k: PointToEdgeFactor})`` from X's start value;
-        ``self.factor_windows[i]`` is then the window index of factor i (None for priors on X).
+        ``self.factor_windows[i]`` is then the window index of factor i (None for priors on X),
+        ``self.factor_points[i]`` the (n_rows,3) lidar0 edge points of its rows when it is a
+        point-to-edge factor, else None.
 
         ``freeze``: None, "translation" or "rotation" (stiff factor at ``initial_X``).
         ``x_prior``: optional ``(pose, 6x6 information)`` prior on X; without it the weak
@@ -766,11 +774,13 @@ class CalibrationGraph:
         edges = {}
         prev = None
         self.factor_windows = []
+        self.factor_points = []
         for w in self._ordered():
             factors, edge, wi = self._builder.window_factors(w, prev, X0)
-            for f in factors:
+            for pos, f in enumerate(factors):
                 graph.add(f)
                 self.factor_windows.append(w.index)
+                self.factor_points.append(edge.points if edge is not None and pos == 0 else None)
             init.update(wi)
             if edge is not None:
                 edges[w.index] = edge
@@ -783,6 +793,7 @@ class CalibrationGraph:
         elif self.options.x_prior_sigmas is not None:
             graph.add(pose_prior_factor(X_KEY, X0, _weak_prior_information(self.options.x_prior_sigmas)))
         self.factor_windows += [None] * (graph.size() - len(self.factor_windows))
+        self.factor_points += [None] * (graph.size() - len(self.factor_points))
         return graph, _values_from(init), edges
 
     def solve(self, initial_X, freeze: str | None = None, x_prior=None, relative_error_tol: float | None = None
@@ -796,6 +807,7 @@ class CalibrationGraph:
         sol = _solution(graph, result, edges, self.windows, self.options, e0, iterations, error_final=e1,
                         lazy_marginals=True)
         sol.factor_windows = list(self.factor_windows)
+        sol.factor_points = list(self.factor_points)
         sol.freeze = freeze
         return sol
 
@@ -1037,6 +1049,8 @@ class IncrementalCalibrationGraph:
         result = self.isam.calculateEstimate()
         sol = _solution(graph, result, self._edges, self.windows, self.options, float("nan"), 0)
         sol.factor_windows = [self._factor_window.get(i) for i in range(graph.size())]
+        points = {fi: self._edges[k].points for k, fi in self._edge_index.items()}
+        sol.factor_points = [points.get(i) for i in range(graph.size())]
         return sol
 
     def _need_data(self):

@@ -40,7 +40,6 @@ obtained in :mod:`evlcal.factors.graph` with a stiff 3-row prior on the frozen h
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass
 
 import gtsam
@@ -54,7 +53,6 @@ __all__ = [
     "PointToEdgeFactor",
     "ReprojectionStats",
     "camera_points",
-    "edge_factor_of",
     "point_to_edge_jacobian",
     "point_to_edge_residuals",
     "reprojection_stats",
@@ -219,7 +217,6 @@ class PointToEdgeFactor:
         self.behind_count = 0
         keys = [self.key_x] if self.key_l is None else [self.key_x, self.key_l]
         self.factor = gtsam.CustomFactor(self.noise, keys, self._evaluate)
-        _INSTANCES[id(self.factor)] = self
 
     def _poses(self, values: gtsam.Values):
         X = values.atPose3(self.key_x)
@@ -246,18 +243,6 @@ class PointToEdgeFactor:
             if self.key_l is not None:
                 H[1] = J @ X.inverse().AdjointMap()
         return d
-
-
-_INSTANCES: "weakref.WeakValueDictionary[int, PointToEdgeFactor]" = weakref.WeakValueDictionary()
-
-
-def edge_factor_of(factor) -> PointToEdgeFactor | None:
-    """The :class:`PointToEdgeFactor` whose GTSAM factor is ``factor`` (e.g. ``graph.at(i)``:
-    pybind hands back the same Python object while the factor lives), or None for any other
-    factor.  Its ``points`` are the rows' edge points: the covariance groups rows by them
-    (:func:`evlcal.factors.graph.clustered_covariance`)."""
-    p = _INSTANCES.get(id(factor))
-    return p if p is not None and p.factor is factor else None
 
 
 @dataclass(frozen=True)

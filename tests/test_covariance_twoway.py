@@ -15,6 +15,7 @@ from evlcal.factors.errors import FactorInputError
 from evlcal.factors.graph import (
     CalibrationGraph,
     GraphOptions,
+    IncrementalCalibrationGraph,
     Window,
     clustered_covariance,
     edge_cluster_labels,
@@ -101,6 +102,56 @@ def test_two_way_equals_window_clustering_without_shared_points():
     np.testing.assert_array_equal(inf.edge_points, np.concatenate([w.points for w in scene.windows]))
     with pytest.raises(FactorInputError, match="labels for"):
         multiway_covariance(inf, np.zeros(3, np.int64))
+
+
+def _assert_rows_carry_their_points(inf, built):
+    """Each window's edge rows carry the points its factor was built with (``built`` {k: (N,3)}),
+    in row order, and the two-way labels group the rows of one edge point across windows."""
+    assert sorted(np.unique(inf.edge_window).tolist()) == sorted(built)
+    for k, P in built.items():
+        np.testing.assert_array_equal(inf.edge_points[inf.edge_window == k], P)
+    lab = edge_cluster_labels(inf.edge_points)
+    allp = np.concatenate(list(built.values()))
+    assert np.unique(lab).size == np.unique(allp, axis=0).shape[0]
+    shared = 0
+    for g in np.unique(lab):
+        rows = lab == g
+        assert (inf.edge_points[rows] == inf.edge_points[rows][0]).all()
+        # one point per window at most (a window matches each edge point once)
+        assert np.unique(inf.edge_window[rows]).size == rows.sum()
+        shared += rows.sum() > 1
+    return shared
+
+
+def test_edge_rows_carry_the_points_their_factors_were_built_with():
+    # two windows seeing the same lines: most edge points are matched in both
+    scene = make_scene(7, n_windows=2, n_lines=12, pts_per_line=6, outlier_frac=0.0)
+    w0, w1 = scene.windows
+    n_common = len({p.tobytes() for p in w0.points} & {p.tobytes() for p in w1.points})
+    assert n_common > 20, n_common
+    X0 = perturb(scene.X, np.random.default_rng(7), 1.0, 0.02)
+    # batch graph
+    sol = _solve(scene.windows, X0)
+    assert len(sol.factor_points) == sol.graph.size() == len(sol.factor_windows)
+    edge_at = [i for i, p in enumerate(sol.factor_points) if p is not None]
+    assert [sol.factor_windows[i] for i in edge_at] == [0, 1]
+    assert [sol.graph.at(i).dim() for i in edge_at] == [len(w0.points), len(w1.points)]
+    inf = score_influences(sol)
+    assert _assert_rows_carry_their_points(inf, {0: w0.points, 1: w1.points}) == n_common
+    # iSAM2 graph, window 1's association then replaced by a subset of its rows (the removed
+    # factor's slot stays in iSAM2's graph, empty; the new factor comes after the others)
+    inc = IncrementalCalibrationGraph(INTR, X0, GraphOptions(sigma_px=0.5, loss="none"))
+    for w in scene.windows:
+        inc.add_window(w)
+    inf = score_influences(inc.solution())
+    assert _assert_rows_carry_their_points(inf, {0: w0.points, 1: w1.points}) == n_common
+    keep = np.arange(len(w1.points)) % 3 != 0
+    inc.replace_association(1, w1.points[keep], w1.centroids[keep], w1.normals[keep])
+    sol = inc.solution()
+    assert sum(p is not None for p in sol.factor_points) == 2
+    inf = score_influences(sol)
+    shared = _assert_rows_carry_their_points(inf, {0: w0.points, 1: w1.points[keep]})
+    assert 0 < shared < n_common
 
 
 def test_edge_cluster_labels():
