@@ -121,11 +121,13 @@ class RegistrationConfig:
     # the same for the wide-gate pass (the basin): "VGICP" against Gaussian voxels of wide_vgicp_voxel_m
     wide_registration_type: str | None = None
     wide_vgicp_voxel_m: float = 0.3
-    # convergence: small_gicp's defaults (0.1 deg, 1 mm) stop far above the noise floor.  4e-5 rad / 0.2 mm
-    # made the refine pass 9 % cheaper with its poses as close to the truth, but moved three tests' recordings
-    # across their thresholds (RESULTS, "eighth session"); 1e-4 / 0.3 mm had moved the poses up to 2.7 mm
-    rotation_epsilon_rad: float = 2e-5
-    translation_epsilon_m: float = 1e-4
+    # convergence: small_gicp's defaults (0.1 deg, 1 mm) stop far above the noise floor; 1e-4 rad / 0.3 mm
+    # moved the poses up to 2.7 mm.  4e-5 rad / 0.2 mm: the refine pass's VGICP steps shrink ~0.65x per
+    # iteration, so it stops ~0.4 mm short of where 2e-5 / 0.1 mm stops, well inside the poses' ~2 mm
+    # error (office 3 s + 4 s at the true extrinsic: 6.2 -> 4.8 iterations, 0.0242 deg / 1.86 mm -> 0.0245 /
+    # 1.70 mm median against the truth); 12 Avia recordings level (RESULTS, "Tenth session")
+    rotation_epsilon_rad: float = 4e-5
+    translation_epsilon_m: float = 2e-4
     min_points: int = 2000
     max_half_window_ns: int = 100_000_000
     # failure detection
