@@ -8,6 +8,14 @@ against the simulator's truth.  The goal is a factor <= 1.0 on
 2 cores.  The 1-minute load average is printed: on a shared machine it dominates.
 
     .venv/bin/python benchmarks/bench_calibrate.py [--static 3 --motion 4] [--append] [--timeline]
+    .venv/bin/python benchmarks/bench_calibrate.py --repeat 8 [--against REV]
+
+``--repeat N`` runs the benchmark N times, each in a fresh process (as the CLI starts, helper
+included), and prints every run and the median: this machine's speed varies so much from minute
+to minute that one run says little.  ``--against REV`` interleaves each run with one of git
+revision REV of this repository (its ``git archive`` in a temporary directory, imported through
+``PYTHONPATH``; the harness is this file for both), and prints the median of the per-pair ratios
+of wall time: a change is compared under the same minutes' speed.
 
 Each run also times a fixed single-threaded workload first (the speed probe, a hint of this
 machine's speed, which varies from minute to minute).  ``--timeline`` also prints wall-clock spans of the calibrator's
@@ -39,7 +47,15 @@ def main() -> None:
                     help="simulation cache directory")
     ap.add_argument("--append", action="store_true", help="append the result to benchmarks/RESULTS.md")
     ap.add_argument("--timeline", action="store_true", help="print per-stage spans and both processes' CPU over time")
+    ap.add_argument("--repeat", type=int, default=1, help="N runs, each in a fresh process, and their median")
+    ap.add_argument("--against", metavar="REV", help="interleave the runs with git revision REV of this repository")
+    ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # one run's numbers, for --repeat
     args = ap.parse_args()
+    if args.repeat < 1:
+        ap.error(f"--repeat: must be >= 1, got {args.repeat}")
+    if args.repeat > 1 or args.against:
+        _series(args)
+        return
 
     from evlcal.clients.cli import main as cli
     from evlcal.clients.robustness import extrinsic_error
@@ -85,6 +101,13 @@ def main() -> None:
         f"{doc['windows_used']} windows",
     ]
     text = "\n".join(lines)
+    if args.json:
+        import evlcal.service
+
+        print(json.dumps({"wall_s": wall, "cpu_s": cpu + cpu_h, "probe_s": probe_s, "length_s": length_s,
+                          "rotation_deg": float(e[0]), "translation_m": float(e[1]), "status": doc["status"],
+                          "package": str(Path(evlcal.service.__file__).parent.parent)}))
+        return
     print(text)
     if tl is not None:
         print(tl.report())
@@ -94,6 +117,65 @@ def main() -> None:
         with res.open("a") as f:
             f.write(f"\n## evlcal calibrate, whole (benchmarks/bench_calibrate.py) — {stamp}; 2 cores, 24 GiB, "
                     f"Debian 12, Python {platform.python_version()}\n\n```\n{text}\n```\n")
+
+
+def _series(args) -> None:
+    """``--repeat`` / ``--against``: the runs, each ``python THIS --json`` in a fresh process, interleaved
+    between this checkout and REV's archive (``PYTHONPATH`` to its packages laid out as ``evlcal.*``)."""
+    import shutil
+    import statistics
+    import subprocess
+    import sys
+
+    here = Path(__file__).resolve()
+    base = [sys.executable, str(here), "--json", "--static", str(args.static), "--motion", str(args.motion),
+            "--seed", str(args.seed), "--cache", args.cache]
+    trees = [("this checkout", None)]
+    tmp = None
+    try:
+        if args.against:
+            tmp = Path(tempfile.mkdtemp(prefix="evlcal-against-"))
+            src, pkg = tmp / "src", tmp / "pkg" / "evlcal"
+            src.mkdir()
+            pkg.mkdir(parents=True)
+            root = here.parent.parent
+            arch = subprocess.run(["git", "-C", str(root), "archive", args.against], capture_output=True)
+            if arch.returncode != 0:
+                raise SystemExit(f"--against {args.against!r}: git archive failed: {arch.stderr.decode().strip()}")
+            subprocess.run(["tar", "-x", "-C", str(src)], input=arch.stdout, check=True)
+            for d in ("service", "factors", "clients"):
+                (pkg / d).symlink_to(src / d)
+            (pkg / "__init__.py").write_text("")
+            trees.append((args.against, str(tmp / "pkg")))
+        runs: dict = {name: [] for name, _ in trees}
+        for i in range(args.repeat):
+            for name, path in trees:
+                env = dict(os.environ)
+                if path is not None:
+                    env["PYTHONPATH"] = path + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+                out = subprocess.run(base, capture_output=True, text=True, env=env, cwd=tempfile.gettempdir())
+                if out.returncode != 0 or not out.stdout.strip():
+                    raise SystemExit(f"run {i + 1} of {name} failed (exit {out.returncode}):\n{out.stderr[-2000:]}")
+                r = json.loads(out.stdout.strip().splitlines()[-1])
+                if path is not None and not r["package"].startswith(path):
+                    raise SystemExit(f"run of {name} imported evlcal from {r['package']}, not from {path}")
+                runs[name].append(r)
+                print(f"{i + 1:2d} {name:>14s}: wall {r['wall_s']:.2f} s (factor {r['wall_s'] / r['length_s']:.2f}), "
+                      f"CPU {r['cpu_s']:.1f} s, probe {r['probe_s']:.2f} s; error {r['rotation_deg']:.3f} deg / "
+                      f"{100 * r['translation_m']:.2f} cm, {r['status']}", flush=True)
+        for name, rs in runs.items():
+            w = [r["wall_s"] for r in rs]
+            L = rs[0]["length_s"]
+            print(f"{name}: {len(w)} runs, wall median {statistics.median(w):.2f} s (factor "
+                  f"{statistics.median(w) / L:.2f}), range {min(w):.2f}-{max(w):.2f} s, CPU median "
+                  f"{statistics.median(r['cpu_s'] for r in rs):.1f} s")
+        if args.against:
+            a, b = runs[trees[0][0]], runs[args.against]
+            ratio = statistics.median(x["wall_s"] / y["wall_s"] for x, y in zip(a, b))
+            print(f"per-pair wall ratio this checkout / {args.against}: median {ratio:.3f}")
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _speed_probe() -> float:
