@@ -232,9 +232,9 @@ def test_no_dark_side_offset_where_the_extrinsic_is_ill_determined_without_it(si
     solution falls on hangs on the last bits and on the covariance (on an AMD EPYC, with the
     window-clustered covariance, it passed the gate, the offset went to -0.20 px and the doubt rule -
     held-out PPRE above 0.41 px through every restart - made the result ``ill_conditioned``; with the
-    two-way covariance it does not pass, 0.267 deg / 2.31 cm), so the gate itself is checked with an
-    accuracy demand the lag-only solution cannot meet (1 sigma 2 mm), and the outcome with the default
-    demand by its honesty."""
+    two-way covariance it does not pass, 0.267 deg / 2.31 cm, 0.316 / 2.92 once GICP stops at 4e-5
+    rad), so the gate itself is checked with an accuracy demand the lag-only solution cannot meet
+    (1 sigma 2 mm), and the outcome with the default demand by its honesty."""
     import gtsam
 
     from evlcal.service.calibrator import calibrate
