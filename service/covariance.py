@@ -35,8 +35,12 @@ Tangent order [rotation(3) rad, translation(3) m], right perturbation ``X * Exp(
   explains the rest.  On the 32-ring spinning LiDAR (3 s + 4 s, office and lab seeds 0-1) the
   NEES is 8-42 (8-49 with the dark-side gate on the former estimate; window only at 3.0:
   4-70): their errors lie mostly in rotation about camera x (up to 2.2-6.2 sigma), i.e. a
-  bias common to many edge clusters - presumably the near-horizontal edges, placed only to
-  half a ring gap (not measured) - which no clustering of the edges can see;
+  bias common to many edge clusters, which no clustering of the edges can see (edge cells of
+  0.5-8 m leave it at 2-6 sigma).  It is not the static edge cloud (office 0's spinning edge
+  points sit +0.003 +- 0.005 deg off the true edges in elevation, on average); it comes with
+  the LiDAR poses: office 0's graph poses are 0.32 deg / 11 mm off the truth (median; Avia
+  0.08 deg / 4.5 mm), and with the true poses the true extrinsic fits the events better than
+  the estimate (RESULTS, "Tenth session");
 * ``max(., marginal)``: never below the graph's marginal, per direction of the marginal's
   eigenbasis;
 * ``floor`` (``floor_deg`` / ``floor_m`` per axis): what the outer loop itself does not
