@@ -52,8 +52,9 @@ cost of a step does not grow with how far behind the worker was.
 6. rebuilds: once ``sweep_first`` windows are integrated (then ``sweep_factor`` times as
    many, ...), and when new windows fit badly, the graph is built again over every window
    from the current estimate and solved as the warm-up batch, then probed across the
-   x-rotation / y-translation (and y-rotation / x-translation) valleys of the cost; the
-   result is kept only when it fits the windows better (:meth:`OnlineEstimator._rebuild`;
+   x-rotation / y-translation (and y-rotation / x-translation) valleys of the cost, the new
+   candidates fitted without the edges of every third window; one is kept only when it fits
+   those held-out windows better than the old graph (:meth:`OnlineEstimator._rebuild`;
    with ``rebuild`` False: sweeps, every window re-associated one gate of
    ``sweep_gates_px`` per step);
 7. the document: the covariance is the larger (per direction) of iSAM2's marginal plus the
@@ -177,6 +178,7 @@ class OnlineParams:
     rebuild: bool = True  # a sweep rebuilds the graph over every window instead (see _rebuild)
     valley_probe_m: tuple = (0.025, 0.05)  # and probes across the valleys of the cost (see _probe_valley)
     valley_probe_gain_px: float = 0.02
+    rebuild_holdout: int = 3  # rebuild candidates chosen on every 3rd window, fitted without its edges (see _rebuild)
     doubt_predictive_ppre_px: float = 0.7  # and whenever new windows fit this badly (median of 5, before integration)
     restart_predictive_ppre_px: float = 1.1  # a warm-up this wrong is dropped and done again (see _check_restart)
     min_inlier_fraction: float = 0.004  # ... or whose new windows match this few of their in-view edge points within sigma_px
@@ -559,16 +561,16 @@ class OnlineEstimator:
                                  self._gate() if gate is None else float(gate), self.p.association_m,
                                  use_holdout=False)
 
-    def _add(self, s: WindowState, gate: float | None = None) -> bool:
+    def _add(self, s: WindowState, gate: float | None = None, edges: bool = True) -> bool:
         """Associate window ``s`` at the current estimate and add it to the graph (no extra
-        relinearisation)."""
+        relinearisation; ``edges`` False: without its point-to-edge rows)."""
         from evlcal.factors.graph import Window
 
         if not s.pose.ok:
             return False
-        a = self._associate([s], gate).get(s.k)
+        a = self._associate([s], gate).get(s.k) if edges else None
         self._assoc_step[s.k] = self.steps
-        if gate is None and self.graph.windows:
+        if gate is None and edges and self.graph.windows:
             # before the window enters the graph (not in the warm-up batch, which adds its
             # windows at the widest gate): a held-out score of the current estimate, from windows
             # with 10 matches or more (good windows have 20-50 at 3 px; scoring those with fewer
@@ -733,15 +735,16 @@ class OnlineEstimator:
         n_ref = max(max(counts), 1)
         return (np.array(sums) + g * (n_ref - np.array(counts))) / n_ref
 
-    def _solve_fresh(self, inside: list, X: np.ndarray, gates: tuple | None = None) -> bool:
+    def _solve_fresh(self, inside: list, X: np.ndarray, gates: tuple | None = None, held: frozenset = frozenset()
+                     ) -> bool:
         """A new graph over ``inside`` from ``X``, solved as the warm-up batch (``gates`` or
-        ``gates_px``); False when nothing could be added (the old graph is then gone too: the
-        caller keeps a reference)."""
+        ``gates_px``; the windows of ``held`` without their point-to-edge rows); False when
+        nothing could be added (the old graph is then gone too: the caller keeps a reference)."""
         self.X = np.asarray(X, np.float64).copy()
         self._start_graph()
         self.integrated = 0
         try:
-            return self._integrate_warmup(inside, gates)
+            return self._integrate_warmup(inside, gates, held)
         except (EvlcalError, ValueError):
             return False
 
@@ -751,35 +754,82 @@ class OnlineEstimator:
         narrowest gate until X stops moving), then probed across the valleys of the cost
         (:meth:`_probe_valley`; a better probe solved again, at the narrowest gate only: from
         a probe 2.5-5 cm across the valley, a 12 px first gate pulled the estimate back to
-        2.8-2.9 cm, 3 px alone went to 1.3).  Whatever fits the windows best
-        (:meth:`_fit_costs`) is kept, the old graph included.  Its step's document is held
-        back as the warm-up's (0.6-1.6 s of work for 10-20 windows at load 2).  Measured: iSAM2
-        graphs grown window by window sat 3.8-5.3 cm off in the x-rotation / y-translation
-        valley from 10 to 25 windows in 2 of 14 replays at 0.12x under load, called ok."""
+        2.8-2.9 cm, 3 px alone went to 1.3).  The new candidates are fitted without the
+        point-to-edge rows of every ``rebuild_holdout``-th window (their GICP and rotation
+        factors stay), and whatever fits those held-out windows best (:meth:`_fit_costs`) is
+        kept, the old graph included (which has seen them: a newcomer must beat it on data it
+        did not fit); a new one then gets the held-out windows' edges and is re-solved at the
+        narrowest gate (:meth:`_refit`).  Chosen on the windows every candidate was fitted on
+        (``rebuild_holdout`` 0) the cost told them apart wrongly: lab 0 3 s + 4 s, at 9 windows,
+        the old graph (1.5 deg / 6.1 cm off) fitted them at 0.84 px, the truth at 0.86, the
+        rebuilt one (0.09 deg / 0.14 cm) at 0.96, and the old one was kept, 6-7 cm off until the
+        next rebuild; with every third window held out, those scored the old graph at 0.96 px,
+        the one rebuilt without them at 0.76 (0.10 deg / 0.1 cm, kept), the truth at 0.70
+        (benchmarks/RESULTS.md, 2026-12-25 13:05).  Its step's document is held back as the
+        warm-up's (0.6-1.6 s of work for 10-20 windows at load 2).  Measured: iSAM2 graphs
+        grown window by window sat 3.8-5.3 cm off in the x-rotation / y-translation valley
+        from 10 to 25 windows in 2 of 14 replays at 0.12x under load, called ok."""
         old_graph, old_X, n_int, gate_step = self.graph, self.X.copy(), self.integrated, self._gate_step
         self._rebuilt = True
         t0 = time.monotonic()
+        k = int(self.p.rebuild_holdout or 0)
+        test = inside[k - 1::k] if k >= 2 else []
+        if len(test) < 2:
+            test = []
+        held = frozenset(w.k for w in test)
+        fit = [w for w in inside if w.k not in held]
         cands = [(old_graph, old_X, "old")]
-        if self._solve_fresh(inside, old_X):
+        if self._solve_fresh(inside, old_X, held=held):
             cands.append((self.graph, self.X.copy(), "rebuilt"))
-        costs = self._fit_costs(inside, [c[1] for c in cands])
+        costs = self._fit_costs(fit, [c[1] for c in cands])
         i = int(np.argmin(costs))
         probe = None
         if self.p.valley_probe_m:
-            probe = self._probe_valley(inside, cands[i][1])
-            if probe is not None and self._solve_fresh(inside, probe[0], tuple(self.p.gates_px[-1:])):
+            probe = self._probe_valley(fit, cands[i][1])
+            if probe is not None and self._solve_fresh(inside, probe[0], tuple(self.p.gates_px[-1:]), held):
                 cands.append((self.graph, self.X.copy(), "probe"))
-                costs = self._fit_costs(inside, [c[1] for c in cands])
-                i = int(np.argmin(costs))
+                costs = self._fit_costs(fit, [c[1] for c in cands])
+        fit_costs = costs
+        if test:
+            costs = self._fit_costs(test, [c[1] for c in cands])
+        i = int(np.argmin(costs))
         self.graph, self.X = cands[i][0], cands[i][1]
+        X_chosen = self.X.copy()
+        if test and cands[i][2] != "old":
+            try:  # the held-out windows' edges in, then every window at the narrowest gate until X stops moving
+                self._refit(inside, float(self.p.gates_px[-1]))
+            except (EvlcalError, ValueError):
+                self.graph, self.X = old_graph, old_X
+                cands[i] = (old_graph, old_X, "old")
         self.integrated, self._gate_step = n_int, gate_step
         D = np.linalg.inv(old_X) @ self.X
         self.diag.setdefault("rebuilds", []).append({
             "windows": len(inside), "kept": cands[i][2], "moved_deg": rotation_angle_deg(D[:3, :3]),
             "moved_m": float(np.linalg.norm(D[:3, 3])), "cost_px": {c[2]: float(v) for c, v in zip(cands, costs)},
+            "cost_fitted_px": {c[2]: float(v) for c, v in zip(cands, fit_costs)},
+            "candidates_m": {c[2]: float(np.linalg.norm(c[1][:3, 3] - old_X[:3, 3])) for c in cands},
+            "held_out": sorted(int(w) for w in held),
+            "refit_moved_m": float(np.linalg.norm(self.X[:3, 3] - X_chosen[:3, 3])),
             "probe": None if probe is None else list(probe[1:]), "s": time.monotonic() - t0})
         for w in inside:
             self._assoc_step[w.k] = self.steps
+
+    def _refit(self, states: list, gate: float) -> None:
+        """Every window of ``states`` re-associated at ``gate`` and the graph updated, up to
+        1 + ``warmup_final_rounds`` times, until X moves < 0.01 deg / 1 mm."""
+        n_up = max(1, int(self.p.warmup_updates))
+        extra, self.graph.extra_updates = self.graph.extra_updates, 0
+        try:
+            for _ in range(1 + max(0, int(self.p.warmup_final_rounds))):
+                X_before = self.X.copy()
+                self._reassociate(states, self._associate(states, gate))
+                self.graph.update(n_up)
+                self.X = self.graph.estimate()
+                D = np.linalg.inv(X_before) @ self.X
+                if rotation_angle_deg(D[:3, :3]) < 0.01 and np.linalg.norm(D[:3, 3]) < 1e-3:
+                    break
+        finally:
+            self.graph.extra_updates = extra
 
     def _probe_valley(self, inside: list, X: np.ndarray) -> tuple | None:
         """A start across the valleys of the cost from ``X``, or None.  A
@@ -808,15 +858,17 @@ class OnlineEstimator:
             return None
         return Xs[j], probes[j][0], probes[j][1], float(costs[1 + j])
 
-    def _integrate_warmup(self, states: list, gates: tuple | None = None) -> bool:
+    def _integrate_warmup(self, states: list, gates: tuple | None = None, held: frozenset = frozenset()) -> bool:
         """The warm-up windows at once: added with associations at the widest gate, then
         re-associated at each narrower gate of ``gates`` (default ``gates_px``) in turn and
         ``warmup_final_rounds`` more times at the narrowest (the batch calibrator's outer loop
-        on a few windows), ``warmup_updates`` relinearisations per gate."""
+        on a few windows), ``warmup_updates`` relinearisations per gate; the windows of
+        ``held`` (indices) without point-to-edge rows."""
         gates = [float(g) for g in (self.p.gates_px if gates is None else gates)]
         extra = self.graph.extra_updates
-        added = [s for s in states if self._add(s, gates[0])]
-        if not added:
+        added = [s for s in states if self._add(s, gates[0], edges=s.k not in held)]
+        fitted = [s for s in added if s.k not in held]
+        if not fitted:
             return False
         n_up = max(1, int(self.p.warmup_updates))
         self.graph.update(n_up)
@@ -825,7 +877,7 @@ class OnlineEstimator:
         try:
             for r, g in enumerate(gates[1:] + gates[-1:] * max(0, int(self.p.warmup_final_rounds))):
                 X_before = self.X.copy()
-                self._reassociate(added, self._associate(added, g))
+                self._reassociate(fitted, self._associate(fitted, g))
                 self.graph.update(n_up)
                 self.X = self.graph.estimate()
                 D = np.linalg.inv(X_before) @ self.X

@@ -89,7 +89,8 @@ def test_unknown_online_parameter_is_a_service_error():
 
 LONG = dict(scene="office", seed=0, static_s=1.0, motion_s=3.0, lidar="avia")
 LONG_5S = {**LONG, "motion_s": 5.0}
-SIMULATIONS = {"sim_office_long": [LONG], "sim_office_5s": [LONG_5S]}  # pre-simulated (conftest)
+LAB_34 = dict(scene="lab", seed=0, static_s=3.0, motion_s=4.0, lidar="avia")
+SIMULATIONS = {"sim_office_long": [LONG], "sim_office_5s": [LONG_5S], "sim_lab_34": [LAB_34]}  # pre-simulated (conftest)
 
 
 @pytest.fixture(scope="module")
@@ -406,3 +407,53 @@ def test_a_wrong_warm_up_is_detected_and_done_again(sim_office_5s, monkeypatch):
     r1, t1 = _err(after[-1]["T_lidar_camera"], X_true)
     assert r1 < r_b / 3 and t1 < t_b / 3, ((r_b, t_b), (r1, t1))
     assert after[0]["windows_integrated"] <= est.p.warmup_windows + 1  # a new graph
+
+
+@pytest.fixture(scope="module")
+def sim_lab_34(request):
+    """The lab recording, seed 0, 3 s static + 4 s motion (the accuracy tests' length)."""
+    from evlcal.clients.simulate.cache import cached_simulation
+
+    return cached_simulation(request.config.cache.mkdir("evlcal-sim"), **LAB_34)
+
+
+def test_a_rebuild_keeps_no_worse_an_estimate(sim_lab_34):
+    """Stepped as above, every rebuild keeps an estimate no farther from the truth than the
+    graph it replaces, the first one here has centimetres to choose between, and from it on
+    every estimate is within 0.5 deg / 3 cm.  The
+    candidates are chosen on windows they were not fitted on (``rebuild_holdout``).  Chosen on
+    the windows they were fitted on, the first rebuild here (9 windows) kept the old graph,
+    1.5 deg / 6.1 cm off (fit 0.84 px; the rebuilt one, 0.09 deg / 0.14 cm, 0.96 px; the truth
+    0.86 px), and the estimate stayed 1.7-1.9 deg / 6.3-7.4 cm off until the next rebuild at 15
+    windows.  Measured with the held-out choice (2026-12-25): at 9 windows 1.55 deg / 6.1 cm
+    -> 0.09 / 0.14 (held-out fit 0.76 px against the old graph's 0.96, the truth's 0.70); at 15
+    the old graph kept (0.06 deg / 0.4 cm; the rebuilt one 1.9 deg / 6.7 cm)."""
+    rec = sim_lab_34.recording
+    X_true = np.asarray(sim_lab_34.truth.T_lidar_camera)
+    est = OnlineEstimator()
+    before, after = [], []
+    rebuild = est._rebuild
+
+    def logged(inside):  # the estimate each rebuild starts from and the one it keeps
+        before.append(_err(est.X, X_true))
+        rebuild(inside)
+        after.append(_err(est.X, X_true))
+
+    est._rebuild = logged
+    docs, _ = _step_through(rec, est)
+    rbs = est.diag.get("rebuilds", [])
+    trail = [(rb["windows"], rb["kept"], np.round(b, 3), np.round(a, 3)) for rb, b, a in zip(rbs, before, after)]
+    assert len(rbs) == len(before) >= 2, trail
+    # a real choice: candidates centimetres apart (measured: ~6 cm at both rebuilds)
+    assert max(max(rb["candidates_m"].values()) for rb in rbs) > 0.01, [rb["candidates_m"] for rb in rbs]
+    # no rebuild moves the estimate away from the truth by more than the accuracy floor (0.05 deg /
+    # 3 mm; measured: 1.55 deg / 6.1 cm -> 0.09 / 0.14 at the first, the old graph kept at the second)
+    for (r0, t0), (r1, t1) in zip(before, after):
+        assert r1 <= r0 + 0.05 and t1 <= t0 + 0.003, trail
+    # from the first rebuild on, every estimate near the truth (measured 0.05-0.09 deg / 0.17-0.41 cm;
+    # chosen on the fitted windows: 1.7-1.9 deg / 6.3-7.4 cm for windows 10-14)
+    late = [(d["windows_integrated"], *np.round(_err(d["T_lidar_camera"], X_true), 4)) for d in docs
+            if d["windows_integrated"] > rbs[0]["windows"]]
+    assert late and all(r < 0.5 and t < 0.03 for _, r, t in late), (late, trail)
+    r, t = _err(docs[-1]["T_lidar_camera"], X_true)
+    assert r < 0.2 and t < 0.01, (r, t, trail)  # measured 0.05 deg / 0.41 cm (0.05 / 0.39 before)
