@@ -530,7 +530,7 @@ def score_influences(solution: GraphSolution) -> ScoreInfluences:
     included).  Dense in the number of variables (O(n^3); n = 6 + 9 per window)."""
     if (solution.graph is None or solution.values is None or solution.factor_windows is None
             or solution.factor_points is None):
-        raise FactorInputError("clustered_covariance: the solution carries no graph/values/factor_windows/"
+        raise FactorInputError("score_influences: the solution carries no graph/values/factor_windows/"
                                "factor_points")
     graph, values = solution.graph, solution.values
     keys = [X_KEY] + [k for k in values.keys() if k != X_KEY]

@@ -817,16 +817,22 @@ class OnlineEstimator:
     def _refit(self, states: list, gate: float) -> None:
         """Every window of ``states`` re-associated at ``gate`` and the graph updated, up to
         1 + ``warmup_final_rounds`` times, until X moves < 0.01 deg / 1 mm."""
+        self._reassociate_rounds(states, [gate] * (1 + max(0, int(self.p.warmup_final_rounds))), 0)
+
+    def _reassociate_rounds(self, states: list, gates: list, converge_from: int) -> None:
+        """``states`` re-associated at each gate of ``gates`` in turn, ``warmup_updates``
+        relinearisations after each (no extra ones per swap); stops after a round of index
+        ``converge_from`` or later that moved X less than 0.01 deg / 1 mm."""
         n_up = max(1, int(self.p.warmup_updates))
         extra, self.graph.extra_updates = self.graph.extra_updates, 0
         try:
-            for _ in range(1 + max(0, int(self.p.warmup_final_rounds))):
+            for r, g in enumerate(gates):
                 X_before = self.X.copy()
-                self._reassociate(states, self._associate(states, gate))
+                self._reassociate(states, self._associate(states, g))
                 self.graph.update(n_up)
                 self.X = self.graph.estimate()
                 D = np.linalg.inv(X_before) @ self.X
-                if rotation_angle_deg(D[:3, :3]) < 0.01 and np.linalg.norm(D[:3, 3]) < 1e-3:
+                if r >= converge_from and rotation_angle_deg(D[:3, :3]) < 0.01 and np.linalg.norm(D[:3, 3]) < 1e-3:
                     break
         finally:
             self.graph.extra_updates = extra
@@ -865,26 +871,15 @@ class OnlineEstimator:
         on a few windows), ``warmup_updates`` relinearisations per gate; the windows of
         ``held`` (indices) without point-to-edge rows."""
         gates = [float(g) for g in (self.p.gates_px if gates is None else gates)]
-        extra = self.graph.extra_updates
         added = [s for s in states if self._add(s, gates[0], edges=s.k not in held)]
         fitted = [s for s in added if s.k not in held]
         if not fitted:
             return False
-        n_up = max(1, int(self.p.warmup_updates))
-        self.graph.update(n_up)
+        self.graph.update(max(1, int(self.p.warmup_updates)))
         self.X = self.graph.estimate()
-        self.graph.extra_updates = 0
-        try:
-            for r, g in enumerate(gates[1:] + gates[-1:] * max(0, int(self.p.warmup_final_rounds))):
-                X_before = self.X.copy()
-                self._reassociate(fitted, self._associate(fitted, g))
-                self.graph.update(n_up)
-                self.X = self.graph.estimate()
-                D = np.linalg.inv(X_before) @ self.X
-                if r + 2 >= len(gates) and rotation_angle_deg(D[:3, :3]) < 0.01 and np.linalg.norm(D[:3, 3]) < 1e-3:
-                    break  # converged at the narrowest gate
-        finally:
-            self.graph.extra_updates = extra
+        # converged once a round at the narrowest gate moves X little
+        self._reassociate_rounds(fitted, gates[1:] + gates[-1:] * max(0, int(self.p.warmup_final_rounds)),
+                                 len(gates) - 2)
         self._gate_step = len(gates) * max(1, self.p.gate_every)  # the narrowest gate from now on
         return True
 
