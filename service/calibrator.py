@@ -190,7 +190,8 @@ class CalibrateParams:
     omega_abs_sigma: float = 0.02  # rad/s floor
     # a floor added to every axis of X's covariance (service/covariance.py), on top of the
     # two-way (windows x edge cells) clustered estimate times covariance.CLUSTERED_INFLATION (1.8,
-    # fitted against the truth on 1 s + 1.5 s and 3 s + 4 s recordings): what the outer loop does not resolve (it stops at moves < 0.02 deg / 2 mm; rounds jitter by
+    # fitted against the truth on 1 s + 1.5 s and 3 s + 4 s recordings): what the outer loop does
+    # not resolve (it stops at moves < 0.02 deg / 2 mm; rounds jitter by
     # 0.01-0.015 deg / 0.7-1.3 mm).  It was 0.1 deg / 4 mm with no inflation: that floor was the whole
     # covariance (mean NEES 1.8 on 3 s + 4 s recordings, 4.0 on 1 s + 1.5 s)
     systematic_floor_deg: float = 0.02

@@ -29,7 +29,8 @@ Tangent order [rotation(3) rad, translation(3) m], right perturbation ``X * Exp(
   1 s + 1.5 s and 3 s + 4 s (8 calibrations; 1.82, the method-of-moments value, mean NEES 6,
   is 1.70); the window-clustered estimate alone needed 2.63 on the same calibrations (3.0 when
   it was first fitted, on older code).  Checked on seeds 2-3 (8 calibrations): mean NEES 7.0
-  (7.6 while the dark-side gate still used the window estimate), the largest 12.1 (window only at 2.6: 7.5, the largest 18.5).  The window scores show no
+  (7.6 while the dark-side gate still used the window estimate), the largest 12.1 (window only
+  at 2.6: 7.5, the largest 18.5).  The window scores show no
   correlation between neighbouring windows (lag-1 autocorrelation 0.0-0.14), and one outer-loop
   step re-associating at a perturbed X amplifies errors by only 1.1-2.6 per axis: neither
   explains the rest.  On the 32-ring spinning LiDAR (3 s + 4 s, office and lab seeds 0-1) the

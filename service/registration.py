@@ -349,7 +349,8 @@ def _deskew_on_grid(track: RotationTrack, t_k: int, t: np.ndarray, xyz: np.ndarr
     the LiDAR frame once per grid step instead of per point: ``R_X Exp(phi) R_X^T = Exp(R_X phi)``.
     The step fraction ``Exp(phi) w`` is Rodrigues' formula with its coefficients' series to
     ``|phi|^4`` (``|phi|`` = |omega| x at most one 1 ms step: 3e-3 rad at 3 rad/s, where the
-    series' error is ~1e-14 relative), the closed form above 0.02 rad.  Arrays of coordinates rather than of points (rows x, y, z), and the
+    series' error is ~1e-14 relative), the closed form above 0.02 rad.  Arrays of coordinates
+    rather than of points (rows x, y, z), and the
     per-step values spread by ``np.repeat`` when the times are sorted (a LiDAR window's are).
     At ~2.3 ms a window of 24 k points (office 3 s + 4 s; per-point Rodrigues on rows took ~4.9).
     :meth:`RotationTrack.rotate_relative` is this with ``R_X = I``, ``t_X = 0``."""
