@@ -15,6 +15,7 @@ ideal undistorted pinhole image.
 from .errors import FactorInputError
 from .graph import (
     AXIS_NAMES,
+    EDGE_OFFSET_KEY,
     X_KEY,
     CalibrationGraph,
     GraphOptions,
@@ -54,6 +55,7 @@ from .rotation import (
 __all__ = [
     "AXIS_NAMES",
     "DEFAULT_MIN_DEPTH_M",
+    "EDGE_OFFSET_KEY",
     "X_KEY",
     "CalibrationGraph",
     "FactorInputError",

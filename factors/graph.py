@@ -7,6 +7,11 @@ Variables and keys
   time ``t_k`` in the frame of the static stage (``lidar0``).
 * ``rotation_key(k) = symbol('r', k)``: ``R_k = R_cam0_camk`` (Rot3), the camera at ``t_k``
   relative to the camera during the static stage.
+* ``EDGE_OFFSET_KEY = symbol('o', 0)`` (optional): the edge offsets ``o`` (vector, px), shifts
+  of the event edges along their normals shared by all windows, ``a_i . o`` for a row with
+  regressors ``a_i`` (``Window.offset_design``); the calibrator's event lag and dark-side
+  offset.  Present when a window has an ``offset_design``; ``CalibrationGraph(edge_offset=
+  (start, sigmas))`` gives its start value and a Gaussian prior there (px).  Batch graphs only.
 
 Factors per window k (a :class:`Window`)
 ----------------------------------------
@@ -98,6 +103,7 @@ from .rotation import HandEyeFactor, _omega_between
 
 __all__ = [
     "X_KEY",
+    "EDGE_OFFSET_KEY",
     "lidar_key",
     "rotation_key",
     "AXIS_NAMES",
@@ -123,6 +129,9 @@ __all__ = [
 
 X_KEY = gtsam.symbol("x", 0)
 """Key of ``X = T_lidar_camera``."""
+
+EDGE_OFFSET_KEY = gtsam.symbol("o", 0)
+"""Key of the edge offsets ``o`` (a vector, px) of windows with an ``offset_design``."""
 
 
 def lidar_key(k: int) -> int:
@@ -158,6 +167,8 @@ class Window:
     camera_rotation: optional 3x3 initial ``R_cam0_camk`` (default ``R_X^T R_L R_X``);
     camera_rotation_information: optional 3x3 (rad^-2) making ``camera_rotation`` a prior on
     R_k as well (e.g. ``R = I`` for the first window when the motion starts from rest).
+    offset_design: optional (N,D) regressors of the rows on the edge offsets (the residual of
+    row i is ``<n_i, u_i - c_i> - offset_design[i] . o``; see ``EDGE_OFFSET_KEY``).
     """
 
     index: int
@@ -171,6 +182,7 @@ class Window:
     omega_information: np.ndarray | None = None
     camera_rotation: np.ndarray | None = None
     camera_rotation_information: np.ndarray | None = None
+    offset_design: np.ndarray | None = None
 
     def __post_init__(self):
         if int(self.index) < 0:
@@ -197,6 +209,11 @@ class Window:
                                        "and omega (R_k exists only for windows with an angular velocity)")
             self.camera_rotation_information = as_information(
                 f"window {self.index} camera_rotation_information", self.camera_rotation_information, 3)
+        if self.offset_design is not None:
+            self.offset_design = as_array(f"window {self.index} offset_design", self.offset_design, (n, -1))
+            if self.offset_design.shape[1] < 1:
+                raise FactorInputError(f"window {self.index} offset_design: needs at least one column, got "
+                                       f"shape {self.offset_design.shape}")
 
 
 @dataclass
@@ -296,7 +313,9 @@ class GraphSolution:
     ``graph.at(i)``): ``factor_windows[i]`` the window index of factor i (None for priors on
     X and freezes, and for factors iSAM2 has removed), ``factor_points[i]`` the edge points
     of its rows when it is a point-to-edge factor ((n_rows,3) float64, metres, in the lidar0
-    frame: the static cloud's points, row j of the factor is point j), else None."""
+    frame: the static cloud's points, row j of the factor is point j), else None.
+    ``edge_offset`` (D,) px the estimated edge offsets (None without them); ``residuals``
+    include them."""
 
     X: gtsam.Pose3
     T_lidar_camera: np.ndarray
@@ -317,6 +336,7 @@ class GraphSolution:
     graph: gtsam.NonlinearFactorGraph | None = None
     factor_windows: list | None = None
     factor_points: list | None = None
+    edge_offset: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready summary of X: pose, covariance, per-axis stds, status ("ok" or
@@ -484,11 +504,12 @@ def observability_report(information, covariance, length_scale_m: float, max_con
 
 
 def evaluate_windows(windows, T_lidar_camera, intrinsics, lidar_poses=None,
-                     min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> dict:
+                     min_depth_m: float = DEFAULT_MIN_DEPTH_M, edge_offset=None) -> dict:
     """Point-to-edge residuals ``{k: (d px, valid)}`` of windows at a given extrinsic.
 
     ``lidar_poses`` {k: 4x4 or Pose3} overrides each window's own ``lidar_pose`` (e.g. the
-    refined poses of a solution); windows without associations are skipped.  Feed the
+    refined poses of a solution); windows without associations are skipped.  Windows with an
+    ``offset_design`` need ``edge_offset`` (D,) px (e.g. a solution's).  Feed the
     result to :func:`~evlcal.factors.point_to_edge.reprojection_stats` for ``ppre_px``, e.g.
     on held-out windows.
     """
@@ -502,7 +523,13 @@ def evaluate_windows(windows, T_lidar_camera, intrinsics, lidar_poses=None,
             continue
         L = w.lidar_pose if lidar_poses is None or w.index not in lidar_poses else \
             as_pose3(f"lidar_poses[{w.index}]", lidar_poses[w.index])
-        out[w.index] = point_to_edge_residuals(L.compose(X), w.points, w.centroids, w.normals, K, min_depth_m)
+        d, valid = point_to_edge_residuals(L.compose(X), w.points, w.centroids, w.normals, K, min_depth_m)
+        if w.offset_design is not None:
+            if edge_offset is None:
+                raise FactorInputError(f"edge_offset: window {w.index} has an offset_design; pass the offsets")
+            o = as_array("edge_offset", edge_offset, (w.offset_design.shape[1],))
+            d = np.where(valid, d - w.offset_design @ o, 0.0)
+        out[w.index] = (d, valid)
     return out
 
 
@@ -537,7 +564,7 @@ def score_influences(solution: GraphSolution) -> ScoreInfluences:
     offset, n = {}, 0
     for k in keys:
         offset[k] = n
-        n += _key_dim(k)
+        n += _key_dim(k, values)
     H = np.zeros((n, n))
     lin = []
     for i in range(graph.size()):
@@ -545,7 +572,7 @@ def score_influences(solution: GraphSolution) -> ScoreInfluences:
         if f is None:
             continue
         A, b = f.linearize(values).jacobian()
-        cols = np.concatenate([np.arange(offset[k], offset[k] + _key_dim(k)) for k in f.keys()])
+        cols = np.concatenate([np.arange(offset[k], offset[k] + _key_dim(k, values)) for k in f.keys()])
         H[np.ix_(cols, cols)] += A.T @ A
         w = solution.factor_windows[i] if i < len(solution.factor_windows) else None
         if w is not None:
@@ -658,8 +685,11 @@ def clustered_covariance(solution: GraphSolution, small_sample: bool = True, edg
     return multiway_covariance(inf, labels, small_sample)
 
 
-def _key_dim(key: int) -> int:
-    return 3 if gtsam.Symbol(key).chr() == ord("r") else 6
+def _key_dim(key: int, values: gtsam.Values) -> int:
+    c = gtsam.Symbol(key).chr()
+    if c == ord("o"):
+        return int(np.asarray(values.atVector(key)).size)
+    return 3 if c == ord("r") else 6
 
 
 def _floored_inverse(info: np.ndarray) -> np.ndarray:
@@ -678,9 +708,11 @@ class _WindowBuilder:
     def edge_factor(self, w: Window) -> PointToEdgeFactor:
         o = self.options
         key_l = None if w.lidar_information is None else lidar_key(w.index)
+        key_o = None if w.offset_design is None else EDGE_OFFSET_KEY
         return PointToEdgeFactor(X_KEY, key_l, w.points, w.centroids, w.normals, self.intrinsics,
                                  sigma_px=o.sigma_px, loss=o.loss, robust_k=o.robust_k,
-                                 min_depth_m=o.min_depth_m, lidar_pose=w.lidar_pose)
+                                 min_depth_m=o.min_depth_m, lidar_pose=w.lidar_pose, key_o=key_o,
+                                 offset_design=w.offset_design)
 
     def window_factors(self, w: Window, prev: Window | None, X0: gtsam.Pose3):
         """(factor list, edge factor or None, {key: initial value}) for window ``w``; the edge
@@ -739,18 +771,39 @@ class CalibrationGraph:
     """Batch calibration graph: add windows, then :meth:`solve` (Levenberg-Marquardt).
 
     ``intrinsics`` = (fx, fy, cx, cy) of the ideal (undistorted) image in pixels.
+    ``edge_offset``: ``(start, sigmas)`` (D,) px each, the edge offsets' start value and the
+    sigmas of a Gaussian prior there; required when a window has an ``offset_design`` (D columns).
     """
 
-    def __init__(self, intrinsics, options: GraphOptions | None = None):
+    def __init__(self, intrinsics, options: GraphOptions | None = None, edge_offset=None):
         self._builder = _WindowBuilder(intrinsics, options)
         self.options = self._builder.options
         self.intrinsics = self._builder.intrinsics
         self.windows: dict[int, Window] = {}
+        self.edge_offset = None
+        if edge_offset is not None:
+            try:
+                start, sigmas = edge_offset
+            except (TypeError, ValueError):
+                raise FactorInputError(f"edge_offset: expected (start, sigmas), got {edge_offset!r}") from None
+            start = as_array("edge_offset start", start, (-1,))
+            sigmas = as_array("edge_offset sigmas", sigmas, (start.size,))
+            if start.size < 1 or np.any(sigmas <= 0):
+                raise FactorInputError(f"edge_offset: needs >= 1 offset and positive sigmas, got start "
+                                       f"{start.tolist()} sigmas {sigmas.tolist()}")
+            self.edge_offset = (start, sigmas)
 
     def add_window(self, window: Window) -> None:
         """Add (or replace, by index) one window."""
         if not isinstance(window, Window):
             raise FactorInputError(f"add_window: expected a Window, got {type(window).__name__}")
+        if window.offset_design is not None:
+            if self.edge_offset is None:
+                raise FactorInputError(f"window {window.index} offset_design: the graph has no edge_offset "
+                                       "(start, sigmas)")
+            if window.offset_design.shape[1] != self.edge_offset[0].size:
+                raise FactorInputError(f"window {window.index} offset_design: {window.offset_design.shape[1]} "
+                                       f"columns for {self.edge_offset[0].size} edge offsets")
         self.windows[window.index] = window
 
     def _ordered(self) -> list:
@@ -786,6 +839,10 @@ class CalibrationGraph:
                 edges[w.index] = edge
             if w.omega is not None:
                 prev = w
+        if any(e.key_o is not None for e in edges.values()):
+            start, sigmas = self.edge_offset
+            init[EDGE_OFFSET_KEY] = start
+            graph.add(gtsam.PriorFactorVector(EDGE_OFFSET_KEY, start, gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
         if freeze is not None:
             graph.add(freeze_factor(X_KEY, X0, freeze, self.options.freeze_sigma))
         if x_prior is not None:
@@ -892,10 +949,11 @@ class _LazyMarginalsSolution(GraphSolution):
 def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations, error_final=None,
               lazy_marginals: bool = False) -> GraphSolution:
     X = result.atPose3(X_KEY)
+    offset = np.asarray(result.atVector(EDGE_OFFSET_KEY)).copy() if result.exists(EDGE_OFFSET_KEY) else None
     residuals, behind, depths = {}, {}, []
     for k, edge in edges.items():
         L = result.atPose3(lidar_key(k)) if edge.key_l is not None else edge.lidar_pose
-        d, valid = edge.residuals(X, L)
+        d, valid = edge.residuals(X, L, offset if edge.key_o is not None else None)
         residuals[k] = (d, valid)
         behind[k] = int(valid.size - np.count_nonzero(valid))
         T = L.compose(X).matrix()
@@ -918,7 +976,7 @@ def _solution(graph, result, edges, windows, o: GraphOptions, e0, iterations, er
         lidar_poses=lidar_poses, camera_rotations=cam, residuals=residuals, behind_camera=behind,
         reprojection=reprojection_stats(residuals.values()), error_initial=e0,
         error_final=float(graph.error(result)) if error_final is None else float(error_final), iterations=iterations,
-        values=result, graph=graph)
+        values=result, graph=graph, edge_offset=offset)
     if lazy_marginals:
         if not (np.isfinite(ell) and ell > 0):  # the eager path's observability_report raises here
             raise FactorInputError(f"length_scale_m: must be a positive number, got {ell}")
@@ -965,6 +1023,9 @@ class IncrementalCalibrationGraph:
             raise FactorInputError(f"add_window: expected a Window, got {type(window).__name__}")
         if window.index in self.windows:
             raise FactorInputError(f"window index {window.index}: already added; use replace_association")
+        if window.offset_design is not None:
+            raise FactorInputError(f"window {window.index} offset_design: edge offsets are for batch graphs only "
+                                   "(CalibrationGraph)")
         if self._last_t is not None and window.t_ns < self._last_t:
             raise FactorInputError(f"window {window.index}: t_ns {window.t_ns} is earlier than the last "
                                    f"window's {self._last_t}")

@@ -33,6 +33,12 @@ window).  ``loss="cauchy"`` (default) with ``robust_k = 1.5`` (in units of ``sig
 a row 1.5 sigma off gets weight 1/2, a 15-sigma outlier about 1/100); ``"huber"`` and
 ``"none"`` are the alternatives.
 
+Edge offsets (optional): ``key_o`` on a vector variable ``o`` (D,) in pixels and an
+``offset_design`` (N,D) of per-row regressors make the residual ``d_i = <n_i, u_i - c_i> -
+a_i . o``, i.e. the centroid moved by ``(a_i . o) n_i``: shifts of the event edges that the
+extrinsic does not explain (the calibrator's event lag and dark-side offset, a_i = [s_i,
+sign(p_i) s_i]).  The Jacobian wrt ``o`` is ``-a_i`` (zero rows behind the camera).
+
 Holding parts fixed: pass ``key_l=None`` and a constant ``lidar_pose`` for a factor on X
 alone (the LiDAR poses given as constants).  Rotation-only or translation-only stages are
 obtained in :mod:`evlcal.factors.graph` with a stiff 3-row prior on the frozen half of X.
@@ -193,15 +199,23 @@ class PointToEdgeFactor:
     """One window's point-to-edge rows as a single ``gtsam.CustomFactor``.
 
     Keys ``(key_x, key_l)`` on ``X`` and ``L_k``; with ``key_l=None`` the factor is on X
-    alone and ``lidar_pose`` (Pose3 or 4x4 ``T_lidar0_lidark``) is a constant.  The GTSAM
-    factor is :attr:`factor`; :attr:`behind_count` is the number of rows behind the camera
-    at the last evaluation.  All arrays are copied.
+    alone and ``lidar_pose`` (Pose3 or 4x4 ``T_lidar0_lidark``) is a constant.  With
+    ``key_o`` and ``offset_design`` (N,D) the factor is also on the edge offsets ``o`` (a
+    vector variable, px; keys ``(key_x[, key_l], key_o)``).  The GTSAM factor is
+    :attr:`factor`; :attr:`behind_count` is the number of rows behind the camera at the last
+    evaluation.  All arrays are copied.
     """
 
     def __init__(self, key_x: int, key_l: int | None, points, centroids, normals, intrinsics,
                  *, sigma_px: float = 1.0, loss: str = "cauchy", robust_k: float = 1.5,
-                 min_depth_m: float = DEFAULT_MIN_DEPTH_M, lidar_pose=None):
+                 min_depth_m: float = DEFAULT_MIN_DEPTH_M, lidar_pose=None, key_o: int | None = None,
+                 offset_design=None):
         self.points, self.centroids, self.normals = (np.array(a) for a in _check_inputs(points, centroids, normals))
+        if (key_o is None) != (offset_design is None):
+            raise FactorInputError("offset_design: give both key_o and offset_design, or neither")
+        self.key_o = None if key_o is None else int(key_o)
+        self.offset_design = None if offset_design is None else \
+            np.ascontiguousarray(as_array("offset_design", offset_design, (self.points.shape[0], -1)))
         self.intrinsics = as_intrinsics(intrinsics)
         self.min_depth_m = float(min_depth_m)
         self.key_x, self.key_l = int(key_x), (None if key_l is None else int(key_l))
@@ -216,6 +230,8 @@ class PointToEdgeFactor:
         self.noise = robust_noise(self.n_rows, sigma_px, loss, robust_k)
         self.behind_count = 0
         keys = [self.key_x] if self.key_l is None else [self.key_x, self.key_l]
+        if self.key_o is not None:
+            keys.append(self.key_o)
         self.factor = gtsam.CustomFactor(self.noise, keys, self._evaluate)
 
     def _poses(self, values: gtsam.Values):
@@ -223,14 +239,24 @@ class PointToEdgeFactor:
         L = self.lidar_pose if self.key_l is None else values.atPose3(self.key_l)
         return X, L
 
-    def residuals(self, X, L=None):
-        """``(d, valid)`` at ``X`` (and ``L``, default the constant lidar_pose), numpy only."""
+    def residuals(self, X, L=None, offset=None):
+        """``(d, valid)`` at ``X`` (and ``L``, default the constant lidar_pose; ``offset`` (D,) px
+        the edge offsets, required when the factor has them), numpy only."""
         X = as_pose3("X", X)
         L = self.lidar_pose if L is None else as_pose3("L", L)
         if L is None:
             raise FactorInputError("L: this factor has no constant lidar_pose; pass L")
         d, _, valid = _rows_cols(L.compose(X).matrix(), self._cols, self.intrinsics, self.min_depth_m, False)
+        if self.key_o is not None:
+            if offset is None:
+                raise FactorInputError("offset: this factor has edge offsets; pass their values")
+            d = self._offset_rows(d, valid, as_array("offset", offset, (self.offset_design.shape[1],)))
         return d, valid
+
+    def _offset_rows(self, d, valid, o):
+        """``d - A o`` on the rows in front of the camera (the others stay 0)."""
+        shift = self.offset_design @ o
+        return d - (shift if valid.all() else np.where(valid, shift, 0.0))
 
     def _evaluate(self, this: gtsam.CustomFactor, values: gtsam.Values, H):
         X, L = self._poses(values)
@@ -238,10 +264,15 @@ class PointToEdgeFactor:
         want_h = H is not None
         d, J, valid = _rows_cols(T, self._cols, self.intrinsics, self.min_depth_m, want_h)
         self.behind_count = int(self.n_rows - np.count_nonzero(valid))
+        if self.key_o is not None:
+            d = self._offset_rows(d, valid, np.asarray(values.atVector(self.key_o)))
         if want_h:
             H[0] = J
             if self.key_l is not None:
                 H[1] = J @ X.inverse().AdjointMap()
+            if self.key_o is not None:
+                Jo = -self.offset_design
+                H[1 if self.key_l is None else 2] = Jo if valid.all() else np.where(valid[:, None], Jo, 0.0)
         return d
 
 

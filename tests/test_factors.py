@@ -16,6 +16,7 @@ from gtsam.utils.numerical_derivative import (
 )
 
 from evlcal.factors import (
+    EDGE_OFFSET_KEY,
     X_KEY,
     FactorInputError,
     HandEyeFactor,
@@ -109,6 +110,41 @@ def test_linearized_factor_has_n_rows_per_key():
     np.testing.assert_allclose(A, np.hstack(H) / 2.0, atol=1e-9)
     np.testing.assert_allclose(b, -d / 2.0, atol=1e-9)
     np.testing.assert_allclose(f.factor.error(_values(X, L)), 0.5 * np.sum((d / 2.0) ** 2), rtol=1e-12)
+
+
+@pytest.mark.parametrize("with_l", [True, False])
+def test_edge_offsets_move_the_centroids_and_their_jacobians_match_numerical(with_l):
+    X, L, P, c, n, d_true, pc = _random_setup(6)
+    rng = np.random.default_rng(11)
+    A = np.c_[rng.choice([-1.0, 1.0], len(P)), rng.choice([-1.0, 0.0, 1.0], len(P))]
+    o = np.array([0.37, -0.21])
+    # the residual is the distance to the centroid moved by (A o) along the normal
+    if with_l:
+        f = PointToEdgeFactor(X_KEY, KL, P, c, n, INTR, key_o=EDGE_OFFSET_KEY, offset_design=A)
+        moved = PointToEdgeFactor(X_KEY, KL, P, c + (A @ o)[:, None] * n, n, INTR)
+        np.testing.assert_allclose(f.residuals(X, L, o)[0], moved.residuals(X, L)[0], atol=1e-9)
+        np.testing.assert_allclose(f.residuals(X, L, o)[0], d_true - A @ o, atol=1e-8)
+    else:
+        f = PointToEdgeFactor(X_KEY, None, P, c, n, INTR, lidar_pose=L, key_o=EDGE_OFFSET_KEY, offset_design=A)
+    v = _values(X, L if with_l else None)
+    v.insert(EDGE_OFFSET_KEY, o)
+    H = [None, None, None] if with_l else [None, None]
+    d = f._evaluate(f.factor, v, H)
+    np.testing.assert_allclose(d, d_true - A @ o, atol=1e-8)
+    if with_l:
+        num = numericalDerivative33(lambda x, l, oo: f.residuals(x, l, oo)[0], X, L, o, 1e-6)
+    else:
+        num = numericalDerivative22(lambda x, oo: f.residuals(x, None, oo)[0], X, o, 1e-6)
+    assert H[-1].shape == (len(P), 2)
+    assert _rel(H[-1], num) < 1e-6
+    lin_A, _ = f.factor.linearize(v).jacobian()
+    assert lin_A.shape == (len(P), (12 if with_l else 6) + 2)
+    with pytest.raises(FactorInputError, match="offset"):
+        f.residuals(X, L)
+    with pytest.raises(FactorInputError, match="offset_design"):
+        PointToEdgeFactor(X_KEY, KL, P, c, n, INTR, key_o=EDGE_OFFSET_KEY)
+    with pytest.raises(FactorInputError, match="offset_design"):
+        PointToEdgeFactor(X_KEY, KL, P, c, n, INTR, key_o=EDGE_OFFSET_KEY, offset_design=A[:-1])
 
 
 def test_x_only_factor_with_constant_lidar_pose():

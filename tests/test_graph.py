@@ -410,3 +410,83 @@ def test_clustered_covariance_survives_residuals_correlated_within_windows():
     inc.update(3)
     np.testing.assert_allclose(clustered_covariance(inc.solution()), clustered_covariance(sol), rtol=0.05,
                                atol=1e-3 * np.abs(clustered_covariance(sol)).max())
+
+
+def _offset_scene(seed: int, o_true, n_windows: int = 10):
+    """make_scene's windows with their event edges shifted by the edge offsets ``o_true`` (px):
+    row i's centroid moved by ``a_i . o_true`` along its normal (a_i = [s, sign(p) s], the
+    calibrator's lag and dark-side regressors, random here)."""
+    from dataclasses import replace
+
+    scene = make_scene(seed, n_windows=n_windows, outlier_frac=0.0)
+    rng = np.random.default_rng(seed + 50)
+    shifted = []
+    for w in scene.windows:
+        s = rng.choice([-1.0, 1.0], len(w.points))
+        A = np.c_[s, rng.choice([-1.0, 1.0], len(w.points)) * s]
+        shifted.append(replace(w, centroids=w.centroids - (A @ np.asarray(o_true))[:, None] * w.normals,
+                               offset_design=A))
+    return scene, shifted
+
+
+def _without_offset(values):
+    from evlcal.factors import EDGE_OFFSET_KEY
+
+    v = gtsam.Values(values)
+    v.erase(EDGE_OFFSET_KEY)
+    return v
+
+
+def test_edge_offsets_are_estimated_with_the_extrinsic():
+    o_true = np.array([0.4, -0.25])
+    scene, windows = _offset_scene(21, o_true)
+    X0 = perturb(scene.X, np.random.default_rng(3), 1.0, 0.03)
+    g = CalibrationGraph(INTR, GraphOptions(sigma_px=0.5), edge_offset=(np.zeros(2), np.array([1.0, 0.5])))
+    for w in windows:
+        g.add_window(w)
+    sol = g.solve(X0)
+    assert np.all(np.abs(sol.edge_offset - o_true) < 0.02), sol.edge_offset
+    e_rot, e_tr, xi = pose_error(scene.X, sol.X)
+    assert e_rot < 0.05 and e_tr < 0.005, (e_rot, e_tr)
+    # the residuals of the solution include the offsets: the injected noise alone (0.5 px)
+    assert 0.3 < sol.reprojection.median_px < 0.45
+    truth = evaluate_windows(windows, scene.X, INTR, lidar_poses={k: L for k, L in enumerate(scene.L)},
+                             edge_offset=o_true)
+    assert 0.45 < np.std(np.concatenate([v[0] for v in truth.values()])) < 0.55
+    # without them the unexplained shifts spread the residuals
+    from dataclasses import replace
+
+    g0 = CalibrationGraph(INTR, GraphOptions(sigma_px=0.5))
+    for w in windows:
+        g0.add_window(replace(w, offset_design=None))
+    assert g0.solve(X0).reprojection.median_px > sol.reprojection.median_px + 0.05
+    # the offsets are nuisance variables of X's covariance: X's information can only shrink with them
+    # (the same rows, no robust weights: the Schur complement of a larger system)
+    info = []
+    for design in (True, False):
+        gi = CalibrationGraph(INTR, GraphOptions(sigma_px=0.5, loss="none"),
+                              edge_offset=(np.zeros(2), np.array([1.0, 0.5])))
+        for w in windows:
+            gi.add_window(w if design else replace(w, offset_design=None))
+        graph, _, _ = gi.build(sol.X)
+        info.append(x_information(graph, sol.values if design else _without_offset(sol.values)))
+    assert np.all(np.linalg.eigvalsh(info[1] - info[0]) > -1e-9 * np.abs(info[1]).max())
+    # the sandwich covariance runs over the offset variable too (it is in no window's cluster)
+    cov = clustered_covariance(sol)
+    assert cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) >= 0)
+
+
+def test_edge_offset_inputs_are_checked():
+    scene, windows = _offset_scene(22, [0.0, 0.0], n_windows=2)
+    with pytest.raises(FactorInputError, match="no edge_offset"):
+        CalibrationGraph(INTR).add_window(windows[0])
+    with pytest.raises(FactorInputError, match="1 edge offsets"):
+        CalibrationGraph(INTR, edge_offset=([0.0], [1.0])).add_window(windows[0])
+    with pytest.raises(FactorInputError, match="positive sigmas"):
+        CalibrationGraph(INTR, edge_offset=([0.0, 0.0], [1.0, 0.0]))
+    with pytest.raises(FactorInputError, match="offset_design"):
+        Window(0, 0, np.zeros((3, 3)) + 5, np.zeros((3, 2)), np.ones((3, 2)), gtsam.Pose3(), offset_design=np.zeros((2, 2)))
+    with pytest.raises(FactorInputError, match="batch graphs only"):
+        IncrementalCalibrationGraph(INTR, scene.X).add_window(windows[0])
+    with pytest.raises(FactorInputError, match="edge_offset"):
+        evaluate_windows(windows, scene.X, INTR)
