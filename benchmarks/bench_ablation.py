@@ -43,11 +43,8 @@ otherwise), with the default parameters:
   for one the contrast maximisation would vote); workers 1 (the association runs in this process);
 * ``dark_side_truth``: the same with the recording's own dark-side offset, fitted at the truth
   (:func:`truth_dark_side`): the ceiling of a per-recording dark-side estimate;
-* ``dark_side_est``: not a truth replacement - the dark-side offset estimated from the data as the
-  joint graph would: each window's edge-pixel polarity from its events at the CMax omega
-  (:func:`evlcal.service.event_polarity.edge_polarity`), the offset estimated with the lag in the outer
-  loop (:func:`evlcal.service.event_polarity.update_lag_dark`), applied in the association
-  (``associate(dark_px=)``); monkeypatched into the calibrator (:func:`dark_side_estimate_patch`), workers 1.
+* (``dark_side_est``, the dark-side offset estimated from the data, is what the calibrator itself
+  does since ``estimate_dark_side``: the ``none`` ablation.)
 
 Printed per calibration: rotation / translation error, the error over the window-clustered 1-sigma per
 axis (``diagnostics.covariance.clustered_std``, tangent [rot, trans] of X, right perturbation), the
@@ -71,7 +68,7 @@ from pathlib import Path
 import numpy as np
 
 ABLATIONS = ("base", "edges", "edges_cam", "poses", "pixels", "pixels_band", "pixels_lag", "omega", "lag", "start_lag",
-             "start", "all", "anchored", "anchored_pixels_lag", "dark_side", "dark_side_truth", "dark_side_est")
+             "start", "all", "anchored", "anchored_pixels_lag", "dark_side", "dark_side_truth")
 
 
 def _error(X: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -336,85 +333,6 @@ def dark_side_patch(pol, margin: int, delta_px: float):
         C.associate_windows = orig
 
 
-def window_polarities(rec, motions, cmax_cfg) -> list:
-    """Per window: the mean event polarity (M,) at its edge pixels, from its events warped at the
-    window's CMax omega and acceleration (:func:`evlcal.service.event_polarity.edge_polarity`)."""
-    from evlcal.service.event_polarity import edge_polarity
-
-    out = []
-    for mo in motions:
-        if mo.edges is None or not len(mo.edges):
-            out.append(np.empty(0))
-            continue
-        out.append(edge_polarity(rec.camera, cmax_cfg, rec.events(int(mo.t0), int(mo.t1)), int(mo.t_k), mo.omega,
-                                 mo.edges.uv, accel=mo.accel))
-    return out
-
-
-@contextlib.contextmanager
-def dark_side_estimate_patch(polarities: list, record: dict):
-    """While active: every association of the calibrator uses an :class:`EventIndex` holding the window's
-    edge-pixel polarity and moves its centroids by the current dark-side offset (``associate(dark_px=)``);
-    the outer loop's lag step (``calibrator._update_event_lag``) estimates the lag and the dark offset
-    together (:func:`evlcal.service.event_polarity.update_lag_dark`); each start (``_refine``) begins at a
-    dark offset of 0.  ``record["dark_px"]`` holds the estimates of every start."""
-    import evlcal.service.calibrator as C
-    import evlcal.service.estimation as E
-    from evlcal.service.association import AssociationConfig, EventIndex, associate
-    from evlcal.service.event_lag import flow_signs
-    from evlcal.service.event_polarity import dark_signs, update_lag_dark
-
-    state = {"dark": 0.0}
-    record.setdefault("dark_px", [])
-    indices = {}
-    orig_assoc, orig_update, orig_refine = C.associate_windows, C._update_event_lag, C._refine
-
-    def assoc_windows(states, edges, occluders, K, cam, X, gate, m, use_holdout, lag_px=0.0):
-        out = {}
-        cfg = AssociationConfig(m=m, gate_px=gate)
-        for s_ in states:
-            if s_.holdout != use_holdout or s_.L is None or (s_.pose is not None and not s_.pose.ok):
-                continue
-            if s_.k not in indices:
-                pol = polarities[s_.k] if len(polarities[s_.k]) == len(s_.edge_px) else None
-                indices[s_.k] = EventIndex(s_.edge_px, pol)
-            out[s_.k] = associate(edges.positions, edges.direction, indices[s_.k], K, cam.width, cam.height, s_.L, X,
-                                  cfg, occluders_lidar0=occluders, omega=s_.motion.omega, lag_px=lag_px,
-                                  dark_px=state["dark"])
-        return out
-
-    def update(states, assoc, sol, edges, X, K, lag, dark=None):  # dark: the calibrator's own (unused here)
-        res, sgn, drk = [], [], []
-        for s_ in states:
-            a = assoc.get(s_.k)
-            if a is None or s_.k not in sol.residuals:
-                continue
-            d, valid = sol.residuals[s_.k]
-            if len(d) != len(a) or a.polarity is None:
-                continue
-            sg = flow_signs(a, edges.positions, s_.L, X, s_.motion.omega, K)
-            res.append(np.asarray(d)[valid])
-            sgn.append(sg[valid])
-            drk.append(dark_signs(a.polarity, sg)[valid])
-        if not res:
-            return None
-        est = update_lag_dark(lag, state["dark"], np.concatenate(res), np.concatenate(sgn), np.concatenate(drk))
-        state["dark"] = est.dark_px
-        return est
-
-    def refine(*a, **kw):
-        state["dark"] = 0.0
-        out = orig_refine(*a, **kw)
-        record["dark_px"].append(state["dark"])
-        return out
-
-    C.associate_windows, C._update_event_lag, C._refine = assoc_windows, update, refine
-    try:
-        yield
-    finally:
-        C.associate_windows, C._update_event_lag, C._refine = orig_assoc, orig_update, orig_refine
-
-
 @contextlib.contextmanager
 def anchored_prior_patch():
     """While active, ``calibrator._solve_round`` builds each window's GICP prior (and initial value) at
@@ -424,13 +342,13 @@ def anchored_prior_patch():
 
     orig = C._solve_round
 
-    def patched(states, assoc, K, X, cfg, staged):
+    def patched(states, assoc, K, X, cfg, staged, **kw):
         saved = [s.L for s in states]
         for s in states:
             if s.pose is not None and s.pose.ok and s.L is not None:
                 s.L = np.asarray(s.pose.T_lidar0_lidark, np.float64).copy()
         try:
-            return orig(states, assoc, K, X, cfg, staged)
+            return orig(states, assoc, K, X, cfg, staged, **kw)
         finally:
             for s, L in zip(states, saved):
                 s.L = L
@@ -478,11 +396,6 @@ def run_one(sim, prepared, ablation: str, base_params: dict, lag_true: float | N
             delta = dark_fit["dark_px"]
         patch = dark_side_patch(pol, margin, delta)
         params.update(workers=1)
-    dark_record: dict = {}
-    if ablation == "dark_side_est":
-        pols = window_polarities(rec, prep.motions, _cmax_config(CalibrateParams.from_dict(params)))
-        patch = dark_side_estimate_patch(pols, dark_record)
-        params.update(workers=1)
     if ablation in ("pixels", "pixels_band", "pixels_lag", "anchored_pixels_lag", "all"):
         from evlcal.service.cmax import EdgePixels
 
@@ -526,7 +439,7 @@ def run_one(sim, prepared, ablation: str, base_params: dict, lag_true: float | N
             "nees": float(e @ np.linalg.solve(np.asarray(doc["covariance"]), e)), "status": doc["status"], "holdout_ppre_px": doc["ppre_holdout_px"], "ppre_px": doc["ppre_px"],
             "event_lag_px": doc["diagnostics"].get("event_lag_px"), "edge_points": doc["edge_points"],
             "windows_used": doc["windows_used"], "cpu_s": cpu, "dark_fit": dark_fit,
-            "dark_est_px": dark_record.get("dark_px"),
+            "dark_side_px": doc["diagnostics"].get("dark_side_px"),
             "rounds": len(doc["diagnostics"].get("rounds", []))}
 
 
@@ -585,9 +498,8 @@ def main() -> None:
             if row.get("dark_fit"):
                 print(f"|   | (dark-side offset fitted at the truth: {row['dark_fit']['dark_px']:+.3f} px, "
                       f"{row['dark_fit']['rows']} rows) |", flush=True)
-            if row.get("dark_est_px"):
-                print(f"|   | (dark-side offset estimated per start: {', '.join(f'{v:+.3f}' for v in row['dark_est_px'])} px) |",
-                      flush=True)
+            if row.get("dark_side_px"):
+                print(f"|   | (dark-side offset estimated: {row['dark_side_px']:+.3f} px) |", flush=True)
             if args.json:
                 with open(args.json, "a") as f:
                     f.write(json.dumps(row) + "\n")

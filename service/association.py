@@ -50,7 +50,9 @@ class Association:
     """Correspondences of one window.  ``index`` into the edge cloud; ``c``/``n`` (N,2)
     undistorted pixels / unit normals; ``u`` the projections used; ``residual`` d_i (px);
     ``polarity`` (N,) the mean event polarity of the m matched edge pixels when the
-    :class:`EventIndex` holds one (None otherwise; :mod:`.event_polarity`)."""
+    :class:`EventIndex` holds one (None otherwise; :mod:`.event_polarity`); ``flow_sign`` (N,)
+    ``sign(n . flow)`` of the projected edge point under the window's angular velocity (-1, 0,
+    +1; None without one): the event lag's regressor (:mod:`.event_lag`)."""
 
     index: np.ndarray
     c: np.ndarray
@@ -59,6 +61,7 @@ class Association:
     residual: np.ndarray
     counts: dict = field(default_factory=dict)
     polarity: np.ndarray | None = None
+    flow_sign: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.index.shape[0])
@@ -303,10 +306,12 @@ def associate(edge_xyz: np.ndarray, edge_dir: np.ndarray | None, event_px, K: np
         pol = index.polarity[nb[ok]].mean(axis=1)
     idx, c, normal, uq = idx[ok], c[ok], normal[ok], uq[ok]
     shift = lag_px + (dark_px * np.sign(pol) if pol is not None and dark_px != 0.0 else 0.0)
-    if omega is not None and np.any(shift != 0.0) and idx.size:
-        flow_n = np.einsum("ij,ij->i", normal, image_flow(p_c[idx], omega, K))
-        c = c + (shift * np.sign(flow_n))[:, None] * normal
+    flow_sign = None
+    if omega is not None:
+        flow_sign = np.sign(np.einsum("ij,ij->i", normal, image_flow(p_c[idx], omega, K))) if idx.size else np.zeros(0)
+        if np.any(shift != 0.0) and idx.size:
+            c = c + (shift * flow_sign)[:, None] * normal
     res = np.einsum("ij,ij->i", normal, uq - c)
     counts["matched"] = int(idx.size)
-    return Association(idx, c, normal, uq, res, counts, pol)
+    return Association(idx, c, normal, uq, res, counts, pol, flow_sign)
 

@@ -20,9 +20,12 @@ Stages (paper III-B..E, plus the joint graph):
    staged rotation -> translation -> all in the first round), redo deskew/GICP after
    the first ``rough_rounds`` (2) rounds (from the current poses, narrow gate only;
    earlier if the extrinsic moved > 5 deg / 10 cm) and whenever the extrinsic moved more
-   than a threshold, stop when the extrinsic stops moving (a round moving it < 0.02 deg /
-   2 mm); a second start (the motion pivot, or the given start) runs only when the first
-   is doubtful (held-out PPRE above ``doubt_holdout_ppre_px``, 0.41 px) or failed; while
+   than a threshold; once X has settled at the narrow gate the event lag and the dark-side
+   offset (:mod:`.event_lag`, :mod:`.event_polarity`) are graph variables too; stop when the
+   extrinsic and they stop moving (a round moving it < 0.02 deg / 2 mm, them < 0.02 px); a
+   second start (the motion pivot, or the given start) runs only when the first is doubtful
+   (held-out PPRE above ``doubt_holdout_ppre_px``, 0.41 px), ran out of rounds still moving,
+   or failed; while
    the best is still doubtful, up to ``doubt_restarts`` (2) restarts from it, every window
    deskewed and registered afresh (the x-rotation / y-translation valley);
 6. held-out windows decide: a refinement whose held-out cost is worse than its start
@@ -43,8 +46,8 @@ from typing import Callable
 
 import numpy as np
 
-from .event_lag import flow_signs, update_lag
-from .event_polarity import dark_signs, edge_polarity, update_lag_dark
+from .event_lag import offset_design, separable_offsets
+from .event_polarity import edge_polarity
 from .estimation import (WindowState, associate_windows, json_safe, omega_information, pivot_from_motion,
                          rotation_angle_deg)
 from .association import EventIndex
@@ -96,7 +99,8 @@ class CalibrateParams:
     ``starts``: at most this many starts (the given/nominal one and the motion pivot);
     a further start runs only while the best so far is doubtful: its held-out PPRE above
     ``doubt_holdout_ppre_px`` (the x-rotation / y-translation trade-off of large initial
-    errors shows as a larger residual spread), or it failed.  ``doubt_restarts``: when the
+    errors shows as a larger residual spread), its outer loop ran out of rounds without
+    converging, or it failed.  ``doubt_restarts``: when the
     best of those is still doubtful, at most this many further starts from the best
     estimate itself (scans deskewed and registered afresh with it, the event lag started at
     its estimate); the lowest held-out cost wins, and ``diagnostics.doubtful`` says when the
@@ -110,22 +114,24 @@ class CalibrateParams:
     the outer loop stops once a round at the last gate, with no re-deskew, moved X less
     (and the event lag less than ``converge_lag_px``).
     ``event_lag_px``: how far event edges trail the intensity edges along the image motion
-    (:mod:`.event_lag`), the start value; ``estimate_event_lag``: estimated from the
-    residuals in every round once a round at a gate of at most ``lag_gate_px`` moved X less
-    than ``lag_settled_deg`` / ``lag_settled_m`` (simulator: 0.23-0.42 px estimated where the
-    truth measures 0.35-0.39).
+    (:mod:`.event_lag`), the start value; ``estimate_event_lag``: a variable of the graph
+    (``factors.graph.EDGE_OFFSET_KEY``, estimated with X) from the first round at a gate of at
+    most ``lag_gate_px`` that moved X less than ``lag_settled_deg`` / ``lag_settled_m`` (that
+    round is solved again with it), where the motion sweeps the edges both ways
+    (:func:`.event_lag.separable_offsets`); simulator: 0.20-0.42 px estimated where the truth
+    measures 0.35-0.39.
     ``estimate_dark_side``: with the lag, the events' dark-side offset (:mod:`.event_polarity`:
     event edges sit 0.1-0.3 px towards the dark side of the intensity edges; the edge pixels'
     polarity tells which side is dark), in the joint graph only (``joint=False`` is the
     paper's pipeline); it needs the windows' association to carry their pixels' polarity and
-    the offset (``_AssociationShare.dark_px``), without which the lag is estimated alone.  It is
-    estimated only after a start's lag-only loop has ended, and only where that solution's status
-    would be ``ok`` (X well determined without it), in at most ``_DARK_SIDE_ROUNDS`` more rounds:
-    estimated from the first settled round on, lab seed 2 (1 s + 1.5 s) went from 0.25 deg / 2.2 cm
-    ``ill_conditioned`` to 0.34 deg / 3.2 cm ``ok`` (the offset, -0.2 px where the truth says -0.03,
-    soaked up the misfit of a wrong X).  Measured with the gate (RESULTS, "Dark-side offset on by
-    default?"): 1 s + 1.5 s office/lab 0-3 median 0.125 deg / 0.88 cm -> 0.094 / 0.86 (lab 2
-    unchanged, ``ill_conditioned``), 3 s + 4 s office/lab 0-1 0.071 / 0.49 -> 0.058 / 0.29.
+    the offset (``_AssociationShare.dark_px``), without which the lag is estimated alone.  It
+    becomes a variable with the lag, and only where the settled round's solution without it would
+    be ``ok`` (X well determined without it): estimated regardless, lab seed 2 (1 s + 1.5 s) went
+    from 0.25 deg / 2.2 cm ``ill_conditioned`` to 0.34 deg / 3.2 cm ``ok`` (the offset, -0.2 px
+    where the truth says -0.03, soaked up the misfit of a wrong X).  As graph variables (instead of
+    alternating steps between the rounds, 2-4 rounds more) the two are part of X's covariance;
+    measured over 12 Avia recordings (RESULTS, "Eleventh session"): 3 s + 4 s median 0.060 deg /
+    0.27 cm -> 0.057 / 0.22, 1 s + 1.5 s 0.092 / 0.86 -> 0.092 / 0.74, 5-9 rounds instead of 7-11.
     ``max_std_rotation_deg`` / ``max_std_translation_m``: the accuracy the calibration is
     for; a direction whose 1-sigma (statistics plus the systematic floor) exceeds it makes
     the status ``ill_conditioned`` and is named in ``status_reason``.
@@ -175,13 +181,13 @@ class CalibrateParams:
     doubt_restarts: int = 2
     association_m: int = 10
     event_lag_px: float = 0.0  # event edges trail intensity edges along the flow (association.associate): the start
-    estimate_event_lag: bool = True  # ... estimated in the outer loop (event_lag.update_lag), once the gate is
+    estimate_event_lag: bool = True  # ... a graph variable (_solve_round) once the gate is
     lag_gate_px: float = 4.0  # at most this
-    converge_lag_px: float = 0.02  # the loop stops when the lag also moves less than this
-    lag_settled_deg: float = 0.1  # ... and only after a round that moved X less than this
+    converge_lag_px: float = 0.02  # the loop stops when the lag (and dark offset) also move less than this
+    lag_settled_deg: float = 0.1  # ... and from a round that moved X less than this
     lag_settled_m: float = 0.005
-    # ... and with it the dark-side offset (event_polarity.update_lag_dark), joint only, after the lag-only loop
-    # and where its solution is `ok` (_refine): improves the medians on both lengths (RESULTS)
+    # ... and with it the dark-side offset (event_polarity), joint only, where the settled round's
+    # solution without it is `ok` (_offset_columns): improves the medians on both lengths (RESULTS)
     estimate_dark_side: bool = True
     min_edge_linearity: float = 0.0  # keep edge points whose local PCA is at least this line-like
     sigma_px: float = 1.0
@@ -491,7 +497,11 @@ def _holdout_cost(states, edges, occluders, K, cam, X, gate, m, lag_px=0.0, shar
     return tot / n, float(allr.mean()) if allr.size else float("nan"), int(allr.size)
 
 
-def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool):
+def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool, offsets=None, applied=(0.0, 0.0)):
+    """One outer round's graph on the round's associations, solved from ``X``.  With ``offsets``
+    (:func:`_offset_columns`) the event lag (and dark-side offset) are variables of the graph: each
+    centroid is taken back by the shift its association applied (``applied`` = (lag, dark) px) and the
+    rows regress on :func:`.event_lag.offset_design`, the offsets starting at ``applied`` under weak priors."""
     from evlcal.factors.graph import CalibrationGraph, GraphOptions, Window
 
     # LM stops at a relative cost change of 1e-5 (the default 1e-10 spent half the iterations
@@ -500,8 +510,13 @@ def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool):
     # stops 1-3 iterations earlier, at most 0.002 deg / 0.16 mm from the optimum (office 3 s + 4 s, all 8
     # rounds; 1.24 -> 1.01 s CPU); the staged first round's rotation and translation stages at 1e-3
     # (they only start the last, "all", stage: 0.45 -> 0.34 s, its X within 0.0001 deg / 0.003 mm)
+    edge_offset = None
+    if offsets is not None:
+        start = np.asarray(applied, np.float64)[:len(offsets)]
+        edge_offset = (start, np.array([_LAG_PRIOR_SIGMA_PX, _DARK_PRIOR_SIGMA_PX])[:len(offsets)])
     g = CalibrationGraph(K, GraphOptions(sigma_px=cfg.sigma_px, hand_eye_sigma_rad=cfg.hand_eye_sigma_rad,
-                                         relative_error_tol=1e-5, stage_relative_error_tol=1e-3))
+                                         relative_error_tol=1e-5, stage_relative_error_tol=1e-3),
+                         edge_offset=edge_offset)
     n_rows = 0
     for s in states:
         a = assoc.get(s.k)
@@ -512,7 +527,12 @@ def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool):
         if cfg.joint:
             kw = dict(lidar_information=s.pose.information, omega=s.motion.omega,
                       omega_information=omega_information(s.motion, cfg.omega_abs_sigma, cfg.omega_rel_sigma), camera_rotation=s.R_cam)
-        g.add_window(Window(index=s.k, t_ns=s.t_k, points=edges_pts, centroids=a.c, normals=a.n,
+        c = a.c
+        if offsets is not None:
+            A = offset_design(a, dark="dark" in offsets)
+            c = a.c - (A @ edge_offset[0])[:, None] * a.n  # the centroids before the association's shift
+            kw["offset_design"] = A
+        g.add_window(Window(index=s.k, t_ns=s.t_k, points=edges_pts, centroids=c, normals=a.n,
                             lidar_pose=s.L, **kw))
         n_rows += len(a)
     if n_rows < 30:
@@ -537,18 +557,21 @@ def _refine(lidar, smap, states, track, edges, occ, K, cam, X, cfg, half_ns, t_r
     rounds = []
     sol = None
     lag = float(cfg.event_lag_px)
-    share.dark_px = 0.0  # each start estimates its own dark-side offset ...
-    # ... once its lag-only loop has ended (converged, or max_rounds) with X well determined without
-    # it (_dark_side_allowed), in at most _DARK_SIDE_ROUNDS more rounds
-    dark_pending, dark_on = cfg.joint and cfg.estimate_dark_side and cfg.estimate_event_lag, False
-    settled = lag_done = False
+    share.dark_px = 0.0  # each start estimates its own dark-side offset
+    # the event lag (and the dark-side offset) become variables of the graph once X has settled at a
+    # narrow gate (far from the solution they would absorb misfit that is not lag: measured, a 10 deg /
+    # 0.5 m start went astray); ``offsets`` then names the columns the graph estimates
+    offsets, offsets_checked = None, not cfg.estimate_event_lag
+    rounds_limit = cfg.max_rounds  # ... at least _OFFSET_ROUNDS rounds from the round that switches them on
     rough_left = bool(rough)  # the states still hold the rough first-pass poses
-    for r in range(cfg.max_rounds + (_DARK_SIDE_ROUNDS if dark_pending else 0)):
+    for r in range(cfg.max_rounds + _OFFSET_ROUNDS):  # rounds_limit ends it
         gate = float(cfg.gates_px[min(r, len(cfg.gates_px) - 1)])
+        applied = (lag, share.dark_px)  # what this round's association moved the centroids by
         while True:
             assoc = share(states, X, gate, cfg.association_m, use_holdout=False, lag_px=lag)
             try:
-                sol, n_rows = _solve_round(states, assoc, K, X, cfg, staged=(r == 0))
+                sol, n_rows = _solve_round(states, assoc, K, X, cfg, staged=(r == 0), offsets=offsets,
+                                           applied=applied)
                 break
             except CalibrationError:
                 # a start far off finds no edges inside the first gate: widen it (up to 4x) before giving up
@@ -557,8 +580,19 @@ def _refine(lidar, smap, states, track, edges, occ, K, cam, X, cfg, half_ns, t_r
                 gate *= 2.0
         X_new = sol.T_lidar_camera
         d_deg, d_m = _delta(X, X_new)
+        switch = {}
+        if not offsets_checked and gate <= cfg.lag_gate_px and d_deg < cfg.lag_settled_deg \
+                and d_m < cfg.lag_settled_m:
+            # settled: from this round's association on, the offsets are estimated with X (solved again)
+            offsets_checked = True
+            rounds_limit = max(rounds_limit, r + _OFFSET_ROUNDS)
+            offsets, switch = _offset_columns(assoc, sol, cfg)
+            if offsets is not None:
+                sol, n_rows = _solve_round(states, assoc, K, X, cfg, staged=False, offsets=offsets, applied=applied)
+                X_new = sol.T_lidar_camera
+                d_deg, d_m = _delta(X, X_new)
         rounds.append({"round": r, "gate_px": gate, "correspondences": n_rows, "moved_deg": d_deg, "moved_m": d_m,
-                       "ppre_px": float(sol.reprojection.ppre_px)})
+                       "ppre_px": float(sol.reprojection.ppre_px), **switch})
         X = X_new
         if cfg.joint:
             for s in states:
@@ -589,40 +623,20 @@ def _refine(lidar, smap, states, track, edges, occ, K, cam, X, cfg, half_ns, t_r
                     timings["relocalisation_s"] = timings.get("relocalisation_s", 0.0) + time.perf_counter() - t_l
                 X_deskew = X.copy()
                 rounds[-1]["redeskew"] = True
-        lag_step = 0.0
-        # the lag is estimated once X has settled at a narrow gate: far from the solution it
-        # would absorb misfit that is not lag (measured: a 10 deg / 0.5 m start went astray)
-        settled = settled or (gate <= cfg.lag_gate_px and d_deg < cfg.lag_settled_deg and d_m < cfg.lag_settled_m)
-        lag_prev = lag
-        if cfg.estimate_event_lag and settled:
-            # the dark-side offset lives on the association share, whose associations apply it
-            est = _update_event_lag(states, assoc, sol, edges, X, K, lag, share.dark_px if dark_on else None)
-            if est is not None:
-                lag_step, lag = est.step_px, est.lag_px
-                if hasattr(est, "dark_px"):
-                    share.dark_px = est.dark_px
-                lag_done = True
-                rounds[-1]["event_lag"] = est.to_dict()
+        step = 0.0
+        if offsets is not None:
+            # the offsets the graph estimated: the next association moves the centroids by them
+            est = _offset_estimate(sol, offsets, applied)
+            lag, share.dark_px = est["lag_px"], est.get("dark_px", share.dark_px)
+            step = max(abs(est["step_lag_px"]), abs(est.get("step_dark_px", 0.0)))
+            rounds[-1]["event_lag"] = est
         progress(0.65 + 0.3 * (i_start + min(1.0, (r + 1) / cfg.max_rounds)) / n_starts,
                  f"start {i_start + 1}/{n_starts} round {r + 1}: gate {gate:.1f} px, {n_rows} matches")
         converged = r >= len(cfg.gates_px) - 1 and not rounds[-1].get("redeskew") and d_deg < cfg.converge_deg \
-            and d_m < cfg.converge_m and abs(lag_step) < cfg.converge_lag_px and (lag_done or not cfg.estimate_event_lag)
-        if dark_pending and (converged or r + 1 >= cfg.max_rounds):
-            # the lag-only loop ends here.  The offset is estimated only where X is well determined
-            # without it (the result's status rule on this solution says ok): elsewhere it soaks up
-            # the misfit of a wrong X (lab seed 2, 1 s + 1.5 s: -0.17..-0.20 px where the truth says
-            # -0.03) and the covariance, which does not know it was estimated, turns overconfident
-            dark_pending = False
-            dark_on = lag_done and _dark_side_allowed(sol, cfg)
-            rounds[-1]["dark_side_allowed"] = bool(dark_on)
-            if dark_on:  # the joint step from this round's residuals (instead of its lag-only step)
-                est = _update_event_lag(states, assoc, sol, edges, X, K, lag_prev, 0.0)
-                if est is not None and hasattr(est, "dark_px"):
-                    lag, share.dark_px = est.lag_px, est.dark_px
-                    rounds[-1]["event_lag"] = est.to_dict()
-                    continue
-                dark_on = False
-        if converged or r + 1 >= cfg.max_rounds and not dark_on:
+            and d_m < cfg.converge_m and step < cfg.converge_lag_px and offsets_checked
+        if converged:
+            rounds[-1]["converged"] = True
+        if converged or r + 1 >= rounds_limit:
             break
     return X, sol, rounds, lag
 
@@ -635,35 +649,51 @@ def _polarity_cmax_config(cfg):
                       image_max_events=int(cfg.cmax_max_events))
 
 
-def _update_event_lag(states, assoc, sol, edges, X, K, lag, dark=None):
-    """One alternating step of the event-lag estimate (:mod:`.event_lag`) from this round's
-    solution: its residuals (centroids moved by the current lag) against the flow signs.
-    With ``dark`` (px, the current dark-side offset) and every association carrying its
-    pixels' polarity, the lag and the dark-side offset together (:func:`.event_polarity.update_lag_dark`,
-    a :class:`~.event_polarity.LagDarkEstimate`); otherwise the lag alone (:class:`~.event_lag.LagEstimate`)."""
-    res, sgn, drk = [], [], []
-    for s in states:
-        a = assoc.get(s.k)
-        if a is None or s.k not in sol.residuals:
-            continue
-        d, valid = sol.residuals[s.k]
-        if len(d) != len(a):
-            continue
-        sg = flow_signs(a, edges.positions, s.L, X, s.motion.omega, K)
-        res.append(np.asarray(d)[valid])
-        sgn.append(sg[valid])
-        drk.append(None if a.polarity is None else dark_signs(a.polarity, sg)[valid])
-    if not res:
-        return None
-    if dark is not None and all(d is not None for d in drk):
-        return update_lag_dark(lag, float(dark), np.concatenate(res), np.concatenate(sgn), np.concatenate(drk))
-    return update_lag(lag, np.concatenate(res), np.concatenate(sgn))
+_OFFSET_ROUNDS = 3
+"""Outer rounds a start gets from the round that switches the offsets on (the switching round itself
+included), beyond ``max_rounds`` where that is later: measured (office and lab, 3 s + 4 s and 1 s +
+1.5 s), X and the offsets mostly settle (steps < 0.02 px, 0.02 deg / 2 mm) in the round after it.
+Not more: a start that keeps moving along the x-rotation / y-translation valley drifts further with
+more rounds and can end where the held-out PPRE no longer shows it (a 3 deg / 0.2 m trial of the
+office 3 s + 4 s: 0.145 deg / 1.46 cm after 11 rounds, held out 0.395 px, under the doubt threshold;
+stopped after 8 it scores 0.52 px, and the next start ends 0.070 deg / 0.20 cm off)."""
+
+_LAG_PRIOR_SIGMA_PX = 1.0
+_DARK_PRIOR_SIGMA_PX = 0.5
+"""Sigmas of the weak priors on the graph's event lag and dark-side offset, at the values the round's
+association applied (information 1 and 4 px^-2 against ~10^3 of the rows: a damping, not a bias)."""
 
 
-_DARK_SIDE_ROUNDS = 4
-"""Outer rounds beyond ``max_rounds`` for the dark-side offset (estimated after the lag-only loop
-has ended): measured (1 s + 1.5 s office 0-1, lab 1), it and X settle (steps < 0.02 px, 0.02 deg /
-2 mm) 2-3 rounds after the round that starts it."""
+def _offset_columns(assoc, sol, cfg) -> tuple[tuple | None, dict]:
+    """Which edge offsets the graph estimates from this round on (``("lag",)``, ``("lag", "dark")``
+    or None: :func:`.event_lag.separable_offsets` on the round's fitted associations) and the round's
+    record of the decision.  The dark-side offset also needs the joint graph and X well determined
+    without it (:func:`_dark_side_allowed` on this solution): elsewhere it soaks up the misfit of a
+    wrong X (lab seed 2, 1 s + 1.5 s: -0.17..-0.20 px where the truth says -0.03)."""
+    dark_wanted = bool(cfg.joint and cfg.estimate_dark_side)
+    cols, rec = separable_offsets([a for a in assoc.values() if len(a) >= 10], dark_wanted)
+    out = {"offsets_separable": rec} if cols is not None else {"event_lag": {**rec, "applied": False}}
+    if dark_wanted and cols is not None:
+        allowed = cols == ("lag", "dark") and _dark_side_allowed(sol, cfg)
+        out["dark_side_allowed"] = bool(allowed)
+        cols = cols if allowed else ("lag",)
+    return cols, out
+
+
+def _offset_estimate(sol, offsets, applied) -> dict:
+    """The round's record of the offsets the graph estimated (px), clipped to the physical bounds
+    (``_LAG_BOUNDS_PX``, ``_DARK_BOUNDS_PX``), with their steps from ``applied`` (lag, dark)."""
+    o = np.asarray(sol.edge_offset, np.float64)
+    lag = float(np.clip(o[0], *_LAG_BOUNDS_PX))
+    rec = {"lag_px": lag, "step_lag_px": lag - float(applied[0]), "in_graph": list(offsets), "applied": True}
+    if "dark" in offsets:
+        dark = float(np.clip(o[1], *_DARK_BOUNDS_PX))
+        rec.update(dark_px=dark, step_dark_px=dark - float(applied[1]))
+    return rec
+
+
+_LAG_BOUNDS_PX = (-0.5, 1.5)
+_DARK_BOUNDS_PX = (-0.6, 0.6)
 
 
 def _dark_side_allowed(sol, cfg) -> bool:
@@ -961,8 +991,13 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     for i_start, (name, X_init) in enumerate(starts[:n_starts]):
         if tried:
             b = min(tried, key=lambda c_: c_["holdout"][0] if np.isfinite(c_["holdout"][0]) else np.inf)
-            if np.isfinite(b["holdout"][1]) and b["holdout"][1] <= cfg.doubt_holdout_ppre_px:
-                skipped.append(name)  # the best start so far is not doubtful: the others are not run
+            if np.isfinite(b["holdout"][1]) and b["holdout"][1] <= cfg.doubt_holdout_ppre_px \
+                    and b["rounds"][-1].get("converged"):
+                # the best start so far converged and is not doubtful: the others are not run.  One that
+                # ran out of rounds still moving may be sliding along the x-rotation / y-translation
+                # valley, where the held-out PPRE need not show it (a 3 deg / 0.2 m trial of the office
+                # 3 s + 4 s: 0.114 deg / 1.06 cm, held out 0.376 px, its last round moving X 0.11 deg)
+                skipped.append(name)
                 continue
         st = [replace(s_) for s_ in states]
         try:

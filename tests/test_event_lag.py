@@ -1,81 +1,80 @@
-"""Event lag: the alternating estimate recovers a known lag; the flow sign follows the motion."""
+"""Event lag: the flow sign follows the motion; the offsets' regressors and the rule on which of
+them the rows can separate from the extrinsic (the graph estimates them: tests/test_graph.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from evlcal.service.association import Association
-from evlcal.service.event_lag import flow_signs, update_lag
+from evlcal.service.association import Association, AssociationConfig, EventIndex, associate
+from evlcal.service.event_lag import offset_design, separable_offsets
+
+K = np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]])
 
 
-def _rows(n, lag_true, lag_now, rng, balance=0.0, outliers=0.1):
-    s = np.where(rng.uniform(size=n) < 0.5 * (1 + balance), 1.0, -1.0)
-    offset = 0.05  # what a slightly wrong extrinsic leaves: the same for both directions
-    r = (lag_true - lag_now) * s + offset + rng.normal(0, 0.3, n)
-    bad = rng.uniform(size=n) < outliers
-    r[bad] = rng.uniform(-3, 3, bad.sum())
-    return r, s
-
-
-@pytest.mark.parametrize("lag_true", [0.0, 0.25, 0.6])
-def test_update_lag_recovers_a_known_lag(lag_true):
-    rng = np.random.default_rng(3)
-    r, s = _rows(4000, lag_true, 0.1, rng)
-    est = update_lag(0.1, r, s)
-    assert est.applied
-    assert est.lag_px == pytest.approx(lag_true, abs=0.03)
-    assert est.step_px == pytest.approx(est.lag_px - 0.1)
-    # a second step at the new lag has (almost) nothing left to explain
-    r2, s2 = _rows(4000, lag_true, est.lag_px, rng)
-    assert abs(update_lag(est.lag_px, r2, s2).step_px) < 0.03
-
-
-def test_update_lag_refuses_one_sided_motion_and_few_rows():
-    rng = np.random.default_rng(4)
-    r, s = _rows(4000, 0.5, 0.0, rng, balance=0.9)
-    est = update_lag(0.0, r, s)
-    assert not est.applied and est.lag_px == 0.0 and est.balance > 0.6
-    r, s = _rows(50, 0.5, 0.0, rng)
-    assert not update_lag(0.0, r, s).applied
-
-
-def test_update_lag_clips_to_bounds_and_checks_shapes():
-    rng = np.random.default_rng(5)
-    r, s = _rows(4000, 5.0, 0.0, rng, outliers=0.0)
-    assert update_lag(0.0, r, s, bounds_px=(-0.5, 1.5)).lag_px == 1.5
-    with pytest.raises(ValueError, match="shape"):
-        update_lag(0.0, np.zeros(3), np.zeros(4))
-
-
-def test_flow_signs_follow_the_rotation():
+def test_flow_sign_follows_the_rotation():
     """Camera turning about its y axis (omega_y > 0 turns the optical axis towards +x): static points move
-    towards -x in the image, so a vertical edge (normal +x) has sign -1, and +1 the other way."""
-    K = np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]])
-    X = np.eye(4)  # camera = LiDAR
-    L = np.eye(4)
-    pts = np.array([[0.0, 0.0, 3.0], [0.5, 0.2, 2.0], [-0.4, -0.3, 4.0]])
-    normals = np.tile([1.0, 0.0], (3, 1))
-    a = Association(np.arange(3), np.zeros((3, 2)), normals, np.zeros((3, 2)), np.zeros(3))
-    s = flow_signs(a, pts, L, X, np.array([0.0, 1.0, 0.0]), K)
-    # independent check: project the points after a small rotation of the camera
-    th = 1e-3
-    R_wc = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
-    p_new = pts @ R_wc  # camera-frame coordinates after the camera turned: R_wc^T p
-    u0 = pts[:, 0] / pts[:, 2]
-    u1 = p_new[:, 0] / p_new[:, 2]
-    np.testing.assert_array_equal(s, np.sign(u1 - u0))
-    assert np.all(s == -1)
-    s_back = flow_signs(a, pts, L, X, np.array([0.0, -1.0, 0.0]), K)
-    assert np.all(s_back == 1)
-    # flow along the edge (horizontal normal, vertical flow component zero) gives 0
-    a_h = Association(np.arange(1), np.zeros((1, 2)), np.array([[0.0, 1.0]]), np.zeros((1, 2)), np.zeros(1))
-    assert flow_signs(a_h, pts[:1], L, X, np.array([0.0, 1.0, 0.0]), K)[0] == 0.0
+    towards -x in the image, so a vertical edge's rows have ``sign(n . flow) = -sign(n_x)``, and the
+    opposite for the opposite turn; no angular velocity, no flow sign."""
+    v = np.arange(100.0, 140.0, 0.5)
+    px = np.stack([np.full_like(v, 160.0), v], axis=1)  # a vertical edge of event pixels at u = 160
+    P = np.array([[0.0, 0.0, 3.0], [0.0, 0.05, 3.0], [0.0, -0.1, 2.0]])  # camera = LiDAR frame; u = 160
+    cfg = AssociationConfig(m=10, gate_px=3.0)
+    for wy in (1.0, -1.0):
+        a = associate(P, None, EventIndex(px), K, 320, 240, np.eye(4), np.eye(4), cfg, omega=np.array([0.0, wy, 0.0]))
+        assert len(a) == 3
+        # independent check: project the points after a small turn of the camera
+        th = 1e-3 * wy
+        R_wc = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+        p_new = P[a.index] @ R_wc  # camera-frame coordinates after the turn: R_wc^T p
+        du = p_new[:, 0] / p_new[:, 2] - P[a.index, 0] / P[a.index, 2]
+        np.testing.assert_array_equal(a.flow_sign, np.sign(a.n[:, 0] * du))
+        np.testing.assert_array_equal(a.flow_sign, -np.sign(a.n[:, 0]) * wy)
+    assert associate(P, None, EventIndex(px), K, 320, 240, np.eye(4), np.eye(4), cfg).flow_sign is None
+
+
+def _assoc(s, pol=None):
+    n = len(s)
+    return Association(np.arange(n), np.zeros((n, 2)), np.tile([1.0, 0.0], (n, 1)), np.zeros((n, 2)), np.zeros(n),
+                       polarity=pol, flow_sign=np.asarray(s, np.float64))
+
+
+def test_offset_design_is_the_flow_sign_and_the_dark_sign():
+    a = _assoc([1.0, -1.0, 0.0, 1.0], pol=np.array([0.7, 0.4, -0.9, -0.2]))
+    np.testing.assert_array_equal(offset_design(a, dark=False), [[1.0], [-1.0], [0.0], [1.0]])
+    np.testing.assert_array_equal(offset_design(a, dark=True), [[1.0, 1.0], [-1.0, -1.0], [0.0, 0.0], [1.0, -1.0]])
+    with pytest.raises(ValueError, match="polarity"):
+        offset_design(_assoc([1.0]), dark=True)
+
+
+def test_separable_offsets_need_edges_swept_both_ways_and_enough_rows():
+    rng = np.random.default_rng(4)
+
+    def signs(n, balance):
+        return np.where(rng.uniform(size=n) < 0.5 * (1 + balance), 1.0, -1.0)
+
+    both = [_assoc(signs(300, 0.0), signs(300, 0.0)) for _ in range(3)]
+    cols, rec = separable_offsets(both, dark=True)
+    assert cols == ("lag", "dark") and rec["rows"] == 900 and abs(rec["balance"]) < 0.2
+    assert separable_offsets(both, dark=False)[0] == ("lag",)
+    # one-sided motion: the lag is a shift of all edges (a rotation), so neither is estimated
+    one_way = [_assoc(signs(1000, 0.9), signs(1000, 0.0))]
+    cols, rec = separable_offsets(one_way, dark=True)
+    assert cols is None and rec["balance"] > 0.6
+    # dark sides all on one side along n: the lag alone
+    s = signs(1000, 0.0)
+    cols, rec = separable_offsets([_assoc(s, s * (signs(1000, 0.9)))], dark=True)
+    assert cols == ("lag",) and rec["dark_balance"] > 0.6
+    # too few rows, no polarity, no flow signs
+    assert separable_offsets([_assoc(signs(150, 0.0))], dark=False)[0] is None
+    assert separable_offsets([_assoc(signs(500, 0.0))], dark=True)[0] == ("lag",)
+    assert separable_offsets([Association(np.arange(2), np.zeros((2, 2)), np.ones((2, 2)), np.zeros((2, 2)),
+                                          np.zeros(2))], dark=False)[0] is None
 
 
 @pytest.mark.e2e
 def test_the_calibrator_estimates_the_lag_the_simulator_truth_shows(sim_office):
-    """The lag the outer loop estimates agrees with the lag measured from the ground truth
+    """The lag the joint graph estimates agrees with the lag measured from the ground truth
     alone (true rotation warp, true 3D edges: tests/lag_truth.py); without the lag model the
     residuals would carry it (the estimate starts at 0)."""
     from lag_truth import measured_event_lag
@@ -87,5 +86,6 @@ def test_the_calibrator_estimates_the_lag_the_simulator_truth_shows(sim_office):
     doc = calibrate(sim_office.recording).document
     est = doc["diagnostics"]["event_lag_px"]
     assert abs(est - truth_lag) < 0.15, (est, truth_lag)
-    lag_rounds = [r["event_lag"] for r in doc["diagnostics"]["rounds"] if "event_lag" in r]
-    assert lag_rounds and all(abs(r["balance"]) < 0.6 for r in lag_rounds)
+    switched = [r["offsets_separable"] for r in doc["diagnostics"]["rounds"] if "offsets_separable" in r]
+    assert switched and all(abs(r["balance"]) < 0.6 for r in switched)
+    assert [r["event_lag"]["in_graph"][0] for r in doc["diagnostics"]["rounds"] if "event_lag" in r][-1] == "lag"

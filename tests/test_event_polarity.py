@@ -1,5 +1,4 @@
-"""Event polarity and the dark-side offset: the joint estimate recovers known offsets; the
-association moves centroids towards the bright side; on a simulator recording the polarity
+"""Event polarity and the dark-side offset: the association moves centroids towards the bright side; on a simulator recording the polarity
 finds the dark side the render shows, and the estimated offset agrees with the one measured
 from the ground truth alone (true-rotation event image against the rendered intensity)."""
 
@@ -9,48 +8,17 @@ import numpy as np
 import pytest
 
 from evlcal.service.association import AssociationConfig, EventIndex, associate
-from evlcal.service.event_polarity import dark_signs, update_lag_dark
+from evlcal.service.event_polarity import dark_signs
 
 LAB2 = dict(scene="lab", seed=2, static_s=1.0, motion_s=1.5, lidar="avia")
 SIMULATIONS = {"sim_lab2": [LAB2]}  # pre-simulated (conftest); test_accuracy_seeds shares it
 
 
-def _rows(n, lag_true, dark_true, lag_now, dark_now, rng, balance=0.0, dark_balance=0.0, outliers=0.1):
-    s = np.where(rng.uniform(size=n) < 0.5 * (1 + balance), 1.0, -1.0)
-    d = np.where(rng.uniform(size=n) < 0.5 * (1 + dark_balance), 1.0, -1.0)
-    r = (lag_true - lag_now) * s + (dark_true - dark_now) * d + 0.05 + rng.normal(0, 0.3, n)
-    bad = rng.uniform(size=n) < outliers
-    r[bad] = rng.uniform(-3, 3, bad.sum())
-    return r, s, d
-
-
-@pytest.mark.parametrize("lag_true,dark_true", [(0.3, -0.15), (0.0, 0.0), (0.5, -0.3)])
-def test_update_lag_dark_recovers_known_offsets(lag_true, dark_true):
-    rng = np.random.default_rng(7)
-    r, s, d = _rows(5000, lag_true, dark_true, 0.1, 0.0, rng)
-    est = update_lag_dark(0.1, 0.0, r, s, d)
-    assert est.applied and est.dark_applied
-    assert est.lag_px == pytest.approx(lag_true, abs=0.03)
-    assert est.dark_px == pytest.approx(dark_true, abs=0.03)
-    assert est.step_dark_px == pytest.approx(est.dark_px)
-    # the outer loop's convergence step is the larger change of the two
-    assert abs(est.step_px) == pytest.approx(max(abs(est.step_lag_px), abs(est.step_dark_px)))
-    r2, s2, d2 = _rows(5000, lag_true, dark_true, est.lag_px, est.dark_px, rng)
-    assert abs(update_lag_dark(est.lag_px, est.dark_px, r2, s2, d2).step_px) < 0.03
-
-
-def test_update_lag_dark_keeps_an_unbalanced_dark_offset():
-    """Where nearly every edge has its dark side on the same side along n the offset is a shift of
-    the edges, not separable from the extrinsic: the dark step is refused, the lag's is not."""
-    rng = np.random.default_rng(8)
-    r, s, d = _rows(5000, 0.4, -0.2, 0.0, 0.0, rng, dark_balance=0.9)
-    est = update_lag_dark(0.0, 0.0, r, s, d)
-    assert est.applied and not est.dark_applied
-    assert est.dark_px == 0.0 and abs(est.dark_balance) > 0.6
-    with pytest.raises(ValueError, match="shape"):
-        update_lag_dark(0.0, 0.0, np.zeros(3), np.zeros(3), np.zeros(4))
+def test_dark_signs():
     np.testing.assert_array_equal(dark_signs(np.array([0.8, -0.5, 0.0, 0.3]), np.array([1.0, 1.0, -1.0, 0.0])),
                                   [1.0, -1.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="shape"):
+        dark_signs(np.zeros(3), np.zeros(4))
 
 
 def test_associate_moves_centroids_by_the_dark_offset_towards_the_bright_side():
@@ -156,10 +124,12 @@ def test_the_calibrator_estimates_the_dark_side_offset_the_truth_shows(sim_offic
 def test_the_dark_side_estimate_agrees_with_the_simulator_truth(sim_office, office_dark_truth):
     """At the true extrinsic and LiDAR poses, with the true (camera-seen) edges as the edge cloud: the
     edge pixels' polarity (voted by the motion stage in contrast maximisation's own warp at the solved
-    omega) finds the dark side the render shows, and the alternating estimate of lag and dark offset
-    ends near the offset measured from the truth alone."""
+    omega) finds the dark side the render shows, and the graph's estimate of lag and dark offset (X and
+    the LiDAR poses held at the truth, re-associated with each estimate) ends near the offset measured
+    from the truth alone."""
+    from evlcal.factors import CalibrationGraph, Window
     from evlcal.service.calibrator import prepare
-    from evlcal.service.event_lag import flow_signs
+    from evlcal.service.event_lag import offset_design
 
     sim = sim_office
     rec, tr = sim.recording, sim.truth
@@ -185,30 +155,30 @@ def test_the_dark_side_estimate_agrees_with_the_simulator_truth(sim_office, offi
     cfg = AssociationConfig(gate_px=3.0)
     lag = dark = 0.0
     for _ in range(4):
-        res, sgn, drk = [], [], []
+        g = CalibrationGraph(K, edge_offset=(np.array([lag, dark]), np.array([1.0, 0.5])))
         agree, total = 0, 0
-        for mo, idx, L in windows:
+        for i, (mo, idx, L) in enumerate(windows):
             a = associate(pts, dirs, idx, K, cam.width, cam.height, L, X, cfg, occluders_lidar0=prep.occluders,
                           omega=mo.omega, lag_px=lag, dark_px=dark)
             if len(a) < 10:
                 continue
-            s = flow_signs(a, pts, L, X, mo.omega, K)
-            d = dark_signs(a.polarity, s)
+            A = offset_design(a, dark=True)
+            d = A[:, 1]
             # the render's dark side at the projected true edge: darker along +n -> +1
             dL = log_i(tr.T_world_camera_at(int(mo.t_k)), a.u + 2.0 * a.n) - log_i(tr.T_world_camera_at(int(mo.t_k)),
                                                                                a.u - 2.0 * a.n)
             strong = (np.abs(dL) > 0.2) & (d != 0)
             agree += int(np.sum(d[strong] == -np.sign(dL[strong])))
             total += int(strong.sum())
-            res.append(a.residual)
-            sgn.append(s)
-            drk.append(d)
-        est = update_lag_dark(lag, dark, np.concatenate(res), np.concatenate(sgn), np.concatenate(drk))
-        assert est.applied and est.dark_applied
-        lag, dark = est.lag_px, est.dark_px
+            # the centroids before the association's shift, the offsets as variables (L_k held: no information)
+            g.add_window(Window(i, int(mo.t_k), pts[a.index], a.c - (A @ [lag, dark])[:, None] * a.n, a.n, L,
+                                offset_design=A))
+        sol = g.solve(X, x_prior=(X, 1e12 * np.eye(6)))  # X held at the truth
+        step = float(np.max(np.abs(sol.edge_offset - [lag, dark])))
+        lag, dark = (float(v) for v in sol.edge_offset)
     assert total > 1000 and agree / total > 0.95, (agree, total)
     assert abs(dark - dark_truth) < 0.06, (dark, dark_truth)
-    assert abs(est.step_px) < 0.02
+    assert step < 0.02, step
 
 
 @pytest.fixture(scope="module")
