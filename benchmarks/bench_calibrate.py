@@ -11,7 +11,8 @@ against the simulator's truth.  The goal is a factor <= 1.0 on
     .venv/bin/python benchmarks/bench_calibrate.py --repeat 8 [--against REV]
 
 ``--repeat N`` runs the benchmark N times, each in a fresh process (as the CLI starts, helper
-included), and prints every run and the median: this machine's speed varies so much from minute
+included), and prints every run and the median (with ``--append`` into RESULTS.md too; not with
+``--timeline``): this machine's speed varies so much from minute
 to minute that one run says little.  ``--against REV`` interleaves each run with one of git
 revision REV of this repository (its ``git archive`` in a temporary directory, imported through
 ``PYTHONPATH``; the harness is this file for both), and prints the median of the per-pair ratios
@@ -53,6 +54,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.repeat < 1:
         ap.error(f"--repeat: must be >= 1, got {args.repeat}")
+    if (args.repeat > 1 or args.against) and args.timeline:
+        ap.error("--timeline: one run's spans; not with --repeat > 1 or --against")
     if args.repeat > 1 or args.against:
         _series(args)
         return
@@ -112,11 +115,30 @@ def main() -> None:
     if tl is not None:
         print(tl.report())
     if args.append:
-        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-        res = Path(__file__).with_name("RESULTS.md")
-        with res.open("a") as f:
-            f.write(f"\n## evlcal calibrate, whole (benchmarks/bench_calibrate.py) — {stamp}; 2 cores, 24 GiB, "
-                    f"Debian 12, Python {platform.python_version()}\n\n```\n{text}\n```\n")
+        _append_results("one run", text)
+
+
+def _append_results(what: str, text: str) -> None:
+    """Append ``text`` to benchmarks/RESULTS.md under a heading with the date and the machine."""
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    res = Path(__file__).with_name("RESULTS.md")
+    with res.open("a") as f:
+        f.write(f"\n## evlcal calibrate, whole (benchmarks/bench_calibrate.py, {what}) — {stamp}; {_machine()}, "
+                f"Python {platform.python_version()}\n\n```\n{text}\n```\n")
+
+
+def _machine() -> str:
+    """"N cores, CPU model, M GiB" from /proc (Linux), else what ``platform`` knows."""
+    model, mem = platform.processor() or platform.machine(), ""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        kb = int(Path("/proc/meminfo").read_text().split("MemTotal:", 1)[1].split()[0])
+        mem = f", {kb / 2**20:.0f} GiB"
+    return f"{os.cpu_count()} cores, {model}{mem}"
 
 
 def _series(args) -> None:
@@ -148,6 +170,12 @@ def _series(args) -> None:
             (pkg / "__init__.py").write_text("")
             trees.append((args.against, str(tmp / "pkg")))
         runs: dict = {name: [] for name, _ in trees}
+        lines = []
+
+        def say(line: str) -> None:
+            print(line, flush=True)
+            lines.append(line)
+
         for i in range(args.repeat):
             for name, path in trees:
                 env = dict(os.environ)
@@ -160,19 +188,22 @@ def _series(args) -> None:
                 if path is not None and not r["package"].startswith(path):
                     raise SystemExit(f"run of {name} imported evlcal from {r['package']}, not from {path}")
                 runs[name].append(r)
-                print(f"{i + 1:2d} {name:>14s}: wall {r['wall_s']:.2f} s (factor {r['wall_s'] / r['length_s']:.2f}), "
-                      f"CPU {r['cpu_s']:.1f} s, probe {r['probe_s']:.2f} s; error {r['rotation_deg']:.3f} deg / "
-                      f"{100 * r['translation_m']:.2f} cm, {r['status']}", flush=True)
+                say(f"{i + 1:2d} {name:>14s}: wall {r['wall_s']:.2f} s (factor {r['wall_s'] / r['length_s']:.2f}), "
+                    f"CPU {r['cpu_s']:.1f} s, probe {r['probe_s']:.2f} s; error {r['rotation_deg']:.3f} deg / "
+                    f"{100 * r['translation_m']:.2f} cm, {r['status']}")
         for name, rs in runs.items():
             w = [r["wall_s"] for r in rs]
             L = rs[0]["length_s"]
-            print(f"{name}: {len(w)} runs, wall median {statistics.median(w):.2f} s (factor "
-                  f"{statistics.median(w) / L:.2f}), range {min(w):.2f}-{max(w):.2f} s, CPU median "
-                  f"{statistics.median(r['cpu_s'] for r in rs):.1f} s")
+            say(f"{name}: {len(w)} runs, wall median {statistics.median(w):.2f} s (factor "
+                f"{statistics.median(w) / L:.2f}), range {min(w):.2f}-{max(w):.2f} s, CPU median "
+                f"{statistics.median(r['cpu_s'] for r in rs):.1f} s")
         if args.against:
             a, b = runs[trees[0][0]], runs[args.against]
             ratio = statistics.median(x["wall_s"] / y["wall_s"] for x, y in zip(a, b))
-            print(f"per-pair wall ratio this checkout / {args.against}: median {ratio:.3f}")
+            say(f"per-pair wall ratio this checkout / {args.against}: median {ratio:.3f}")
+        if args.append:
+            _append_results(f"{args.repeat} runs" + (f", interleaved with {args.against}" if args.against else ""),
+                            "\n".join(lines))
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -201,7 +232,7 @@ class _Timeline:
                ("calibrator", "start_motion_stage"), ("calibrator", "finish_motion_stage"),
                ("registration", "StaticMap.__init__"), ("calibrator", "_localise"),
                ("calibrator", "_solve_round"), ("calibrator", "_AssociationShare.__call__"),
-               ("calibrator", "_holdout_cost"), ("calibrator", "_update_event_lag"),
+               ("calibrator", "_holdout_cost"), ("calibrator", "_dark_side_allowed"),
                ("calibrator", "extrinsic_covariance"), ("calibrator", "_refine"),
                ("calibrator", "_restarts_while_doubtful"), ("motion_stage", "_collect")]
 
