@@ -103,9 +103,9 @@ def office_dark_truth(sim_office):
 @pytest.mark.e2e
 def test_the_calibrator_estimates_the_dark_side_offset_the_truth_shows(sim_office, office_dark_truth):
     """``estimate_dark_side`` (on by default): the whole calibration from the nominal reports an
-    offset near the one measured from the truth alone (measured: -0.110 against -0.102 px), estimated
-    after the lag-only loop found X well determined (``dark_side_allowed``), and stays accurate
-    (measured 0.211 deg / 0.82 cm; without the offset 0.226 / 0.85)."""
+    offset near the one measured from the truth alone (measured: -0.123 against -0.102 px), a graph
+    variable from the round where X settled well determined without it (``dark_side_allowed``), and
+    stays accurate (measured 0.190 deg / 0.76 cm; without the offset 0.225 / 0.87)."""
     from evlcal.service.calibrator import calibrate
 
     doc = calibrate(sim_office.recording).document
