@@ -722,6 +722,16 @@ def _score(c) -> tuple[float, float]:
     return (float(hc) if np.isfinite(hc) else np.inf), (float(hp) if np.isfinite(hp) else np.inf)
 
 
+def _trusted(c, cfg) -> bool:
+    """Whether a tried start ends the search: its held-out PPRE at most ``cfg.doubt_holdout_ppre_px``
+    and its outer loop converged.  One that ran out of rounds still moving may be sliding along the
+    x-rotation / y-translation valley, where the held-out PPRE need not show it (3 deg / 0.2 m, office
+    3 s + 4 s: a first start 0.114 deg / 1.06 cm off, held out 0.376 px, its last round moving X
+    0.11 deg; the next start ended 0.068 deg / 0.20 cm off and won)."""
+    return bool(np.isfinite(c["holdout"][1]) and c["holdout"][1] <= cfg.doubt_holdout_ppre_px
+                and c["rounds"] and c["rounds"][-1].get("converged"))
+
+
 def _restarts_while_doubtful(tried, lidar, smap, states, track, edges, occ, K, cam, cfg, half_ns, t_ref,
                              progress, gate_final, timings, share=None):
     """Step 5b: while the best start so far is doubtful (held-out PPRE above
@@ -739,6 +749,8 @@ def _restarts_while_doubtful(tried, lidar, smap, states, track, edges, occ, K, c
     restarts appended (named ``restart_1``, ...); the caller keeps the lowest held-out cost."""
     best = min(tried, key=lambda c_: _score(c_)[0])
     n_done = 0
+    # (held-out PPRE alone: a restart that must also converge was tried - 10 deg / 0.5 m, trial 0 of the office
+    # 3 s + 4 s: restart_2 converged 0.172 deg / 1.71 cm off, at a held-out cost above restart_1's)
     while n_done < max(0, int(cfg.doubt_restarts)) and _score(best)[1] > cfg.doubt_holdout_ppre_px:
         n_done += 1
         name = f"restart_{n_done}"
@@ -991,13 +1003,8 @@ def _calibrate(recording: Recording, params, progress_fn, prepared: Prepared | N
     for i_start, (name, X_init) in enumerate(starts[:n_starts]):
         if tried:
             b = min(tried, key=lambda c_: c_["holdout"][0] if np.isfinite(c_["holdout"][0]) else np.inf)
-            if np.isfinite(b["holdout"][1]) and b["holdout"][1] <= cfg.doubt_holdout_ppre_px \
-                    and b["rounds"][-1].get("converged"):
-                # the best start so far converged and is not doubtful: the others are not run.  One that
-                # ran out of rounds still moving may be sliding along the x-rotation / y-translation
-                # valley, where the held-out PPRE need not show it (a 3 deg / 0.2 m trial of the office
-                # 3 s + 4 s: 0.114 deg / 1.06 cm, held out 0.376 px, its last round moving X 0.11 deg)
-                skipped.append(name)
+            if _trusted(b, cfg):
+                skipped.append(name)  # the best start so far is not doubtful and converged: the others are not run
                 continue
         st = [replace(s_) for s_ in states]
         try:
