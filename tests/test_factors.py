@@ -141,6 +141,16 @@ def test_edge_offsets_move_the_centroids_and_their_jacobians_match_numerical(wit
     assert lin_A.shape == (len(P), (12 if with_l else 6) + 2)
     with pytest.raises(FactorInputError, match="offset"):
         f.residuals(X, L)
+    # a point behind the camera keeps a zero residual and zero rows for the offsets too
+    P2 = P.copy()
+    P2[0] = L.compose(X).transformFrom(np.array([0.1, 0.2, -2.0]))
+    fb = PointToEdgeFactor(X_KEY, KL, P2, c, n, INTR, key_o=EDGE_OFFSET_KEY, offset_design=A)
+    vb = _values(X, L)
+    vb.insert(EDGE_OFFSET_KEY, o)
+    Hb = [None, None, None]
+    db = fb._evaluate(fb.factor, vb, Hb)
+    assert db[0] == 0.0 and not np.any(Hb[2][0]) and fb.behind_count == 1
+    np.testing.assert_allclose(Hb[2][1:], -A[1:])
     with pytest.raises(FactorInputError, match="offset_design"):
         PointToEdgeFactor(X_KEY, KL, P, c, n, INTR, key_o=EDGE_OFFSET_KEY)
     with pytest.raises(FactorInputError, match="offset_design"):
