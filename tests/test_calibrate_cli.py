@@ -363,3 +363,9 @@ def test_summary_of_a_failed_result_says_why():
     assert "why failed: the refinement made the held-out windows worse" in text
     assert "rpy [-90.000 +0.000 -90.000] deg" in text
     assert EXIT == {"ok": 0, "ill_conditioned": 3, "failed": 4}
+    assert "event edges" not in text  # no diagnostics, no line
+    # the event offsets estimated with X: dark_side_px < 0 is an event edge on the dark side
+    doc["diagnostics"] = {"event_lag_px": 0.31, "dark_side_px": -0.12}
+    assert "event edges: 0.31 px behind the moving edge, 0.12 px towards its dark side" in summary_lines(doc)
+    doc["diagnostics"]["dark_side_px"] = 0.0
+    assert "event edges: 0.31 px behind the moving edge, dark side not estimated" in summary_lines(doc)

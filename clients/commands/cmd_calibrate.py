@@ -43,6 +43,13 @@ def summary_lines(doc: dict) -> list[str]:
     lines.append(f"reprojection error (ppre): {pp:.3f} px on {doc.get('windows_used')} windows; held out: "
                  + (f"{ph:.3f} px on {doc.get('windows_holdout')} windows" if ph is not None else "n/a")
                  + f"; {doc.get('edge_points')} edge points; {doc.get('elapsed_s', float('nan')):.1f} s")
+    diag = doc.get("diagnostics") or {}
+    if diag.get("event_lag_px") is not None:
+        # the event camera's own offsets, estimated with X (a real sensor's latency shows in the lag);
+        # dark_side_px < 0 is an event edge on the dark side of the intensity edge
+        dark = diag.get("dark_side_px") or 0.0
+        lines.append(f"event edges: {diag['event_lag_px']:.2f} px behind the moving edge, "
+                     + (f"{-dark:.2f} px towards its dark side" if dark else "dark side not estimated"))
     weak = (doc.get("observability") or {}).get("weak_directions") or []
     if weak:
         lines.append("weak directions: " + "; ".join(
