@@ -497,6 +497,11 @@ def _holdout_cost(states, edges, occluders, K, cam, X, gate, m, lag_px=0.0, shar
     return tot / n, float(allr.mean()) if allr.size else float("nan"), int(allr.size)
 
 
+_MIN_WINDOW_ROWS = 10
+"""A window enters a round's graph (and the offsets' separability rule) with at least this many
+correspondences."""
+
+
 def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool, offsets=None, applied=(0.0, 0.0)):
     """One outer round's graph on the round's associations, solved from ``X``.  With ``offsets``
     (:func:`_offset_columns`) the event lag (and dark-side offset) are variables of the graph: each
@@ -520,7 +525,7 @@ def _solve_round(states, assoc, K, X, cfg: CalibrateParams, staged: bool, offset
     n_rows = 0
     for s in states:
         a = assoc.get(s.k)
-        if a is None or len(a) < 10:
+        if a is None or len(a) < _MIN_WINDOW_ROWS:
             continue
         edges_pts = s.edge_positions[a.index]
         kw = {}
@@ -671,7 +676,7 @@ def _offset_columns(assoc, sol, cfg) -> tuple[tuple | None, dict]:
     without it (:func:`_dark_side_allowed` on this solution): elsewhere it soaks up the misfit of a
     wrong X (lab seed 2, 1 s + 1.5 s: -0.17..-0.20 px where the truth says -0.03)."""
     dark_wanted = bool(cfg.joint and cfg.estimate_dark_side)
-    cols, rec = separable_offsets([a for a in assoc.values() if len(a) >= 10], dark_wanted)
+    cols, rec = separable_offsets([a for a in assoc.values() if len(a) >= _MIN_WINDOW_ROWS], dark_wanted)
     out = {"offsets_separable": rec} if cols is not None else {"event_lag": {**rec, "applied": False}}
     if dark_wanted and cols is not None:
         allowed = cols == ("lag", "dark") and _dark_side_allowed(sol, cfg)
